@@ -1,0 +1,38 @@
+"""gencontrol_jax: autonomous controller design with JAX.
+
+A language model (or the offline rule policy) proposes controller structures,
+evosax PSO tunes their gains, and a JAX closed-loop simulation scores every
+candidate. See README.md for the tour.
+"""
+
+from ._devices import configure_host_devices
+
+configure_host_devices()
+
+from . import controllers as controllers  # noqa: E402
+from . import plants as plants  # noqa: E402
+from .controllers import TEMPLATES as TEMPLATES  # noqa: E402
+from .controllers import AbstractController as AbstractController  # noqa: E402
+from .controllers import Bound as Bound  # noqa: E402
+from .controllers import get_template as get_template  # noqa: E402
+from .controllers import template_source as template_source  # noqa: E402
+from .integrators import RK4 as RK4  # noqa: E402
+from .integrators import Diffrax as Diffrax  # noqa: E402
+from .metrics import Metrics as Metrics  # noqa: E402
+from .metrics import MetricsConfig as MetricsConfig  # noqa: E402
+from .metrics import metrics_from_trajectory as metrics_from_trajectory  # noqa: E402
+from .objective import Objective as Objective  # noqa: E402
+from .objective import Spec as Spec  # noqa: E402
+from .objective import Weights as Weights  # noqa: E402
+from .plants import BoostAveraged as BoostAveraged  # noqa: E402
+from .plants import BoostSwitched as BoostSwitched  # noqa: E402
+from .plants import Buck as Buck  # noqa: E402
+from .precision import enable_float64 as enable_float64  # noqa: E402
+from .scenario import Scenario as Scenario  # noqa: E402
+from .scenario import nominal_values as nominal_values  # noqa: E402
+from .scenario import paper_case as paper_case  # noqa: E402
+from .scenario import uncertainty_batch as uncertainty_batch  # noqa: E402
+from .simulate import simulate as simulate  # noqa: E402
+from .tuning import Problem as Problem  # noqa: E402
+from .tuning import evaluate as evaluate  # noqa: E402
+from .tuning import tune as tune  # noqa: E402

@@ -1,0 +1,46 @@
+"""Controllers: the interface and the template library.
+
+Each template is one readable source file in this folder (its source is what the
+design loop shows the language model and what the rule policy edits). The registry
+maps a short name to the class; ``template_source(name)`` returns the file text.
+"""
+
+from pathlib import Path
+
+from .adaptive_smc import AdaptiveSMC as AdaptiveSMC
+from .base import AbstractController as AbstractController
+from .base import Bound as Bound
+from .base import check_gains as check_gains
+from .base import gain as gain
+from .cascaded_pi import CascadedPI as CascadedPI
+from .pi_voltage import PIVoltage as PIVoltage
+from .pid_voltage import PIDVoltage as PIDVoltage
+from .smc import SMC as SMC
+from .smc_boundary_layer import SMCBoundaryLayer as SMCBoundaryLayer
+from .super_twisting import SuperTwisting as SuperTwisting
+
+TEMPLATES: dict[str, type[AbstractController]] = {
+    "pi_voltage": PIVoltage,
+    "pid_voltage": PIDVoltage,
+    "cascaded_pi": CascadedPI,
+    "smc": SMC,
+    "smc_boundary_layer": SMCBoundaryLayer,
+    "adaptive_smc": AdaptiveSMC,
+    "super_twisting": SuperTwisting,
+}
+
+_HERE = Path(__file__).parent
+
+
+def get_template(name: str) -> type[AbstractController]:
+    """The template class registered under ``name``."""
+    try:
+        return TEMPLATES[name]
+    except KeyError:
+        raise ValueError(f"unknown template {name!r}; available: {sorted(TEMPLATES)}") from None
+
+
+def template_source(name: str) -> str:
+    """The source file of template ``name`` (self-contained; loadable by the sandbox)."""
+    get_template(name)
+    return (_HERE / f"{name}.py").read_text()

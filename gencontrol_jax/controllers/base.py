@@ -1,0 +1,141 @@
+"""The controller interface, gain bounds and the helpers controller code may use.
+
+A controller is an ``eqx.Module``. Its **gains** are floating-array fields, each
+declared in :meth:`AbstractController.bounds` with ``(low, high)`` and a search
+scale (log or linear); they are what PSO tunes. Everything else is structure:
+static fields (``eqx.field(static=True)``) such as nominal plant values or current
+limits. Controllers are pure: ``init_state`` builds the internal state from the
+first sample, ``__call__`` maps ``(measurement, reference, state, dt)`` to
+``(input, new_state)``. A batch of gain pytrees is therefore a swarm.
+
+This module is the public surface that generated controller code imports::
+
+    from gencontrol_jax.controllers.base import AbstractController, Bound, sat
+"""
+
+import abc
+from typing import Any, ClassVar, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._validation import concrete
+
+Measurement = dict[str, jax.Array]
+
+
+class Bound(NamedTuple):
+    """Search range of one gain: ``low <= value <= high``; ``log`` searches log-space."""
+
+    low: float
+    high: float
+    log: bool = False
+    unit: str = ""
+
+
+def gain(value) -> jax.Array:
+    """Store a gain as a floating JAX array (a Python float would be static)."""
+    return jnp.asarray(value, dtype=jnp.result_type(float))
+
+
+class AbstractController(eqx.Module):
+    """Base of every controller (templates and generated code alike)."""
+
+    applies_to: ClassVar[tuple[str, ...]] = ("any",)
+
+    @abc.abstractmethod
+    def bounds(self) -> dict[str, Bound]:
+        """``{gain_name: Bound}`` for every tunable gain field."""
+
+    @abc.abstractmethod
+    def init_state(self, meas: Measurement, ref: jax.Array) -> Any:
+        """Internal state (a pytree of arrays) before the first control period."""
+
+    @abc.abstractmethod
+    def __call__(self, meas: Measurement, ref: jax.Array, state: Any, dt: float):
+        """One control period: returns ``(u, new_state)`` with ``u`` a scalar."""
+
+    def gains(self) -> dict[str, jax.Array]:
+        return {name: getattr(self, name) for name in self.bounds()}
+
+    def __check_init__(self):
+        check_gains(self)
+
+
+def check_gains(controller: AbstractController) -> None:
+    """Raise ``ValueError`` naming the field for bad bounds or out-of-range gains."""
+    name = type(controller).__name__
+    bounds = controller.bounds()
+    if not isinstance(bounds, dict) or not bounds:
+        raise ValueError(f"{name}: bounds() must return a non-empty dict of Bound")
+    for field, b in bounds.items():
+        if not isinstance(b, Bound):
+            raise ValueError(f"{name}: bounds()['{field}'] must be a Bound, got {b!r}")
+        if not (np.isfinite(b.low) and np.isfinite(b.high)):
+            raise ValueError(f"{name}: bound of '{field}' must be finite, got {b.low}..{b.high}")
+        if not b.low < b.high:
+            raise ValueError(
+                f"{name}: bound of '{field}' has low > high (or equal): {b.low:g} >= {b.high:g}"
+            )
+        if b.log and b.low <= 0:
+            raise ValueError(f"{name}: log-scale bound of '{field}' needs low > 0, got {b.low:g}")
+        if not hasattr(type(controller), "__dataclass_fields__") or field not in (
+            type(controller).__dataclass_fields__
+        ):
+            raise ValueError(f"{name}: bounds() names '{field}', which is not a field")
+        value = getattr(controller, field)
+        if not eqx.is_inexact_array(value):
+            raise ValueError(
+                f"{name}: gain '{field}' must be a floating JAX array (use gain(...)), "
+                f"got {type(value).__name__}"
+            )
+        arr = concrete(value)
+        if arr is not None:
+            tol = 1e-6 * max(abs(b.low), abs(b.high))
+            if np.any(arr < b.low - tol) or np.any(arr > b.high + tol):
+                raise ValueError(
+                    f"{name}: gain '{field}' = {arr.squeeze()} is outside its bounds "
+                    f"[{b.low:g}, {b.high:g}]"
+                )
+    for field in type(controller).__dataclass_fields__:
+        value = getattr(controller, field, None)
+        if eqx.is_inexact_array(value) and field not in bounds:
+            raise ValueError(
+                f"{name}: array field '{field}' has no bound; declare it in bounds() "
+                "or make it a static Python float"
+            )
+
+
+def nominal_value(nominal: dict, key: str, owner: str) -> float:
+    try:
+        return float(nominal[key])
+    except KeyError:
+        raise ValueError(
+            f"{owner} needs the nominal value '{key}'; the plant/scenario provides "
+            f"{sorted(nominal)}"
+        ) from None
+
+
+# --- helpers for controller code ------------------------------------------------------
+
+
+def sat(x):
+    """Saturation ``clip(x, -1, 1)``: the boundary-layer replacement for ``sign``."""
+    return jnp.clip(x, -1.0, 1.0)
+
+
+def conditional_integral(z, e, dt, u_unclipped, lo, hi):
+    """Integrator with anti-windup by conditional integration.
+
+    ``z + e * dt``, except that it stops integrating while the unclipped output is
+    beyond a limit and ``e`` would push it further (positive gain assumed).
+    """
+    pushing = ((u_unclipped > hi) & (e > 0)) | ((u_unclipped < lo) & (e < 0))
+    return jnp.where(pushing, z, z + e * dt)
+
+
+def boost_equivalent_duty(v_in, v_out):
+    """Ideal boost duty that holds the inductor current: ``1 - v_in / v_out``."""
+    return 1.0 - v_in / jnp.maximum(v_out, 1e-3)

@@ -1,0 +1,93 @@
+"""Integrators for one control-period segment of a plant's vector field.
+
+Both integrate ``dx/dt = f(x)`` over a duration ``h`` (traced; it may be zero). The
+fast path is fixed-step RK4 written out inside the simulator's ``lax.scan``; the
+reference is any diffrax solver, adaptive or fixed-step. Time is rescaled to
+``s in [0, 1]`` (``dx/ds = h f(x)``) so a zero-length PWM interval costs nothing
+special and adaptive solvers see a fixed interval.
+"""
+
+import abc
+from collections.abc import Callable
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+VectorField = Callable[[jax.Array], jax.Array]
+
+
+class AbstractIntegrator(eqx.Module):
+    @abc.abstractmethod
+    def integrate(self, f: VectorField, x: jax.Array, h: jax.Array) -> jax.Array:
+        """State after integrating ``f`` from ``x`` for duration ``h``."""
+
+
+class RK4(AbstractIntegrator):
+    """Classical 4th-order Runge-Kutta with ``substeps`` equal steps per segment.
+
+    The stages work on the state's components as separate arrays (the vector is
+    split once and stacked once per segment). Under ``vmap`` this keeps the particle
+    axis innermost in memory, so XLA vectorises the stages across particles; with
+    ``[particles, states]`` arrays inside the stages it ran several times slower.
+    """
+
+    substeps: int = eqx.field(static=True, default=1)
+
+    def integrate(self, f, x, h):
+        n = x.shape[-1]
+
+        def g(parts):
+            k = f(jnp.stack(parts))
+            return [k[i] for i in range(n)]
+
+        def axpy(a, ks, xs):
+            return [xi + a * ki for xi, ki in zip(xs, ks)]
+
+        dt = h / self.substeps
+        xs = [x[i] for i in range(n)]
+        for _ in range(self.substeps):
+            k1 = g(xs)
+            k2 = g(axpy(0.5 * dt, k1, xs))
+            k3 = g(axpy(0.5 * dt, k2, xs))
+            k4 = g(axpy(dt, k3, xs))
+            xs = [
+                xi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d)
+                for xi, a, b, c, d in zip(xs, k1, k2, k3, k4)
+            ]
+        return jnp.stack(xs)
+
+
+class Diffrax(AbstractIntegrator):
+    """A diffrax solve per segment: adaptive when ``rtol`` is given, else fixed-step.
+
+    Example (tight-tolerance reference for verifying finalists, best in float64)::
+
+        Diffrax(solver=diffrax.Dopri8(), rtol=1e-9, atol=1e-9)
+    """
+
+    solver: dfx.AbstractSolver = dfx.Tsit5()
+    rtol: float | None = eqx.field(static=True, default=1e-6)
+    atol: float = eqx.field(static=True, default=1e-6)
+    substeps: int = eqx.field(static=True, default=1)
+    max_steps: int = eqx.field(static=True, default=4096)
+
+    def integrate(self, f, x, h):
+        term = dfx.ODETerm(lambda s, y, args: h * f(y))
+        if self.rtol is None:
+            controller = dfx.ConstantStepSize()
+        else:
+            controller = dfx.PIDController(rtol=self.rtol, atol=self.atol)
+        sol = dfx.diffeqsolve(
+            term,
+            self.solver,
+            t0=0.0,
+            t1=1.0,
+            dt0=1.0 / self.substeps,
+            y0=x,
+            stepsize_controller=controller,
+            max_steps=self.max_steps,
+            throw=False,
+        )
+        return sol.ys[-1]

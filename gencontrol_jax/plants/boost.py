@@ -1,0 +1,245 @@
+"""DC-DC boost converter: averaged (CCM/DCM) and switched (PWM) models.
+
+States ``x = [i_L, v_C]``: inductor current (A) and capacitor voltage (V).
+Exogenous signals: ``input_voltage`` (V) and ``load_resistance`` (ohm).
+Input: duty ratio ``d`` in ``[duty_min, duty_max]``.
+
+Parasitics: inductor series resistance ``r_L``, capacitor ESR ``r_C``, switch
+on-resistance ``r_on`` and diode forward drop ``v_D``. With ``r_C > 0`` the output
+voltage is not the capacitor voltage: it is ``R / (R + r_C) * v_C`` while the diode
+blocks and ``R / (R + r_C) * (v_C + r_C * i_D)`` while it conducts.
+
+The averaged model is the full-order averaged model of Sun, Mitchell, Greuel,
+Krein and Bass (IEEE TPEL 16(4), 2001): with ``d2`` the diode-conduction
+fraction of the period, ``d2 = 1 - d`` in continuous conduction (CCM) and
+``d2 = 2 L i_L / (d T_s V_in) - d`` (clipped to ``[0, 1 - d]``) in discontinuous
+conduction (DCM), where the inductor current drops to zero before the period
+ends; the diode's average current is ``i_L * d2 / (d + d2)``. The inductor current
+never goes negative: the diode blocks reverse current.
+"""
+
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._validation import check_nonnegative, check_positive, concrete
+from ._base import AbstractPlant, Exogenous, Measurement, array_field
+
+_EPS = 1e-9
+
+
+class AbstractBoost(AbstractPlant):
+    """Parameters and shared physics of the boost converter models."""
+
+    inductance: jax.Array = array_field()
+    capacitance: jax.Array = array_field()
+    switching_frequency: jax.Array = array_field()
+    inductor_resistance: jax.Array = array_field(default=0.0)
+    capacitor_esr: jax.Array = array_field(default=0.0)
+    switch_resistance: jax.Array = array_field(default=0.0)
+    diode_drop: jax.Array = array_field(default=0.0)
+    duty_min: float = eqx.field(static=True, default=0.0)
+    duty_max: float = eqx.field(static=True, default=0.95)
+
+    state_names: ClassVar[tuple[str, ...]] = ("inductor_current", "capacitor_voltage")
+    exogenous_names: ClassVar[tuple[str, ...]] = ("input_voltage", "load_resistance")
+    input_name: ClassVar[str] = "duty"
+    output_name: ClassVar[str] = "output_voltage"
+
+    def __check_init__(self):
+        name = type(self).__name__
+        check_positive(name, "inductance", self.inductance, "H")
+        check_positive(name, "capacitance", self.capacitance, "F")
+        check_positive(name, "switching_frequency", self.switching_frequency, "Hz")
+        check_nonnegative(name, "inductor_resistance", self.inductor_resistance, "ohm")
+        check_nonnegative(name, "capacitor_esr", self.capacitor_esr, "ohm")
+        check_nonnegative(name, "switch_resistance", self.switch_resistance, "ohm")
+        check_nonnegative(name, "diode_drop", self.diode_drop, "V")
+        if not 0.0 <= self.duty_min < self.duty_max <= 1.0:
+            raise ValueError(
+                f"{name}: duty limits must satisfy 0 <= duty_min < duty_max <= 1, "
+                f"got duty_min={self.duty_min}, duty_max={self.duty_max}"
+            )
+
+    # --- shared physics -------------------------------------------------------------
+    def _esr_factor(self, w: Exogenous) -> jax.Array:
+        r = w["load_resistance"]
+        return r / (r + self.capacitor_esr)
+
+    def _output_voltage(self, v_c, i_diode, w: Exogenous):
+        return self._esr_factor(w) * (v_c + self.capacitor_esr * i_diode)
+
+    def measure(self, x: jax.Array, w: Exogenous) -> Measurement:
+        """Sampled at the start of a period (switch turning on, diode blocking).
+
+        Keys: ``v_out`` (V), ``i_L`` (A), ``v_in`` (V, the input-voltage sensor),
+        ``y`` (= ``v_out``, the controlled output).
+        """
+        v_out = self._esr_factor(w) * x[1]
+        return {"y": v_out, "v_out": v_out, "i_L": x[0], "v_in": w["input_voltage"]}
+
+    def current(self, x: jax.Array) -> jax.Array:
+        return x[0]
+
+    def input_bounds(self) -> tuple[float, float]:
+        return (self.duty_min, self.duty_max)
+
+    def rest_state(self, w: Exogenous) -> jax.Array:
+        """Before switching starts the output charges to ``V_in - v_D`` through the diode."""
+        v_c = jnp.maximum(w["input_voltage"] - self.diode_drop, 0.0)
+        return jnp.stack([jnp.zeros_like(v_c), v_c])
+
+    def project(self, x: jax.Array) -> jax.Array:
+        # The diode blocks reverse current: i_L >= 0.
+        return jnp.maximum(x, jnp.array([0.0, -jnp.inf], x.dtype))
+
+    def max_conversion_ratio(self, load_resistance: float) -> float:
+        """Largest V_out / V_in reachable in CCM (11.18 for r_L = 0.1 ohm, R = 50 ohm).
+
+        With ``a = 1 - D`` the DC gain is ``a / (a^2 + r_L / R)`` (switch resistance
+        folded in at its worst case), maximal at ``a = sqrt(r_L / R)``; the duty limit
+        ``duty_max`` caps it further.
+        """
+        r_loss = float(np.max(concrete(self.inductor_resistance + self.switch_resistance)))
+        a_lim = 1.0 - self.duty_max
+        a_opt = np.sqrt(r_loss / load_resistance) if r_loss > 0 else 0.0
+        a = max(a_opt, a_lim)
+        return float(a / (a * a + r_loss / load_resistance))
+
+    def steady_state(self, v_out: float, load_resistance: float, input_voltage: float):
+        """CCM operating point ``(duty, i_L, v_C)`` that holds ``v_out`` at this load.
+
+        Solves the DC balance with all parasitics (the ESR carries no DC current):
+        ``-(v_D + V_o) a^2 + (V_in + V_o r_on / R) a - V_o (r_L + r_on) / R = 0`` for
+        ``a = 1 - D``, larger root.
+        """
+        vo, r, vin = float(v_out), float(load_resistance), float(input_voltage)
+        r_l = float(concrete(self.inductor_resistance))
+        r_on = float(concrete(self.switch_resistance))
+        v_d = float(concrete(self.diode_drop))
+        qa, qb, qc = -(v_d + vo), vin + vo * r_on / r, -vo * (r_l + r_on) / r
+        disc = qb * qb - 4 * qa * qc
+        if disc < 0:
+            raise ValueError(
+                f"{type(self).__name__}: {vo:g} V at {r:g} ohm from {vin:g} V is beyond "
+                "the converter's maximum conversion ratio"
+            )
+        a = (-qb - np.sqrt(disc)) / (2 * qa)
+        i_l = vo / (r * a)
+        return 1.0 - a, i_l, vo
+
+    def check_operating_point(self, reference: float, w: Exogenous) -> None:
+        vin = concrete(w["input_voltage"])
+        r = concrete(w["load_resistance"])
+        ref = concrete(reference)
+        if vin is None or ref is None:
+            return
+        name = type(self).__name__
+        if np.any(ref <= vin):
+            raise ValueError(
+                f"{name}: reference {np.min(ref):g} V is not above the input voltage "
+                f"{np.max(vin):g} V; a boost converter can only step up"
+            )
+        m_max = self.max_conversion_ratio(float(np.max(r)))
+        if np.any(ref / vin > m_max):
+            raise ValueError(
+                f"{name}: reference {np.max(ref):g} V needs a conversion ratio of "
+                f"{np.max(ref / vin):.2f} from {np.min(vin):g} V, above the reachable "
+                f"{m_max:.2f} (duty_max={self.duty_max}, losses included)"
+            )
+
+    def describe(self) -> str:
+        def g(v):
+            return ", ".join(f"{x:g}" for x in np.atleast_1d(concrete(v)))
+
+        return (
+            f"{type(self).__name__}: L = {g(self.inductance)} H, C = {g(self.capacitance)} F, "
+            f"f_sw = {g(self.switching_frequency)} Hz, r_L = {g(self.inductor_resistance)} ohm, "
+            f"r_C = {g(self.capacitor_esr)} ohm, r_on = {g(self.switch_resistance)} ohm, "
+            f"v_D = {g(self.diode_drop)} V, duty in [{self.duty_min}, {self.duty_max}]"
+        )
+
+
+class BoostAveraged(AbstractBoost):
+    """State-space averaged boost converter with parasitics and DCM.
+
+    ``derivative(x, d, w)`` is the full-order averaged model (see module docstring);
+    one segment per control period with ``v = d``.
+
+    Example::
+
+        plant = BoostAveraged(inductance=1e-3, capacitance=1100e-6, switching_frequency=20e3)
+    """
+
+    def _conduction(self, x: jax.Array, d: jax.Array, w: Exogenous):
+        """``(d2, i_diode)``: diode-conduction fraction and the diode's mean current.
+
+        Written with reciprocals of loop-invariant parameters and without a division
+        by state-dependent terms (XLA hoists ``1 / L`` out of the time loop and fuses
+        the rest): in DCM ``i_L = i_pk (d + d2) / 2`` with ``i_pk = V_in d T_s / L``, so
+        the diode's mean current ``i_L d2 / (d + d2)`` equals ``d2 i_pk / 2``.
+        """
+        i_l, v_c = x[0], x[1]
+        v_in = w["input_voltage"]
+        ccm = 1.0 - d
+        v_off = v_in - i_l * self.inductor_resistance - self.diode_drop
+        v_off = v_off - self._output_voltage(v_c, i_l, w)
+        falling = v_off < 0.0  # current falls while the diode conducts
+        half_peak = 0.5 * v_in * d * (1.0 / (self.inductance * self.switching_frequency))
+        d_dcm = i_l / jnp.maximum(half_peak, _EPS) - d
+        dcm = falling & (d_dcm < ccm)
+        d2 = jnp.where(dcm, jnp.maximum(d_dcm, 0.0), ccm)
+        i_diode = jnp.where(dcm, d2 * half_peak, ccm * i_l)
+        return d2, i_diode
+
+    def diode_fraction(self, x: jax.Array, d: jax.Array, w: Exogenous) -> jax.Array:
+        """Diode-conduction fraction ``d2`` of the period: ``1 - d`` in CCM, less in DCM."""
+        return self._conduction(x, d, w)[0]
+
+    def derivative(self, x: jax.Array, v: jax.Array, w: Exogenous) -> jax.Array:
+        d = v
+        i_l, v_c = x[0], x[1]
+        v_in = w["input_voltage"]
+        d2, i_diode = self._conduction(x, d, w)
+        v_o_off = self._output_voltage(v_c, i_l, w)
+        v_o = self._output_voltage(v_c, i_diode, w)
+        v_on = v_in - i_l * (self.inductor_resistance + self.switch_resistance)
+        v_off = v_in - i_l * self.inductor_resistance - self.diode_drop - v_o_off
+        di = (d * v_on + d2 * v_off) * (1.0 / self.inductance)
+        di = jnp.where((i_l <= 0.0) & (di < 0.0), 0.0, di)
+        dv = (i_diode - v_o * (1.0 / w["load_resistance"])) * (1.0 / self.capacitance)
+        return jnp.stack([di, dv])
+
+    def segments(self, u, dt):
+        return ((jnp.asarray(dt, dtype=jnp.result_type(float)), u),)
+
+
+class BoostSwitched(AbstractBoost):
+    """Boost converter with its switch: PWM at ``switching_frequency``, exact edges.
+
+    Each control period (one switching period, trailing-edge PWM synchronised to
+    the sampling) is integrated as an on-interval of length ``d * T`` with the switch
+    closed and an off-interval ``(1 - d) * T`` with the switch open; the integrator's
+    substeps subdivide each interval, so the duty is not quantised. The diode blocks
+    reverse current (DCM).
+    """
+
+    def derivative(self, x: jax.Array, v: jax.Array, w: Exogenous) -> jax.Array:
+        q = v  # switch state: 1 closed, 0 open
+        i_l, v_c = x[0], x[1]
+        v_in = w["input_voltage"]
+        i_diode = (1.0 - q) * i_l
+        v_o = self._output_voltage(v_c, i_diode, w)
+        v_on = v_in - i_l * (self.inductor_resistance + self.switch_resistance)
+        v_off = v_in - i_l * self.inductor_resistance - self.diode_drop - v_o
+        di = (q * v_on + (1.0 - q) * v_off) * (1.0 / self.inductance)
+        di = jnp.where((i_l <= 0.0) & (di < 0.0), 0.0, di)
+        dv = (i_diode - v_o * (1.0 / w["load_resistance"])) * (1.0 / self.capacitance)
+        return jnp.stack([di, dv])
+
+    def segments(self, u, dt):
+        one = jnp.ones_like(u)
+        return ((u * dt, one), ((1.0 - u) * dt, 0.0 * one))

@@ -1,0 +1,122 @@
+"""DC-DC buck converter, averaged (CCM/DCM).
+
+States ``x = [i_L, v_C]``; exogenous ``input_voltage`` and ``load_resistance``;
+input the duty ``d``. The inductor always feeds the output node; the switch
+connects it to ``V_in`` for ``d T_s`` and the diode freewheels it for ``d2 T_s``.
+Full-order averaged model (Sun et al., IEEE TPEL 2001): ``d2 = 1 - d`` in CCM,
+``d2 = 2 L i_L / (d T_s (V_in - v_o)) - d`` clipped to ``[0, 1 - d]`` in DCM; the
+inductor current never goes negative.
+"""
+
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._validation import check_nonnegative, check_positive, concrete
+from ._base import AbstractPlant, Exogenous, Measurement, array_field
+
+_EPS = 1e-9
+
+
+class Buck(AbstractPlant):
+    """Averaged buck converter with inductor, ESR, switch and diode losses.
+
+    Example::
+
+        plant = Buck(inductance=100e-6, capacitance=470e-6, switching_frequency=50e3)
+    """
+
+    inductance: jax.Array = array_field()
+    capacitance: jax.Array = array_field()
+    switching_frequency: jax.Array = array_field()
+    inductor_resistance: jax.Array = array_field(default=0.0)
+    capacitor_esr: jax.Array = array_field(default=0.0)
+    switch_resistance: jax.Array = array_field(default=0.0)
+    diode_drop: jax.Array = array_field(default=0.0)
+    duty_min: float = eqx.field(static=True, default=0.0)
+    duty_max: float = eqx.field(static=True, default=1.0)
+
+    state_names: ClassVar[tuple[str, ...]] = ("inductor_current", "capacitor_voltage")
+    exogenous_names: ClassVar[tuple[str, ...]] = ("input_voltage", "load_resistance")
+    input_name: ClassVar[str] = "duty"
+    output_name: ClassVar[str] = "output_voltage"
+
+    def __check_init__(self):
+        check_positive("Buck", "inductance", self.inductance, "H")
+        check_positive("Buck", "capacitance", self.capacitance, "F")
+        check_positive("Buck", "switching_frequency", self.switching_frequency, "Hz")
+        check_nonnegative("Buck", "inductor_resistance", self.inductor_resistance, "ohm")
+        check_nonnegative("Buck", "capacitor_esr", self.capacitor_esr, "ohm")
+        check_nonnegative("Buck", "switch_resistance", self.switch_resistance, "ohm")
+        check_nonnegative("Buck", "diode_drop", self.diode_drop, "V")
+        if not 0.0 <= self.duty_min < self.duty_max <= 1.0:
+            raise ValueError(
+                "Buck: duty limits must satisfy 0 <= duty_min < duty_max <= 1, "
+                f"got duty_min={self.duty_min}, duty_max={self.duty_max}"
+            )
+
+    def _output_voltage(self, x, w):
+        r = w["load_resistance"]
+        return r / (r + self.capacitor_esr) * (x[1] + self.capacitor_esr * x[0])
+
+    def diode_fraction(self, x, d, w):
+        """Freewheeling fraction ``d2``: ``1 - d`` in CCM, less in DCM."""
+        v_o = self._output_voltage(x, w)
+        period = 1.0 / self.switching_frequency
+        rise = jnp.maximum(w["input_voltage"] - v_o, _EPS)
+        d_dcm = 2.0 * self.inductance * x[0] / (jnp.maximum(d, _EPS) * period * rise) - d
+        return jnp.clip(d_dcm, 0.0, 1.0 - d)
+
+    def derivative(self, x, v, w):
+        d = v
+        i_l = x[0]
+        v_o = self._output_voltage(x, w)
+        d2 = self.diode_fraction(x, d, w)
+        v_on = w["input_voltage"] - i_l * (self.inductor_resistance + self.switch_resistance) - v_o
+        v_off = -i_l * self.inductor_resistance - self.diode_drop - v_o
+        di = (d * v_on + d2 * v_off) / self.inductance
+        di = jnp.where((i_l <= 0.0) & (di < 0.0), 0.0, di)
+        dv = (i_l - v_o / w["load_resistance"]) / self.capacitance
+        return jnp.stack([di, dv])
+
+    def segments(self, u, dt):
+        return ((jnp.asarray(dt, dtype=jnp.result_type(float)), u),)
+
+    def measure(self, x: jax.Array, w: Exogenous) -> Measurement:
+        v_out = self._output_voltage(x, w)
+        return {"y": v_out, "v_out": v_out, "i_L": x[0], "v_in": w["input_voltage"]}
+
+    def current(self, x):
+        return x[0]
+
+    def input_bounds(self):
+        return (self.duty_min, self.duty_max)
+
+    def rest_state(self, w):
+        z = jnp.zeros_like(w["input_voltage"])
+        return jnp.stack([z, z])
+
+    def project(self, x):
+        return jnp.maximum(x, jnp.array([0.0, -jnp.inf], x.dtype))
+
+    def check_operating_point(self, reference, w):
+        vin, ref = concrete(w["input_voltage"]), concrete(reference)
+        if vin is None or ref is None:
+            return
+        if np.any(ref <= 0) or np.any(ref >= self.duty_max * vin):
+            raise ValueError(
+                f"Buck: reference {np.max(ref):g} V must lie in (0, duty_max * V_in) = "
+                f"(0, {self.duty_max * np.min(vin):g}) V; a buck converter can only step down"
+            )
+
+    def describe(self) -> str:
+        def g(v):
+            return ", ".join(f"{x:g}" for x in np.atleast_1d(concrete(v)))
+
+        return (
+            f"Buck: L = {g(self.inductance)} H, C = {g(self.capacitance)} F, "
+            f"f_sw = {g(self.switching_frequency)} Hz, r_L = {g(self.inductor_resistance)} ohm"
+        )

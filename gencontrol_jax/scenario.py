@@ -1,0 +1,286 @@
+"""Test scenarios: time grid, reference and exogenous schedules, uncertainty batches.
+
+A :class:`Scenario` is an ``eqx.Module`` whose *timing* (control period, number of
+periods, the control periods at which schedules change) is static and whose
+*values* are arrays, so a batch of scenarios (uncertainty corners, Monte Carlo
+draws) is the same type with a leading axis on every array and can be ``vmap``-ed.
+Schedules are piecewise constant and change only at control-period boundaries.
+"""
+
+import itertools
+from collections.abc import Mapping, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .plants import AbstractPlant, BoostAveraged
+
+ScheduleLike = float | Sequence[tuple[float, float]]
+
+
+class Schedule(eqx.Module):
+    """A piecewise-constant signal: ``values[i]`` holds from period ``steps[i]`` on.
+
+    ``steps`` (static) are control-period indices, ``steps[0] == 0``.
+    """
+
+    steps: tuple[int, ...] = eqx.field(static=True)
+    values: jax.Array
+
+    def at(self, k) -> jax.Array:
+        """The value during control period ``k`` (an integer, traced or not)."""
+        v = self.values[..., 0]
+        for i, s in enumerate(self.steps[1:], start=1):
+            v = jnp.where(k >= s, self.values[..., i], v)
+        return v
+
+
+def _schedule(name: str, spec: ScheduleLike, dt: float, n: int) -> Schedule:
+    if isinstance(spec, Schedule):
+        return spec
+    if np.ndim(spec) == 0:
+        pairs = [(0.0, float(spec))]
+    else:
+        pairs = [(float(t), float(v)) for t, v in spec]
+    times = [t for t, _ in pairs]
+    if times[0] != 0.0:
+        raise ValueError(f"Scenario: schedule '{name}' must start at t = 0 s, got {times[0]:g} s")
+    if any(b <= a for a, b in zip(times, times[1:])):
+        raise ValueError(f"Scenario: schedule '{name}' times must increase, got {times}")
+    steps = [round(t / dt) for t in times]
+    for t, s in zip(times, steps):
+        if abs(s * dt - t) > 1e-6 * max(dt, abs(t)):
+            raise ValueError(
+                f"Scenario: schedule '{name}' changes at t = {t:g} s, which is not a "
+                f"multiple of the control period {dt:g} s"
+            )
+        if s >= n:
+            raise ValueError(
+                f"Scenario: schedule '{name}' changes at t = {t:g} s, at or after the end "
+                f"t_end = {n * dt:g} s"
+            )
+    vals = np.array([v for _, v in pairs])
+    if not np.all(np.isfinite(vals)):
+        raise ValueError(f"Scenario: schedule '{name}' has non-finite values {vals}")
+    return Schedule(steps=tuple(steps), values=jnp.asarray(vals, dtype=jnp.result_type(float)))
+
+
+class Scenario(eqx.Module):
+    """One closed-loop test: timing, reference, exogenous signals, initial state.
+
+    **Arguments** (of :meth:`build`):
+
+    - ``t_end``: simulated time (s).
+    - ``control_period``: sampling / switching period (s); the controller runs once
+      per period and its output is held (ZOH).
+    - ``reference``: the setpoint, a number or ``[(t, value), ...]``.
+    - ``exogenous``: one schedule per name in the plant's ``exogenous_names``.
+    - ``initial_state``: plant state at t = 0, or ``None`` for the plant's rest state
+      under the signals at t = 0 (for a boost: charged to ``V_in`` through the diode).
+    """
+
+    control_period: float = eqx.field(static=True)
+    n_periods: int = eqx.field(static=True)
+    reference: Schedule
+    exogenous: dict[str, Schedule]
+    initial_state: jax.Array | None
+
+    @classmethod
+    def build(
+        cls,
+        *,
+        t_end: float,
+        control_period: float,
+        reference: ScheduleLike,
+        exogenous: Mapping[str, ScheduleLike],
+        initial_state=None,
+    ) -> "Scenario":
+        if not (np.isfinite(control_period) and control_period > 0):
+            raise ValueError(f"Scenario: control_period must be > 0 s, got {control_period}")
+        if not (np.isfinite(t_end) and t_end >= 10 * control_period):
+            raise ValueError(
+                f"Scenario: t_end must be at least 10 control periods "
+                f"({10 * control_period:g} s), got {t_end}"
+            )
+        n = round(t_end / control_period)
+        ref = _schedule("reference", reference, control_period, n)
+        exo = {k: _schedule(k, v, control_period, n) for k, v in exogenous.items()}
+        x0 = None if initial_state is None else jnp.asarray(initial_state, dtype=float)
+        return cls(
+            control_period=float(control_period),
+            n_periods=int(n),
+            reference=ref,
+            exogenous=exo,
+            initial_state=x0,
+        )
+
+    @property
+    def t_end(self) -> float:
+        return self.n_periods * self.control_period
+
+    @property
+    def segment_starts(self) -> tuple[int, ...]:
+        """Control periods at which any schedule changes (0 first): the metric segments."""
+        steps = set(self.reference.steps)
+        for s in self.exogenous.values():
+            steps.update(s.steps)
+        return tuple(sorted(steps))
+
+    @property
+    def reference_steps(self) -> tuple[bool, ...]:
+        """For each segment: does the reference (or start-up) change at its start?"""
+        ref = set(self.reference.steps)
+        return tuple(s == 0 or s in ref for s in self.segment_starts)
+
+    def signals(self, k) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """Reference and exogenous signals during control period ``k``."""
+        return self.reference.at(k), {n: s.at(k) for n, s in self.exogenous.items()}
+
+    def check(self, plant: AbstractPlant) -> None:
+        """Raise a clear ``ValueError`` if this scenario does not fit ``plant``."""
+        missing = set(plant.exogenous_names) - set(self.exogenous)
+        extra = set(self.exogenous) - set(plant.exogenous_names)
+        name = type(plant).__name__
+        if missing:
+            raise ValueError(f"Scenario: {name} needs exogenous schedules {sorted(missing)}")
+        if extra:
+            raise ValueError(
+                f"Scenario: {name} has no exogenous input {sorted(extra)}; "
+                f"it takes {list(plant.exogenous_names)}"
+            )
+        if self.initial_state is not None and self.initial_state.shape[-1] != len(
+            plant.state_names
+        ):
+            raise ValueError(
+                f"Scenario: initial_state has {self.initial_state.shape[-1]} entries, "
+                f"{name} has {len(plant.state_names)} states {plant.state_names}"
+            )
+        for k in self.segment_starts:
+            ref, w = self.signals(k)
+            plant.check_operating_point(ref, w)
+
+
+def paper_case(*, inductor_resistance: float = 0.0, t_end: float = 0.75):
+    """The paper's boost case: 50 V -> 100 V, L = 1 mH, C = 1100 uF, 20 kHz.
+
+    Load steps R = 50 -> 100 ohm at 0.25 s and back to 50 ohm at 0.5 s; start-up
+    from the rest state (v_C = V_in, i_L = 0). Returns ``(plant, scenario)``.
+    """
+    plant = BoostAveraged(
+        inductance=1e-3,
+        capacitance=1100e-6,
+        switching_frequency=20e3,
+        inductor_resistance=inductor_resistance,
+    )
+    steps = [(0.0, 50.0), (0.25, 100.0), (0.5, 50.0)]
+    scenario = Scenario.build(
+        t_end=t_end,
+        control_period=1 / 20e3,
+        reference=100.0,
+        exogenous={"input_voltage": 50.0, "load_resistance": [s for s in steps if s[0] < t_end]},
+    )
+    scenario.check(plant)
+    return plant, scenario
+
+
+# --- batches -------------------------------------------------------------------------
+
+
+def stack(items: Sequence):
+    """Stack equally-structured pytrees (plants, scenarios) along a new leading axis."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *items)
+
+
+def _scaled(plant: AbstractPlant, scenario: Scenario, factors: Mapping[str, float]):
+    for name, f in factors.items():
+        if name in scenario.exogenous:
+            scenario = eqx.tree_at(
+                lambda s, n=name: s.exogenous[n].values, scenario, scenario.exogenous[name].values * f
+            )
+        else:
+            plant = eqx.tree_at(lambda p, n=name: getattr(p, n), plant, getattr(plant, name) * f)
+    return plant, scenario
+
+
+def uncertainty_batch(
+    plant: AbstractPlant,
+    scenario: Scenario,
+    relative: Mapping[str, float],
+    *,
+    mode: str = "corners",
+    n_draws: int = 16,
+    key: jax.Array | None = None,
+    include_nominal: bool = True,
+):
+    """A batch of (plant, scenario) pairs under parameter uncertainty.
+
+    ``relative`` maps a plant parameter (``"inductance"``) or an exogenous schedule
+    (``"input_voltage"``, ``"load_resistance"``) to a relative half-range ``r``: the
+    value is scaled by a factor in ``[1 - r, 1 + r]``. ``mode="corners"`` takes all
+    ``2^k`` extreme combinations; ``mode="monte_carlo"`` draws ``n_draws`` uniform
+    factors with ``key`` (seeded, reproducible). The nominal case comes first when
+    ``include_nominal``. Returns the stacked ``(plants, scenarios)``.
+
+    Example (the paper's batch: L and C +-30 %, V_in 40-60 V)::
+
+        plants, scenarios = uncertainty_batch(
+            plant, scenario, {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2})
+    """
+    names = list(relative)
+    for n in names:
+        r = relative[n]
+        if n not in scenario.exogenous and not isinstance(getattr(plant, n, None), jax.Array):
+            raise ValueError(
+                f"uncertainty_batch: '{n}' is neither a parameter of {type(plant).__name__} "
+                f"nor an exogenous schedule {sorted(scenario.exogenous)}"
+            )
+        if not 0 <= r < 1:
+            raise ValueError(f"uncertainty_batch: relative range of '{n}' must be in [0, 1), got {r}")
+    if mode == "corners":
+        combos = list(itertools.product(*[(-1.0, 1.0)] * len(names)))
+        factors = [{n: 1 + s * relative[n] for n, s in zip(names, c)} for c in combos]
+    elif mode == "monte_carlo":
+        if key is None:
+            raise ValueError("uncertainty_batch: mode='monte_carlo' needs a PRNG key")
+        u = np.asarray(jax.random.uniform(key, (n_draws, len(names)), minval=-1.0, maxval=1.0))
+        factors = [{n: 1 + ui * relative[n] for n, ui in zip(names, row)} for row in u]
+    else:
+        raise ValueError(f"uncertainty_batch: mode must be 'corners' or 'monte_carlo', got {mode!r}")
+    if include_nominal:
+        factors = [dict.fromkeys(names, 1.0), *factors]
+    pairs = [_scaled(plant, scenario, f) for f in factors]
+    for p, s in pairs:
+        s.check(p)
+    return stack([p for p, _ in pairs]), stack([s for _, s in pairs])
+
+
+def nominal_values(plant: AbstractPlant, scenario: Scenario) -> dict[str, float]:
+    """What a controller designer knows: nominal plant parameters and signals at t = 0.
+
+    For a batch, the first member (the nominal case of :func:`uncertainty_batch`).
+    Keys: the plant's array parameters, its duty/input limits (``duty_min``,
+    ``duty_max``), ``reference``, each exogenous signal, ``control_period``.
+    """
+    first = jax.tree.map(lambda a: a[0], (plant, scenario)) if batch_size_of(scenario) else None
+    if first is not None:
+        plant, scenario = first
+    out = {}
+    for name in type(plant).__dataclass_fields__:
+        v = getattr(plant, name)
+        if isinstance(v, jax.Array):
+            out[name] = float(v)
+    lo, hi = plant.input_bounds()
+    out["duty_min"], out["duty_max"] = float(lo), float(hi)
+    r0, w0 = scenario.signals(0)
+    out["reference"] = float(r0)
+    out.update({k: float(v) for k, v in w0.items()})
+    out["control_period"] = scenario.control_period
+    return out
+
+
+def batch_size_of(scenario: Scenario) -> int:
+    """Leading batch size of a scenario (0 for a single, unbatched scenario)."""
+    vals = scenario.reference.values
+    return int(vals.shape[0]) if vals.ndim == 2 else 0

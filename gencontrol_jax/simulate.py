@@ -1,0 +1,216 @@
+"""Closed-loop simulation: ``lax.scan`` over control periods.
+
+Per period ``k``: sample ``meas = plant.measure(x, w)``, run the controller once,
+sanitise its command (non-finite -> the lower input bound) and saturate it to the
+plant's input bounds, hold it (ZOH; with ``delay=True`` the command computed at
+``k`` is applied in period ``k + 1``, a one-period computation delay), and advance
+the plant through the period's segments with the integrator. Metrics accumulate
+online in the scan carry; the trajectory is stored only when ``record=True``.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .controllers import AbstractController
+from .integrators import RK4, AbstractIntegrator
+from .metrics import (
+    Metrics,
+    MetricsConfig,
+    RunAccumulator,
+    SegmentAccumulator,
+    SegmentTable,
+    finalize,
+    relative_error,
+)
+from .plants import AbstractPlant
+from .scenario import Scenario
+
+
+class SimResult(eqx.Module):
+    metrics: Metrics
+    final_state: jax.Array
+    trajectory: dict | None = None
+
+
+def advance(plant: AbstractPlant, integrator: AbstractIntegrator, x, u, w, dt):
+    """Advance the plant state by one control period with held input ``u``."""
+    for h, v in plant.segments(u, dt):
+        x = integrator.integrate(lambda s, v=v: plant.derivative(s, v, w), x, h)
+        x = plant.project(x)
+    return x
+
+
+def initial_state(plant: AbstractPlant, scenario: Scenario) -> jax.Array:
+    if scenario.initial_state is not None:
+        return scenario.initial_state
+    _, w0 = scenario.signals(0)
+    return plant.rest_state(w0)
+
+
+def rollout(
+    plant: AbstractPlant,
+    controller: AbstractController,
+    scenario: Scenario,
+    *,
+    integrator: AbstractIntegrator = RK4(),
+    delay: bool = False,
+    record: bool = False,
+    config: MetricsConfig = MetricsConfig(),
+) -> SimResult:
+    """The un-jitted simulation (``vmap`` it; :func:`simulate` is the jitted driver).
+
+    One ``lax.scan`` per metric segment (segments are static and contiguous), so the
+    per-segment metrics are plain scalars in the carry with no segment bookkeeping
+    on the hot path.
+    """
+    dt = scenario.control_period
+    table = SegmentTable.from_scenario(scenario, config)
+    lo, hi = plant.input_bounds()
+    f = jnp.result_type(float)
+    r0, w0 = scenario.signals(0)
+    x0 = initial_state(plant, scenario)
+    n_x = x0.shape[-1]
+
+    def body(carry, step):
+        # The state travels as separate components (see RK4): stacking them here and
+        # splitting below is folded away by XLA, leaving particle-contiguous arrays.
+        (x_parts, cstate, u_held, run), seg_acc = carry
+        k, tau, in_window = step
+        x = jnp.stack(x_parts)
+        r, w = scenario.signals(k)
+        meas = plant.measure(x, w)
+        u_cmd, cstate = controller(meas, r, cstate, dt)
+        u_cmd = jnp.reshape(jnp.asarray(u_cmd, f), ())
+        u_cmd = jnp.where(jnp.isfinite(u_cmd), u_cmd, lo)
+        u_new = jnp.clip(u_cmd, lo, hi)
+        u = u_held if delay else u_new
+        rel, absrel, finite = relative_error(meas["y"], r, config)
+        seg_acc = seg_acc.update(rel, absrel, tau, in_window, dt, config)
+        current = plant.current(x)
+        run = run.update(k, absrel, finite, tau, u, u_cmd, current, (lo, hi), dt, config)
+        x_next = advance(plant, integrator, x, u, w, dt)
+        x_next = jnp.where(run.diverged | ~jnp.all(jnp.isfinite(x_next)), x, x_next)
+        out = None
+        if record:
+            out = {"state": x, "output": meas["y"], "reference": r, "input": u,
+                   "command": u_cmd, "current": current, "exogenous": w}
+        return ((tuple(x_next[i] for i in range(n_x)), cstate, u_new, run), seg_acc), out
+
+    carry = (
+        tuple(x0[i] for i in range(n_x)),
+        controller.init_state(plant.measure(x0, w0), r0),
+        jnp.asarray(lo, f),
+        RunAccumulator.init(),
+    )
+    segments, trajs = [], []
+    bounds = [*scenario.segment_starts, scenario.n_periods]
+    for s, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:])):
+        idx = slice(start, stop)
+        xs = (jnp.asarray(table.k[idx], jnp.int32), jnp.asarray(table.tau[idx], f),
+              jnp.asarray(table.in_window[idx]))
+        r_s, w_s = scenario.signals(start)
+        y_s = plant.measure(jnp.stack(carry[0]), w_s)["y"]
+        seg0 = SegmentAccumulator.init(bool(table.reference_steps[s]), y_s, r_s, config)
+        (carry, seg_acc), traj = jax.lax.scan(body, (carry, seg0), xs)
+        segments.append(seg_acc)
+        trajs.append(traj)
+    x_end = jnp.stack(carry[0])
+    metrics = finalize(segments, carry[3], table, dt)
+    traj = None
+    if record:
+        traj = jax.tree.map(lambda *a: jnp.concatenate(a), *trajs)
+        traj["time"] = jnp.asarray(table.k * dt, f)
+        traj["input_bounds"] = (lo, hi)
+    return SimResult(metrics=metrics, final_state=x_end, trajectory=traj)
+
+
+_rollout_jit = eqx.filter_jit(rollout)
+
+
+def simulate(
+    plant: AbstractPlant,
+    controller: AbstractController,
+    scenario: Scenario,
+    *,
+    integrator: AbstractIntegrator = RK4(),
+    delay: bool = False,
+    record: bool = False,
+    config: MetricsConfig = MetricsConfig(),
+) -> SimResult:
+    """Simulate one closed loop (jitted). Batched plants/scenarios are vmapped.
+
+    **Arguments:**
+
+    - ``plant``, ``controller``, ``scenario``: the loop. If the plant and scenario
+      carry a leading batch axis (from :func:`gencontrol_jax.scenario.uncertainty_batch`)
+      every member is simulated in one vmapped call and every output has that axis.
+    - ``integrator``: ``RK4()`` (fast path) or ``Diffrax(...)`` (reference).
+    - ``delay``: apply each command one control period late.
+    - ``record``: also return the trajectory (sampled at period starts).
+
+    Example::
+
+        plant, scenario = paper_case()
+        ctrl = get_template("smc_boundary_layer").default(nominal_values(plant, scenario))
+        res = simulate(plant, ctrl, scenario, record=True)
+        res.metrics.summary()["overshoot"]
+    """
+    _check(plant, controller, scenario)
+    kwargs = dict(integrator=integrator, delay=delay, record=record, config=config)
+    if _is_batched(plant, scenario):
+        return eqx.filter_jit(
+            eqx.filter_vmap(lambda p, s: rollout(p, controller, s, **kwargs))
+        )(plant, scenario)
+    return _rollout_jit(plant, controller, scenario, **kwargs)
+
+
+def _is_batched(plant, scenario) -> bool:
+    return scenario.reference.values.ndim == 2
+
+
+def _check(plant, controller, scenario) -> None:
+    if not isinstance(plant, AbstractPlant):
+        raise TypeError(f"simulate: plant must be an AbstractPlant, got {type(plant).__name__}")
+    if not isinstance(controller, AbstractController):
+        raise TypeError(
+            f"simulate: controller must be an AbstractController, got {type(controller).__name__}"
+        )
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"simulate: scenario must be a Scenario, got {type(scenario).__name__}")
+
+
+def open_loop_waveform(
+    plant: AbstractPlant, u: float, w: dict, x0, *, period: float, n_periods: int, points: int = 50
+):
+    """Fine-grained open-loop waveform at a fixed input (for ripple / PWM checks).
+
+    Every segment of every period is integrated with ``points`` RK4 steps and every
+    step is returned. Returns ``(t, x)`` as numpy arrays.
+    """
+    f = jnp.result_type(float)
+    w = {k: jnp.asarray(v, f) for k, v in w.items()}
+    u = jnp.asarray(u, f)
+
+    @jax.jit
+    def run(x0):
+        def one_period(x, _):
+            ts, xs = [], []
+            t = jnp.zeros((), f)
+            for h, v in plant.segments(u, period):
+                dt = h / points
+                for _ in range(points):
+                    x = RK4().integrate(lambda s, v=v: plant.derivative(s, v, w), x, dt)
+                    x = plant.project(x)
+                    t = t + dt
+                    ts.append(t)
+                    xs.append(x)
+            return x, (jnp.stack(ts), jnp.stack(xs))
+
+        _, (ts, xs) = jax.lax.scan(one_period, x0, None, length=n_periods)
+        return ts, xs
+
+    ts, xs = run(jnp.asarray(x0, f))
+    ts = np.asarray(ts) + (np.arange(n_periods) * period)[:, None]
+    return ts.reshape(-1), np.asarray(xs).reshape(-1, np.asarray(x0).shape[-1])

@@ -1,0 +1,156 @@
+"""A tuning problem: a batch of (plant, scenario) pairs, the objective and the solver.
+
+The batch axis is always present (a single nominal case has batch size 1), so one
+code path scores a controller on the nominal case or on an uncertainty batch:
+``vmap`` over the batch inside, ``vmap`` over particles outside.
+"""
+
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import numpy as np
+
+from ..controllers import AbstractController
+from ..integrators import RK4, AbstractIntegrator
+from ..metrics import Metrics, MetricsConfig, SegmentTable
+from ..objective import Objective
+from ..plants import AbstractPlant
+from ..scenario import Scenario, batch_size_of, stack
+from ..simulate import rollout
+
+
+class Problem(eqx.Module):
+    """Everything needed to score a controller. Build it with :meth:`build`."""
+
+    plants: AbstractPlant
+    scenarios: Scenario
+    objective: Objective
+    integrator: AbstractIntegrator
+    delay: bool = eqx.field(static=True)
+    metrics: MetricsConfig
+
+    @classmethod
+    def build(
+        cls,
+        plant: AbstractPlant,
+        scenario: Scenario,
+        *,
+        objective=None,
+        integrator: AbstractIntegrator = RK4(),
+        delay: bool = False,
+        metrics: MetricsConfig = MetricsConfig(),
+    ) -> "Problem":
+        """Accepts a single (plant, scenario) or a batch from ``uncertainty_batch``."""
+        if batch_size_of(scenario) == 0:
+            scenario.check(plant)
+            plant, scenario = stack([plant]), stack([scenario])
+        return cls(
+            plants=plant,
+            scenarios=scenario,
+            objective=objective if objective is not None else Objective(),
+            integrator=integrator,
+            delay=delay,
+            metrics=metrics,
+        )
+
+    @property
+    def batch_size(self) -> int:
+        return batch_size_of(self.scenarios)
+
+    @property
+    def table(self) -> SegmentTable:
+        return SegmentTable.from_scenario(self.scenarios, self.metrics)
+
+    def member(self, i: int):
+        """The ``i``-th (plant, scenario) pair, unbatched."""
+        return jax.tree.map(lambda a: a[i], (self.plants, self.scenarios))
+
+    def replace(self, **changes) -> "Problem":
+        fields = {f: getattr(self, f) for f in self.__dataclass_fields__}
+        fields.update(changes)
+        return Problem(**fields)
+
+    def _run(self, controller: AbstractController, record: bool = False):
+        def one(plant, scenario):
+            return rollout(
+                plant, controller, scenario, integrator=self.integrator, delay=self.delay,
+                record=record, config=self.metrics,
+            )
+
+        return jax.vmap(one)(self.plants, self.scenarios)
+
+    def costs(self, controller: AbstractController) -> tuple[jax.Array, Metrics]:
+        """Per-member J (shape ``(batch,)``) and metrics (jittable, vmappable)."""
+        res = self._run(controller)
+        table = self.table
+        j = jax.vmap(lambda m: self.objective.cost(m, table.durations, self.scenarios.n_periods))(
+            res.metrics
+        )
+        return j, res.metrics
+
+    def member_swarm_costs(self, controllers: AbstractController) -> jax.Array:
+        """J of a swarm (controllers with a leading particle axis) on every member.
+
+        Returns shape ``(batch, particles)``.
+        """
+        table = self.table
+
+        def member(plant, scenario):
+            def one(ctrl):
+                m = rollout(plant, ctrl, scenario, integrator=self.integrator,
+                            delay=self.delay, config=self.metrics).metrics
+                return self.objective.cost(m, table.durations, scenario.n_periods)
+
+            return jax.vmap(one)(controllers)
+
+        return jax.vmap(member)(self.plants, self.scenarios)
+
+    def cost(self, controller: AbstractController) -> jax.Array:
+        """Aggregated J over the batch (the PSO fitness)."""
+        return self.objective.combine(self.costs(controller)[0])
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Host-side result of scoring one controller on a problem."""
+
+    cost: float
+    member_costs: np.ndarray
+    metrics: Metrics
+    spec: dict
+    passed: bool
+    nominal_passed: bool
+    terms: dict
+    trajectory: dict | None = None
+
+
+@eqx.filter_jit
+def _evaluate(problem: Problem, controller, record: bool):
+    j, m = problem.costs(controller)
+    table = problem.table
+    terms = jax.vmap(lambda mm: problem.objective.terms(mm, table.durations,
+                                                        problem.scenarios.n_periods))(m)
+    traj = problem._run(controller, record=True).trajectory if record else None
+    return problem.objective.combine(j), j, m, terms, traj
+
+
+def evaluate(problem: Problem, controller: AbstractController, *, record: bool = False):
+    """Score ``controller``: J, per-member J, metrics, spec check (worst case and nominal)."""
+    j, js, m, terms, traj = _evaluate(problem, controller, record)
+    m_host = jax.tree.map(np.asarray, m)
+    spec = problem.objective.spec
+    nominal = jax.tree.map(lambda a: a[0], m_host)
+    return Evaluation(
+        cost=float(j),
+        member_costs=np.asarray(js),
+        metrics=m_host,
+        spec=spec.check(m_host),
+        passed=spec.passed(m_host),
+        nominal_passed=spec.passed(nominal),
+        terms={k: float(np.mean(v)) for k, v in terms.items()},
+        trajectory=jax.tree.map(np.asarray, traj) if record else None,
+    )
+
+
+__all__ = ["Evaluation", "Problem", "evaluate"]

@@ -1,0 +1,267 @@
+"""The lower level: evosax PSO over a controller's gains, then an optional gradient polish.
+
+One generation = ``ask`` -> clip to the unit cube -> score the whole swarm
+(particles x scenarios) in **one** ``vmap`` -> ``tell``. Generations are fused in
+``lax.scan``, in chunks of equal length so a caller can show progress between them
+without recompiling; the swarm axis is split over all local devices with
+``shard_map`` (population rounded up to a multiple of the device count). The whole
+thing compiles once per controller structure and problem shape.
+"""
+
+import functools
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from evosax.algorithms import PSO
+from jax.sharding import Mesh, PartitionSpec
+
+from ..controllers import AbstractController
+from .problem import Problem
+from .space import ParameterSpace
+
+TRACE_COUNTS = {"swarm_cost": 0}
+"""How many times the swarm cost has been traced (tests assert it does not grow)."""
+
+
+@dataclass(frozen=True)
+class PSOSettings:
+    """evosax PSO coefficients (its defaults)."""
+
+    inertia: float = 0.75
+    cognitive: float = 1.5
+    social: float = 2.0
+
+
+@dataclass(frozen=True)
+class PolishResult:
+    cost_before: float
+    cost_after: float
+    accepted: bool
+    steps: int
+    history: np.ndarray
+
+    @property
+    def gain(self) -> float:
+        """Relative drop of J, ``(J_pso - J_polished) / J_pso`` (0 when rejected)."""
+        if not self.accepted or self.cost_before == 0:
+            return 0.0
+        return (self.cost_before - self.cost_after) / self.cost_before
+
+
+@dataclass(frozen=True)
+class TuneResult:
+    controller: AbstractController
+    cost: float
+    unit_point: np.ndarray
+    best_history: np.ndarray
+    generation_history: np.ndarray
+    population: int
+    generations: int
+    devices: int
+    wall_time: float
+    gains: dict = field(default_factory=dict)
+    polish: PolishResult | None = None
+
+    @property
+    def evaluations(self) -> int:
+        return self.population * (self.generations + 1)
+
+
+def _swarm_cost(z_pop, space: ParameterSpace, template, problem: Problem):
+    TRACE_COUNTS["swarm_cost"] += 1
+    # Batch members outside, particles inside: arrays are [batch, particle, ...],
+    # particle-contiguous, which XLA vectorises (the other nesting ran ~30 % slower).
+    costs = problem.member_swarm_costs(jax.vmap(lambda z: space.decode(z, template))(z_pop))
+    return problem.objective.combine(costs.T)
+
+
+def swarm_cost(z_pop, space, template, problem, mesh: Mesh | None):
+    """J of every particle ``z_pop[i]`` (sharded over ``mesh`` when it has >1 device)."""
+    if mesh is None or mesh.size == 1:
+        return _swarm_cost(z_pop, space, template, problem)
+    dyn, stat = eqx.partition((space, template, problem), eqx.is_array)
+
+    def local(z, dyn):
+        sp, tm, pr = eqx.combine(dyn, stat)
+        return _swarm_cost(z, sp, tm, pr)
+
+    return jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=(PartitionSpec("swarm"), PartitionSpec()),
+        out_specs=PartitionSpec("swarm"),
+        check_vma=False,
+    )(z_pop, dyn)
+
+
+@functools.lru_cache(maxsize=64)
+def _strategy(population: int, dim: int) -> PSO:
+    return PSO(population_size=population, solution=jnp.zeros((dim,)))
+
+
+def _params(strategy: PSO, settings: PSOSettings):
+    return strategy.default_params.replace(
+        inertia_coeff=settings.inertia,
+        cognitive_coeff=settings.cognitive,
+        social_coeff=settings.social,
+    )
+
+
+@eqx.filter_jit
+def _init(key, z_first, strategy, params, space, template, problem, mesh):
+    k_pop, k_init = jax.random.split(key)
+    pop = jax.random.uniform(k_pop, (strategy.population_size, space.dim))
+    pop = pop.at[0].set(z_first)
+    fit = swarm_cost(pop, space, template, problem, mesh)
+    return strategy.init(k_init, pop, fit, params)
+
+
+@eqx.filter_jit
+def _run_chunk(state, keys, strategy, params, space, template, problem, mesh):
+    def generation(state, key):
+        k_ask, k_tell = jax.random.split(key)
+        pop, state = strategy.ask(k_ask, state, params)
+        pop = jnp.clip(pop, 0.0, 1.0)
+        fit = swarm_cost(pop, space, template, problem, mesh)
+        state, _ = strategy.tell(k_tell, pop, fit, state, params)
+        return state, (state.best_fitness, jnp.min(jnp.where(jnp.isnan(fit), jnp.inf, fit)))
+
+    return jax.lax.scan(generation, state, keys)
+
+
+def _chunk_length(generations: int, chunk: int) -> int:
+    """Largest divisor of ``generations`` not above ``chunk`` (equal chunks: one compile)."""
+    chunk = max(1, min(chunk, generations))
+    while generations % chunk:
+        chunk -= 1
+    return chunk
+
+
+def device_mesh(devices=None) -> Mesh:
+    devices = jax.local_devices() if devices is None else list(devices)
+    return Mesh(np.array(devices), ("swarm",))
+
+
+def tune(
+    controller: AbstractController,
+    problem: Problem,
+    *,
+    key: jax.Array,
+    population: int = 64,
+    generations: int = 40,
+    chunk: int = 10,
+    settings: PSOSettings = PSOSettings(),
+    devices=None,
+    polish_steps: int = 0,
+    polish_lr: float = 0.02,
+    progress: Callable[[int, float], None] | None = None,
+) -> TuneResult:
+    """Tune ``controller``'s gains on ``problem`` with PSO (then optionally polish).
+
+    **Arguments:**
+
+    - ``controller``: a template instance; its gains seed one particle, the rest are
+      uniform in the bounds (log-uniform where declared).
+    - ``problem``: a :class:`Problem` (nominal or batch).
+    - ``key``: PRNG key (keyword-only; same key, same result).
+    - ``population``, ``generations``: swarm size (rounded up to a multiple of the
+      device count) and number of generations.
+    - ``chunk``: generations per jitted ``lax.scan`` call between ``progress`` calls.
+    - ``devices``: devices to shard the swarm over (default: all local devices).
+    - ``polish_steps``: Adam steps on ``jax.grad`` of J from the PSO best (same unit-cube
+      parameters and bounds); the polished gains are kept only if J drops.
+    - ``progress``: ``progress(generations_done, best_J)`` after each chunk.
+
+    Returns a :class:`TuneResult` with the all-time best controller and the J history.
+
+    Example::
+
+        problem = Problem.build(*paper_case())
+        template = get_template("cascaded_pi").default(nominal_values(*paper_case()))
+        result = tune(template, problem, key=jax.random.key(0), population=32, generations=20)
+    """
+    if population < 2 or generations < 1:
+        raise ValueError(
+            f"tune: population must be >= 2 and generations >= 1, got {population}, {generations}"
+        )
+    t0 = time.perf_counter()
+    mesh = device_mesh(devices)
+    n_dev = mesh.size
+    population = int(math.ceil(population / n_dev) * n_dev)
+    space = ParameterSpace.of(controller)
+    strategy = _strategy(population, space.dim)
+    params = _params(strategy, settings)
+    k_init, k_run = jax.random.split(key)
+    z_first = space.encode(controller)
+    state = _init(k_init, z_first, strategy, params, space, controller, problem, mesh)
+    length = _chunk_length(generations, chunk)
+    keys = jax.random.split(k_run, generations).reshape(generations // length, length, -1)
+    if jax.dtypes.issubdtype(k_run.dtype, jax.dtypes.prng_key):
+        keys = jax.random.split(k_run, generations).reshape(generations // length, length)
+    best_hist, gen_hist = [], []
+    for i, chunk_keys in enumerate(keys):
+        state, (best, gen_best) = _run_chunk(
+            state, chunk_keys, strategy, params, space, controller, problem, mesh
+        )
+        best_hist.append(np.asarray(best))
+        gen_hist.append(np.asarray(gen_best))
+        if progress is not None:
+            progress((i + 1) * length, float(best[-1]))
+    z_best = state.best_solution
+    cost = float(state.best_fitness)
+    polish = None
+    if polish_steps > 0:
+        z_pol, j_pol, hist = _polish(z_best, space, controller, problem, polish_steps, polish_lr)
+        j_pol = float(j_pol)
+        accepted = bool(np.isfinite(j_pol) and j_pol < cost)
+        polish = PolishResult(cost, j_pol if accepted else cost, accepted, polish_steps,
+                              np.asarray(hist))
+        if accepted:
+            z_best, cost = z_pol, j_pol
+    best = space.decode(z_best, controller)
+    return TuneResult(
+        controller=best,
+        cost=cost,
+        unit_point=np.asarray(z_best),
+        best_history=np.concatenate(best_hist),
+        generation_history=np.concatenate(gen_hist),
+        population=population,
+        generations=generations,
+        devices=n_dev,
+        wall_time=time.perf_counter() - t0,
+        gains=space.describe(best),
+        polish=polish,
+    )
+
+
+@eqx.filter_jit
+def _polish(z0, space, template, problem, steps: int, lr: float):
+    opt = optax.adam(lr)
+
+    def loss(z):
+        return problem.cost(space.decode(z, template))
+
+    def step(carry, _):
+        z, opt_state, best_z, best_j = carry
+        j, g = jax.value_and_grad(loss)(z)
+        g = jnp.where(jnp.isfinite(g), g, 0.0)
+        better = j < best_j
+        best_z = jnp.where(better, z, best_z)
+        best_j = jnp.where(better, j, best_j)
+        updates, opt_state = opt.update(g, opt_state, z)
+        z = jnp.clip(optax.apply_updates(z, updates), 0.0, 1.0)
+        return (z, opt_state, best_z, best_j), j
+
+    carry = (z0, opt.init(z0), z0, jnp.asarray(jnp.inf, z0.dtype))
+    (z, _, best_z, best_j), hist = jax.lax.scan(step, carry, None, length=steps)
+    j_last = loss(z)
+    best_z = jnp.where(j_last < best_j, z, best_z)
+    best_j = jnp.minimum(j_last, best_j)
+    return best_z, best_j, hist
