@@ -28,9 +28,12 @@ class RK4(AbstractIntegrator):
     """Classical 4th-order Runge-Kutta with ``substeps`` equal steps per segment.
 
     The stages work on the state's components as separate arrays (the vector is
-    split once and stacked once per segment). Under ``vmap`` this keeps the particle
-    axis innermost in memory, so XLA vectorises the stages across particles; with
-    ``[particles, states]`` arrays inside the stages it ran several times slower.
+    split once and stacked once per step): under ``vmap`` this keeps the particle
+    axis innermost in memory and XLA vectorises the stages across particles (with
+    ``[particles, states]`` arrays in the stages the paper case ran 3x slower).
+    Several substeps run in a ``lax.fori_loop``, not unrolled: unrolled, XLA's fusion
+    regenerated earlier steps inside later ones and the cost grew exponentially with
+    the step count (measured 100x at two steps).
     """
 
     substeps: int = eqx.field(static=True, default=1)
@@ -46,16 +49,19 @@ class RK4(AbstractIntegrator):
             return [xi + a * ki for xi, ki in zip(xs, ks)]
 
         dt = h / self.substeps
-        xs = [x[i] for i in range(n)]
-        for _ in range(self.substeps):
+
+        def step(xs):
             k1 = g(xs)
             k2 = g(axpy(0.5 * dt, k1, xs))
             k3 = g(axpy(0.5 * dt, k2, xs))
             k4 = g(axpy(dt, k3, xs))
-            xs = [
+            return [
                 xi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d)
                 for xi, a, b, c, d in zip(xs, k1, k2, k3, k4)
             ]
+
+        xs = [x[i] for i in range(n)]
+        xs = jax.lax.fori_loop(0, self.substeps, lambda _, xs: step(xs), xs)
         return jnp.stack(xs)
 
 

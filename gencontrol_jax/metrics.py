@@ -43,7 +43,8 @@ class MetricsConfig(eqx.Module):
     def __check_init__(self):
         if not self.settling_bands or any(not 0 < b < 1 for b in self.settling_bands):
             raise ValueError(
-                f"MetricsConfig: settling_bands must be fractions in (0, 1), got {self.settling_bands}"
+                "MetricsConfig: settling_bands must be fractions in (0, 1), "
+                f"got {self.settling_bands}"
             )
         if not 0 < self.steady_window <= 1:
             raise ValueError(
@@ -149,8 +150,10 @@ class SegmentAccumulator(eqx.Module):
             undershoot=jnp.where(reached, jnp.maximum(self.undershoot, -signed), self.undershoot),
             reached=reached,
             direction=self.direction,
-            last_out=tuple(jnp.where(absrel > band, tau + dt, last)
-                           for band, last in zip(config.settling_bands, self.last_out)),
+            last_out=tuple(
+                jnp.where(absrel > band, tau + dt, last)
+                for band, last in zip(config.settling_bands, self.last_out)
+            ),
             window_sum=self.window_sum + jnp.where(in_window, rel, 0.0),
         )
 
@@ -169,8 +172,14 @@ class RunAccumulator(eqx.Module):
     def init(cls) -> "RunAccumulator":
         f = jnp.result_type(float)
         z = jnp.zeros((), f)
-        return cls(itae=z, duty_variation=z, saturated=jnp.zeros((), jnp.int32),
-                   peak_current=z, diverged=jnp.zeros((), bool), u_prev=z)
+        return cls(
+            itae=z,
+            duty_variation=z,
+            saturated=jnp.zeros((), jnp.int32),
+            peak_current=z,
+            diverged=jnp.zeros((), bool),
+            u_prev=z,
+        )
 
     def update(self, k, absrel, finite, tau, u, u_cmd, current, bounds, dt, config):
         lo, hi = bounds

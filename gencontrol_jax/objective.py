@@ -28,15 +28,19 @@ class Spec(eqx.Module):
     peak_current: float | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
-        for name in ("overshoot", "steady_state_error", "undershoot", "settling_time",
-                     "peak_current"):
+        for name in (
+            "overshoot",
+            "steady_state_error",
+            "undershoot",
+            "settling_time",
+            "peak_current",
+        ):
             v = getattr(self, name)
             if v is not None and not (np.isfinite(v) and v > 0):
                 raise ValueError(f"Spec: {name} must be > 0, got {v}")
 
     def limits(self) -> dict[str, float]:
-        names = ("overshoot", "steady_state_error", "undershoot", "settling_time",
-                 "peak_current")
+        names = ("overshoot", "steady_state_error", "undershoot", "settling_time", "peak_current")
         return {n: getattr(self, n) for n in names if getattr(self, n) is not None}
 
     def check(self, metrics: Metrics) -> dict[str, dict]:
@@ -46,8 +50,11 @@ class Spec(eqx.Module):
         for name, limit in self.limits().items():
             value = summary[name] if name != "settling_time" else _settling(metrics)
             out[name] = {"value": value, "limit": limit, "passed": bool(value < limit)}
-        out["stable"] = {"value": float(summary["diverged"]), "limit": 0.5,
-                         "passed": not summary["diverged"]}
+        out["stable"] = {
+            "value": float(summary["diverged"]),
+            "limit": 0.5,
+            "passed": not summary["diverged"],
+        }
         return out
 
     def passed(self, metrics: Metrics) -> bool:
@@ -99,7 +106,9 @@ class Objective(eqx.Module):
 
     def __check_init__(self):
         if self.aggregate not in ("mean", "worst"):
-            raise ValueError(f"Objective: aggregate must be 'mean' or 'worst', got {self.aggregate!r}")
+            raise ValueError(
+                f"Objective: aggregate must be 'mean' or 'worst', got {self.aggregate!r}"
+            )
 
     def terms(self, m: Metrics, durations, n_periods: int) -> dict:
         """The weighted terms of J for one run (jittable)."""
@@ -110,10 +119,15 @@ class Objective(eqx.Module):
         durations = jnp.asarray(durations)
         ts = m.settling_time[..., 0] / (0.05 * durations)
         sat_frac = m.saturation_time / jnp.sum(durations)
-        values = {"overshoot": os_, "steady_state_error": ess, "undershoot": us_,
-                  "settling_time": jnp.max(jnp.where(m.settled[..., 0], m.settling_time[..., 0],
-                                                     10.0 * jnp.max(durations))),
-                  "peak_current": m.peak_current}
+        values = {
+            "overshoot": os_,
+            "steady_state_error": ess,
+            "undershoot": us_,
+            "settling_time": jnp.max(
+                jnp.where(m.settled[..., 0], m.settling_time[..., 0], 10.0 * jnp.max(durations))
+            ),
+            "peak_current": m.peak_current,
+        }
         violation = sum(jnp.maximum(0.0, values[n] / lim - 1.0) for n, lim in s.limits().items())
         return {
             "overshoot": w.overshoot * os_ / s.overshoot,

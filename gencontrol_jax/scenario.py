@@ -47,7 +47,7 @@ def _schedule(name: str, spec: ScheduleLike, dt: float, n: int) -> Schedule:
     times = [t for t, _ in pairs]
     if times[0] != 0.0:
         raise ValueError(f"Scenario: schedule '{name}' must start at t = 0 s, got {times[0]:g} s")
-    if any(b <= a for a, b in zip(times, times[1:])):
+    if any(b <= a for a, b in itertools.pairwise(times)):
         raise ValueError(f"Scenario: schedule '{name}' times must increase, got {times}")
     steps = [round(t / dt) for t in times]
     for t, s in zip(times, steps):
@@ -197,7 +197,9 @@ def _scaled(plant: AbstractPlant, scenario: Scenario, factors: Mapping[str, floa
     for name, f in factors.items():
         if name in scenario.exogenous:
             scenario = eqx.tree_at(
-                lambda s, n=name: s.exogenous[n].values, scenario, scenario.exogenous[name].values * f
+                lambda s, n=name: s.exogenous[n].values,
+                scenario,
+                scenario.exogenous[name].values * f,
             )
         else:
             plant = eqx.tree_at(lambda p, n=name: getattr(p, n), plant, getattr(plant, name) * f)
@@ -237,7 +239,9 @@ def uncertainty_batch(
                 f"nor an exogenous schedule {sorted(scenario.exogenous)}"
             )
         if not 0 <= r < 1:
-            raise ValueError(f"uncertainty_batch: relative range of '{n}' must be in [0, 1), got {r}")
+            raise ValueError(
+                f"uncertainty_batch: relative range of '{n}' must be in [0, 1), got {r}"
+            )
     if mode == "corners":
         combos = list(itertools.product(*[(-1.0, 1.0)] * len(names)))
         factors = [{n: 1 + s * relative[n] for n, s in zip(names, c)} for c in combos]
@@ -247,7 +251,9 @@ def uncertainty_batch(
         u = np.asarray(jax.random.uniform(key, (n_draws, len(names)), minval=-1.0, maxval=1.0))
         factors = [{n: 1 + ui * relative[n] for n, ui in zip(names, row)} for row in u]
     else:
-        raise ValueError(f"uncertainty_batch: mode must be 'corners' or 'monte_carlo', got {mode!r}")
+        raise ValueError(
+            f"uncertainty_batch: mode must be 'corners' or 'monte_carlo', got {mode!r}"
+        )
     if include_nominal:
         factors = [dict.fromkeys(names, 1.0), *factors]
     pairs = [_scaled(plant, scenario, f) for f in factors]

@@ -8,6 +8,8 @@ the plant through the period's segments with the integrator. Metrics accumulate
 online in the scan carry; the trajectory is stored only when ``record=True``.
 """
 
+import itertools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -94,8 +96,15 @@ def rollout(
         x_next = jnp.where(run.diverged | ~jnp.all(jnp.isfinite(x_next)), x, x_next)
         out = None
         if record:
-            out = {"state": x, "output": meas["y"], "reference": r, "input": u,
-                   "command": u_cmd, "current": current, "exogenous": w}
+            out = {
+                "state": x,
+                "output": meas["y"],
+                "reference": r,
+                "input": u,
+                "command": u_cmd,
+                "current": current,
+                "exogenous": w,
+            }
         return ((tuple(x_next[i] for i in range(n_x)), cstate, u_new, run), seg_acc), out
 
     carry = (
@@ -106,10 +115,13 @@ def rollout(
     )
     segments, trajs = [], []
     bounds = [*scenario.segment_starts, scenario.n_periods]
-    for s, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:])):
+    for s, (start, stop) in enumerate(itertools.pairwise(bounds)):
         idx = slice(start, stop)
-        xs = (jnp.asarray(table.k[idx], jnp.int32), jnp.asarray(table.tau[idx], f),
-              jnp.asarray(table.in_window[idx]))
+        xs = (
+            jnp.asarray(table.k[idx], jnp.int32),
+            jnp.asarray(table.tau[idx], f),
+            jnp.asarray(table.in_window[idx]),
+        )
         r_s, w_s = scenario.signals(start)
         y_s = plant.measure(jnp.stack(carry[0]), w_s)["y"]
         seg0 = SegmentAccumulator.init(bool(table.reference_steps[s]), y_s, r_s, config)
@@ -160,9 +172,9 @@ def simulate(
     _check(plant, controller, scenario)
     kwargs = dict(integrator=integrator, delay=delay, record=record, config=config)
     if _is_batched(plant, scenario):
-        return eqx.filter_jit(
-            eqx.filter_vmap(lambda p, s: rollout(p, controller, s, **kwargs))
-        )(plant, scenario)
+        return eqx.filter_jit(eqx.filter_vmap(lambda p, s: rollout(p, controller, s, **kwargs)))(
+            plant, scenario
+        )
     return _rollout_jit(plant, controller, scenario, **kwargs)
 
 

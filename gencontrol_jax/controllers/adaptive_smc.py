@@ -40,19 +40,29 @@ class AdaptiveSMC(AbstractController):
     applies_to = ("BoostAveraged", "BoostSwitched")
 
     def bounds(self):
-        return {"kv": Bound(1e-2, 10.0, log=True, unit="A/V"),
-                "K0": Bound(1e-3, 0.5, log=True, unit="duty"),
-                "phi": Bound(1e-2, 20.0, log=True, unit="A"),
-                "gamma_K": Bound(1e-3, 1e3, log=True, unit="1/(A s)"),
-                "gamma_i": Bound(1e-2, 1e4, log=True, unit="A/(V s)")}
+        return {
+            "kv": Bound(1e-2, 10.0, log=True, unit="A/V"),
+            "K0": Bound(1e-3, 0.5, log=True, unit="duty"),
+            "phi": Bound(1e-2, 20.0, log=True, unit="A"),
+            "gamma_K": Bound(1e-3, 1e3, log=True, unit="1/(A s)"),
+            "gamma_i": Bound(1e-2, 1e4, log=True, unit="A/(V s)"),
+        }
 
     @classmethod
     def default(cls, nominal):
         n = cls.__name__
-        r, vin, vref = (nominal_value(nominal, k, n)
-                        for k in ("load_resistance", "input_voltage", "reference"))
-        return cls(kv=gain(1.0), K0=gain(0.05), phi=gain(1.0), gamma_K=gain(10.0),
-                   gamma_i=gain(20.0), r_nom=r, i_max=4.0 * vref**2 / (r * vin))
+        r, vin, vref = (
+            nominal_value(nominal, k, n) for k in ("load_resistance", "input_voltage", "reference")
+        )
+        return cls(
+            kv=gain(1.0),
+            K0=gain(0.05),
+            phi=gain(1.0),
+            gamma_K=gain(10.0),
+            gamma_i=gain(20.0),
+            r_nom=r,
+            i_max=4.0 * vref**2 / (r * vin),
+        )
 
     def init_state(self, meas, ref):
         i_hat = ref**2 / (self.r_nom * meas["v_in"])
@@ -65,7 +75,10 @@ class AdaptiveSMC(AbstractController):
         s = i_l - i_ref
         K = state["K"]
         u = boost_equivalent_duty(v_in, v) - K * sat(s / self.phi)
-        K_next = jnp.clip(K + dt * self.gamma_K * jnp.abs(s) * jnp.sign(jnp.abs(s) - self.phi),
-                          self.K_min, self.K_max)
+        K_next = jnp.clip(
+            K + dt * self.gamma_K * jnp.abs(s) * jnp.sign(jnp.abs(s) - self.phi),
+            self.K_min,
+            self.K_max,
+        )
         i_hat = jnp.clip(state["i_hat"] + dt * self.gamma_i * ev, 0.0, self.i_max)
         return u, {"K": K_next, "i_hat": i_hat}

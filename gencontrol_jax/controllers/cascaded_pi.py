@@ -34,20 +34,29 @@ class CascadedPI(AbstractController):
     applies_to = ("BoostAveraged", "BoostSwitched")
 
     def bounds(self):
-        return {"kpv": Bound(1e-2, 20.0, log=True, unit="A/V"),
-                "kiv": Bound(0.1, 1e4, log=True, unit="A/(V s)"),
-                "kpi": Bound(1e-3, 1.0, log=True, unit="1/A"),
-                "kii": Bound(0.1, 1e4, log=True, unit="1/(A s)")}
+        return {
+            "kpv": Bound(1e-2, 20.0, log=True, unit="A/V"),
+            "kiv": Bound(0.1, 1e4, log=True, unit="A/(V s)"),
+            "kpi": Bound(1e-3, 1.0, log=True, unit="1/A"),
+            "kii": Bound(0.1, 1e4, log=True, unit="1/(A s)"),
+        }
 
     @classmethod
     def default(cls, nominal):
         n = cls.__name__
-        r, vin, vref = (nominal_value(nominal, k, n)
-                        for k in ("load_resistance", "input_voltage", "reference"))
-        return cls(kpv=gain(1.0), kiv=gain(100.0), kpi=gain(0.05), kii=gain(20.0),
-                   r_nom=r, i_max=4.0 * vref**2 / (r * vin),
-                   duty_min=nominal_value(nominal, "duty_min", n),
-                   duty_max=nominal_value(nominal, "duty_max", n))
+        r, vin, vref = (
+            nominal_value(nominal, k, n) for k in ("load_resistance", "input_voltage", "reference")
+        )
+        return cls(
+            kpv=gain(1.0),
+            kiv=gain(100.0),
+            kpi=gain(0.05),
+            kii=gain(20.0),
+            r_nom=r,
+            i_max=4.0 * vref**2 / (r * vin),
+            duty_min=nominal_value(nominal, "duty_min", n),
+            duty_max=nominal_value(nominal, "duty_max", n),
+        )
 
     def init_state(self, meas, ref):
         z = jnp.zeros_like(ref)

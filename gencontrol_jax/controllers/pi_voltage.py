@@ -27,14 +27,19 @@ class PIVoltage(AbstractController):
     duty_max: float = eqx.field(static=True, default=0.95)
 
     def bounds(self):
-        return {"kp": Bound(1e-6, 1e-2, log=True, unit="1/V"),
-                "ki": Bound(1e-3, 10.0, log=True, unit="1/(V s)")}
+        return {
+            "kp": Bound(1e-6, 1e-2, log=True, unit="1/V"),
+            "ki": Bound(1e-3, 10.0, log=True, unit="1/(V s)"),
+        }
 
     @classmethod
     def default(cls, nominal):
-        return cls(kp=gain(1e-4), ki=gain(0.2),
-                   duty_min=nominal_value(nominal, "duty_min", cls.__name__),
-                   duty_max=nominal_value(nominal, "duty_max", cls.__name__))
+        return cls(
+            kp=gain(1e-4),
+            ki=gain(0.2),
+            duty_min=nominal_value(nominal, "duty_min", cls.__name__),
+            duty_max=nominal_value(nominal, "duty_max", cls.__name__),
+        )
 
     def init_state(self, meas, ref):
         return {"z": jnp.zeros_like(ref)}

@@ -1,8 +1,8 @@
 """Voltage-mode PID with a first-order filtered derivative on the measurement.
 
-    e = v_ref - v_out
-    D: tau dD/dt = -D - dv_out/dt   (backward Euler; no derivative kick on setpoint steps)
-    d = (1 - v_in / v_ref) + kp e + ki z + kd D,    dz/dt = e (anti-windup)
+e = v_ref - v_out
+D: tau dD/dt = -D - dv_out/dt   (backward Euler; no derivative kick on setpoint steps)
+d = (1 - v_in / v_ref) + kp e + ki z + kd D,    dz/dt = e (anti-windup)
 """
 
 import equinox as eqx
@@ -26,16 +26,23 @@ class PIDVoltage(AbstractController):
     duty_max: float = eqx.field(static=True, default=0.95)
 
     def bounds(self):
-        return {"kp": Bound(1e-6, 1e-2, log=True, unit="1/V"),
-                "ki": Bound(1e-3, 10.0, log=True, unit="1/(V s)"),
-                "kd": Bound(1e-9, 1e-4, log=True, unit="s/V"),
-                "tau": Bound(1e-5, 1e-2, log=True, unit="s")}
+        return {
+            "kp": Bound(1e-6, 1e-2, log=True, unit="1/V"),
+            "ki": Bound(1e-3, 10.0, log=True, unit="1/(V s)"),
+            "kd": Bound(1e-9, 1e-4, log=True, unit="s/V"),
+            "tau": Bound(1e-5, 1e-2, log=True, unit="s"),
+        }
 
     @classmethod
     def default(cls, nominal):
-        return cls(kp=gain(1e-4), ki=gain(0.2), kd=gain(1e-7), tau=gain(1e-4),
-                   duty_min=nominal_value(nominal, "duty_min", cls.__name__),
-                   duty_max=nominal_value(nominal, "duty_max", cls.__name__))
+        return cls(
+            kp=gain(1e-4),
+            ki=gain(0.2),
+            kd=gain(1e-7),
+            tau=gain(1e-4),
+            duty_min=nominal_value(nominal, "duty_min", cls.__name__),
+            duty_max=nominal_value(nominal, "duty_max", cls.__name__),
+        )
 
     def init_state(self, meas, ref):
         return {"z": jnp.zeros_like(ref), "D": jnp.zeros_like(ref), "y_prev": meas["v_out"]}

@@ -32,14 +32,17 @@ class SMC(AbstractController):
     applies_to = ("BoostAveraged", "BoostSwitched")
 
     def bounds(self):
-        return {"kv": Bound(1e-2, 10.0, log=True, unit="A/V"),
-                "K": Bound(1e-3, 0.5, log=True, unit="duty")}
+        return {
+            "kv": Bound(1e-2, 10.0, log=True, unit="A/V"),
+            "K": Bound(1e-3, 0.5, log=True, unit="duty"),
+        }
 
     @classmethod
     def default(cls, nominal):
         n = cls.__name__
-        r, vin, vref = (nominal_value(nominal, k, n)
-                        for k in ("load_resistance", "input_voltage", "reference"))
+        r, vin, vref = (
+            nominal_value(nominal, k, n) for k in ("load_resistance", "input_voltage", "reference")
+        )
         return cls(kv=gain(1.0), K=gain(0.05), r_nom=r, i_max=4.0 * vref**2 / (r * vin))
 
     def init_state(self, meas, ref):

@@ -30,17 +30,21 @@ class SuperTwisting(AbstractController):
     applies_to = ("BoostAveraged", "BoostSwitched")
 
     def bounds(self):
-        return {"kv": Bound(1e-2, 10.0, log=True, unit="A/V"),
-                "lam": Bound(1e-4, 0.5, log=True, unit="1/sqrt(A)"),
-                "alpha": Bound(1e-2, 1e3, log=True, unit="1/s")}
+        return {
+            "kv": Bound(1e-2, 10.0, log=True, unit="A/V"),
+            "lam": Bound(1e-4, 0.5, log=True, unit="1/sqrt(A)"),
+            "alpha": Bound(1e-2, 1e3, log=True, unit="1/s"),
+        }
 
     @classmethod
     def default(cls, nominal):
         n = cls.__name__
-        r, vin, vref = (nominal_value(nominal, k, n)
-                        for k in ("load_resistance", "input_voltage", "reference"))
-        return cls(kv=gain(1.0), lam=gain(0.02), alpha=gain(5.0),
-                   r_nom=r, i_max=4.0 * vref**2 / (r * vin))
+        r, vin, vref = (
+            nominal_value(nominal, k, n) for k in ("load_resistance", "input_voltage", "reference")
+        )
+        return cls(
+            kv=gain(1.0), lam=gain(0.02), alpha=gain(5.0), r_nom=r, i_max=4.0 * vref**2 / (r * vin)
+        )
 
     def init_state(self, meas, ref):
         return {"nu": jnp.zeros_like(ref)}

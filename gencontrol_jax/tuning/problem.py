@@ -74,8 +74,13 @@ class Problem(eqx.Module):
     def _run(self, controller: AbstractController, record: bool = False):
         def one(plant, scenario):
             return rollout(
-                plant, controller, scenario, integrator=self.integrator, delay=self.delay,
-                record=record, config=self.metrics,
+                plant,
+                controller,
+                scenario,
+                integrator=self.integrator,
+                delay=self.delay,
+                record=record,
+                config=self.metrics,
             )
 
         return jax.vmap(one)(self.plants, self.scenarios)
@@ -98,8 +103,14 @@ class Problem(eqx.Module):
 
         def member(plant, scenario):
             def one(ctrl):
-                m = rollout(plant, ctrl, scenario, integrator=self.integrator,
-                            delay=self.delay, config=self.metrics).metrics
+                m = rollout(
+                    plant,
+                    ctrl,
+                    scenario,
+                    integrator=self.integrator,
+                    delay=self.delay,
+                    config=self.metrics,
+                ).metrics
                 return self.objective.cost(m, table.durations, scenario.n_periods)
 
             return jax.vmap(one)(controllers)
@@ -129,8 +140,9 @@ class Evaluation:
 def _evaluate(problem: Problem, controller, record: bool):
     j, m = problem.costs(controller)
     table = problem.table
-    terms = jax.vmap(lambda mm: problem.objective.terms(mm, table.durations,
-                                                        problem.scenarios.n_periods))(m)
+    terms = jax.vmap(
+        lambda mm: problem.objective.terms(mm, table.durations, problem.scenarios.n_periods)
+    )(m)
     traj = problem._run(controller, record=True).trajectory if record else None
     return problem.objective.combine(j), j, m, terms, traj
 

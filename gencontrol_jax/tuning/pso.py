@@ -221,8 +221,9 @@ def tune(
         z_pol, j_pol, hist = _polish(z_best, space, controller, problem, polish_steps, polish_lr)
         j_pol = float(j_pol)
         accepted = bool(np.isfinite(j_pol) and j_pol < cost)
-        polish = PolishResult(cost, j_pol if accepted else cost, accepted, polish_steps,
-                              np.asarray(hist))
+        polish = PolishResult(
+            cost, j_pol if accepted else cost, accepted, polish_steps, np.asarray(hist)
+        )
         if accepted:
             z_best, cost = z_pol, j_pol
     best = space.decode(z_best, controller)

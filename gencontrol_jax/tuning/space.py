@@ -37,8 +37,9 @@ class ParameterSpace(eqx.Module):
             highs += [b.high] * size
             logs += [b.log] * size
         f = jnp.result_type(float)
-        return cls(names=names, low=jnp.asarray(lows, f), high=jnp.asarray(highs, f),
-                   log=jnp.asarray(logs))
+        return cls(
+            names=names, low=jnp.asarray(lows, f), high=jnp.asarray(highs, f), log=jnp.asarray(logs)
+        )
 
     @property
     def dim(self) -> int:
@@ -48,18 +49,21 @@ class ParameterSpace(eqx.Module):
         """Physical gain vector for unit-cube point ``z`` (clipped into the cube)."""
         z = jnp.clip(z, 0.0, 1.0)
         lin = self.low + z * (self.high - self.low)
-        lo, hi = jnp.log(jnp.where(self.log, self.low, 1.0)), jnp.log(
-            jnp.where(self.log, self.high, 1.0)
+        lo, hi = (
+            jnp.log(jnp.where(self.log, self.low, 1.0)),
+            jnp.log(jnp.where(self.log, self.high, 1.0)),
         )
         return jnp.where(self.log, jnp.exp(lo + z * (hi - lo)), lin)
 
     def to_unit(self, values: jax.Array) -> jax.Array:
-        lo, hi = jnp.log(jnp.where(self.log, self.low, 1.0)), jnp.log(
-            jnp.where(self.log, self.high, 1.0)
+        lo, hi = (
+            jnp.log(jnp.where(self.log, self.low, 1.0)),
+            jnp.log(jnp.where(self.log, self.high, 1.0)),
         )
         safe = jnp.where(self.log, jnp.maximum(values, 1e-30), 1.0)
-        z = jnp.where(self.log, (jnp.log(safe) - lo) / (hi - lo),
-                      (values - self.low) / (self.high - self.low))
+        z = jnp.where(
+            self.log, (jnp.log(safe) - lo) / (hi - lo), (values - self.low) / (self.high - self.low)
+        )
         return jnp.clip(z, 0.0, 1.0)
 
     def _gain_tree(self, controller):
