@@ -13,6 +13,7 @@ from .base import Bound as Bound
 from .base import check_gains as check_gains
 from .base import gain as gain
 from .cascaded_pi import CascadedPI as CascadedPI
+from .open_loop import OpenLoop as OpenLoop
 from .pi_voltage import PIVoltage as PIVoltage
 from .pid_voltage import PIDVoltage as PIDVoltage
 from .smc import SMC as SMC
@@ -20,6 +21,7 @@ from .smc_boundary_layer import SMCBoundaryLayer as SMCBoundaryLayer
 from .super_twisting import SuperTwisting as SuperTwisting
 
 TEMPLATES: dict[str, type[AbstractController]] = {
+    "open_loop": OpenLoop,
     "pi_voltage": PIVoltage,
     "pid_voltage": PIDVoltage,
     "cascaded_pi": CascadedPI,

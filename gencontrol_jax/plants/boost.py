@@ -9,13 +9,19 @@ on-resistance ``r_on`` and diode forward drop ``v_D``. With ``r_C > 0`` the outp
 voltage is not the capacitor voltage: it is ``R / (R + r_C) * v_C`` while the diode
 blocks and ``R / (R + r_C) * (v_C + r_C * i_D)`` while it conducts.
 
-The averaged model is the full-order averaged model of Sun, Mitchell, Greuel,
-Krein and Bass (IEEE TPEL 16(4), 2001): with ``d2`` the diode-conduction
-fraction of the period, ``d2 = 1 - d`` in continuous conduction (CCM) and
-``d2 = 2 L i_L / (d T_s V_in) - d`` (clipped to ``[0, 1 - d]``) in discontinuous
-conduction (DCM), where the inductor current drops to zero before the period
-ends; the diode's average current is ``i_L * d2 / (d + d2)``. The inductor current
-never goes negative: the diode blocks reverse current.
+The averaged model follows the full-order averaged model of Sun, Mitchell, Greuel,
+Krein and Bass (IEEE TPEL 16(4), 2001): with ``d2`` the diode-conduction fraction of
+the period, ``d2 = 1 - d`` in continuous conduction (CCM) and
+``d2 = 2 L i_L / (d T_s V_in) - d`` in discontinuous conduction (DCM), where the
+inductor current drops to zero before the period ends; the diode's mean current is
+``i_L d2 / (d + d2)``. In DCM the inductor current is not an independent state on the
+averaged time scale (it returns to zero every period): the full-order model's extra
+pole sits above the switching frequency, where a fixed step of one control period is
+unstable (it limit-cycled and biased the DCM output by 0.5 %). So in DCM the inductor
+current relaxes within one switching period to its quasi-static value, fixed by the
+volt-second balance ``d v_on + d2 v_off = 0`` (the reduced-order DCM model, Erickson
+and Maksimovic ch. 11): the steady states are exact and the step stays stable. The
+inductor current never goes negative: the diode blocks reverse current.
 """
 
 from typing import ClassVar
@@ -174,42 +180,44 @@ class BoostAveraged(AbstractBoost):
         plant = BoostAveraged(inductance=1e-3, capacitance=1100e-6, switching_frequency=20e3)
     """
 
-    def _conduction(self, x: jax.Array, d: jax.Array, w: Exogenous):
-        """``(d2, i_diode)``: diode-conduction fraction and the diode's mean current.
+    def _averaged(self, x: jax.Array, d: jax.Array, w: Exogenous):
+        """``(d2, i_diode, di/dt)`` of the averaged model at state ``x``, duty ``d``.
 
-        Written with reciprocals of loop-invariant parameters and without a division
-        by state-dependent terms (XLA hoists ``1 / L`` out of the time loop and fuses
-        the rest): in DCM ``i_L = i_pk (d + d2) / 2`` with ``i_pk = V_in d T_s / L``, so
-        the diode's mean current ``i_L d2 / (d + d2)`` equals ``d2 i_pk / 2``.
+        Written for speed on the hot path: reciprocals of per-step constants (XLA
+        shares them between the RK4 stages and hoists ``1 / L`` out of the time
+        loop) and a single division by a state-dependent term. In DCM
+        ``i_L = i_pk (d + d2) / 2`` with ``i_pk = V_in d T_s / L``, so the diode's mean
+        current ``i_L d2 / (d + d2)`` is ``d2 i_pk / 2``.
         """
         i_l, v_c = x[0], x[1]
         v_in = w["input_voltage"]
         ccm = 1.0 - d
+        v_on = v_in - i_l * (self.inductor_resistance + self.switch_resistance)
         v_off = v_in - i_l * self.inductor_resistance - self.diode_drop
         v_off = v_off - self._output_voltage(v_c, i_l, w)
-        falling = v_off < 0.0  # current falls while the diode conducts
         half_peak = 0.5 * v_in * d * (1.0 / (self.inductance * self.switching_frequency))
-        d_dcm = i_l / jnp.maximum(half_peak, _EPS) - d
-        dcm = falling & (d_dcm < ccm)
-        d2 = jnp.where(dcm, jnp.maximum(d_dcm, 0.0), ccm)
+        d2_state = i_l * (1.0 / jnp.maximum(half_peak, _EPS)) - d
+        # DCM: the current falls while the diode conducts, reaches zero before the
+        # period ends, and the volt-second balance d v_on + d2 v_off = 0 needs less
+        # than the whole off-time (otherwise the current must rise: CCM dynamics).
+        dcm = (v_off < 0.0) & (d2_state < ccm) & (d * v_on < -ccm * v_off)
+        d2 = jnp.where(dcm, jnp.maximum(d2_state, 0.0), ccm)
         i_diode = jnp.where(dcm, d2 * half_peak, ccm * i_l)
-        return d2, i_diode
+        di_ccm = (d * v_on + ccm * v_off) * (1.0 / self.inductance)
+        # DCM: relax to the quasi-static current of the volt-second balance in one period
+        d2_qs = d * v_on / jnp.maximum(-v_off, _EPS)
+        di_dcm = (half_peak * (d + d2_qs) - i_l) * self.switching_frequency
+        di = jnp.where(dcm, di_dcm, di_ccm)
+        di = jnp.where((i_l <= 0.0) & (di < 0.0), 0.0, di)
+        return d2, i_diode, di
 
     def diode_fraction(self, x: jax.Array, d: jax.Array, w: Exogenous) -> jax.Array:
         """Diode-conduction fraction ``d2`` of the period: ``1 - d`` in CCM, less in DCM."""
-        return self._conduction(x, d, w)[0]
+        return self._averaged(x, d, w)[0]
 
     def derivative(self, x: jax.Array, v: jax.Array, w: Exogenous) -> jax.Array:
-        d = v
-        i_l, v_c = x[0], x[1]
-        v_in = w["input_voltage"]
-        d2, i_diode = self._conduction(x, d, w)
-        v_o_off = self._output_voltage(v_c, i_l, w)
-        v_o = self._output_voltage(v_c, i_diode, w)
-        v_on = v_in - i_l * (self.inductor_resistance + self.switch_resistance)
-        v_off = v_in - i_l * self.inductor_resistance - self.diode_drop - v_o_off
-        di = (d * v_on + d2 * v_off) * (1.0 / self.inductance)
-        di = jnp.where((i_l <= 0.0) & (di < 0.0), 0.0, di)
+        _, i_diode, di = self._averaged(x, v, w)
+        v_o = self._output_voltage(x[1], i_diode, w)
         dv = (i_diode - v_o * (1.0 / w["load_resistance"])) * (1.0 / self.capacitance)
         return jnp.stack([di, dv])
 

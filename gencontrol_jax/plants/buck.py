@@ -3,9 +3,12 @@
 States ``x = [i_L, v_C]``; exogenous ``input_voltage`` and ``load_resistance``;
 input the duty ``d``. The inductor always feeds the output node; the switch
 connects it to ``V_in`` for ``d T_s`` and the diode freewheels it for ``d2 T_s``.
-Full-order averaged model (Sun et al., IEEE TPEL 2001): ``d2 = 1 - d`` in CCM,
-``d2 = 2 L i_L / (d T_s (V_in - v_o)) - d`` clipped to ``[0, 1 - d]`` in DCM; the
-inductor current never goes negative.
+Averaged model (Sun et al., IEEE TPEL 2001): ``d2 = 1 - d`` in CCM,
+``d2 = 2 L i_L / (d T_s (V_in - v_o)) - d`` clipped to ``[0, 1 - d]`` in DCM. As for
+the boost (see :mod:`gencontrol_jax.plants.boost`), in DCM the inductor current
+relaxes within one switching period to its quasi-static value from the volt-second
+balance (reduced-order DCM model), which keeps a fixed step of one period stable and
+the DCM steady state exact. The inductor current never goes negative.
 """
 
 from typing import ClassVar
@@ -77,9 +80,16 @@ class Buck(AbstractPlant):
         d2 = self.diode_fraction(x, d, w)
         v_on = w["input_voltage"] - i_l * (self.inductor_resistance + self.switch_resistance) - v_o
         v_off = -i_l * self.inductor_resistance - self.diode_drop - v_o
-        di = (d * v_on + d2 * v_off) / self.inductance
+        di_ccm = (d * v_on + (1.0 - d) * v_off) * (1.0 / self.inductance)
+        d2_qs = jnp.clip(d * v_on / jnp.maximum(-v_off, _EPS), 0.0, 1.0 - d)
+        peak = jnp.maximum(v_on, 0.0) * d * (1.0 / (self.inductance * self.switching_frequency))
+        di_dcm = (0.5 * peak * (d + d2_qs) - i_l) * self.switching_frequency
+        # DCM only while the balance needs less than the whole off-time (else the
+        # current must rise: CCM dynamics)
+        dcm = (d2 < 1.0 - d) & (d2_qs < 1.0 - d)
+        di = jnp.where(dcm, di_dcm, di_ccm)
         di = jnp.where((i_l <= 0.0) & (di < 0.0), 0.0, di)
-        dv = (i_l - v_o / w["load_resistance"]) / self.capacitance
+        dv = (i_l - v_o * (1.0 / w["load_resistance"])) * (1.0 / self.capacitance)
         return jnp.stack([di, dv])
 
     def segments(self, u, dt):

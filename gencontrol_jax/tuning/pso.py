@@ -115,21 +115,20 @@ def _params(strategy: PSO, settings: PSOSettings):
 
 
 @eqx.filter_jit
-def _init(key, z_first, strategy, params, space, template, problem, mesh):
+def _init(key, z_first, strategy, params, fitness_fn, args):
     k_pop, k_init = jax.random.split(key)
-    pop = jax.random.uniform(k_pop, (strategy.population_size, space.dim))
+    pop = jax.random.uniform(k_pop, (strategy.population_size, z_first.shape[0]))
     pop = pop.at[0].set(z_first)
-    fit = swarm_cost(pop, space, template, problem, mesh)
-    return strategy.init(k_init, pop, fit, params)
+    return strategy.init(k_init, pop, fitness_fn(pop, args), params)
 
 
 @eqx.filter_jit
-def _run_chunk(state, keys, strategy, params, space, template, problem, mesh):
+def _run_chunk(state, keys, strategy, params, fitness_fn, args):
     def generation(state, key):
         k_ask, k_tell = jax.random.split(key)
         pop, state = strategy.ask(k_ask, state, params)
         pop = jnp.clip(pop, 0.0, 1.0)
-        fit = swarm_cost(pop, space, template, problem, mesh)
+        fit = fitness_fn(pop, args)
         state, _ = strategy.tell(k_tell, pop, fit, state, params)
         return state, (state.best_fitness, jnp.min(jnp.where(jnp.isnan(fit), jnp.inf, fit)))
 
@@ -147,6 +146,68 @@ def _chunk_length(generations: int, chunk: int) -> int:
 def device_mesh(devices=None) -> Mesh:
     devices = jax.local_devices() if devices is None else list(devices)
     return Mesh(np.array(devices), ("swarm",))
+
+
+@dataclass(frozen=True)
+class SwarmResult:
+    best: np.ndarray
+    cost: float
+    best_history: np.ndarray
+    generation_history: np.ndarray
+    population: int
+
+
+def minimize(
+    fitness_fn: Callable,
+    args,
+    z_first: jax.Array,
+    *,
+    key: jax.Array,
+    population: int = 64,
+    generations: int = 40,
+    chunk: int = 10,
+    settings: PSOSettings = PSOSettings(),
+    progress: Callable[[int, float], None] | None = None,
+) -> SwarmResult:
+    """PSO over the unit cube ``[0, 1]^d``: the engine under :func:`tune`.
+
+    ``fitness_fn(population, args) -> (population,)`` scores a whole swarm in one call
+    (a module-level function, so repeated runs hit the compile cache); ``args`` is a
+    pytree (arrays dynamic, everything else static). ``z_first`` seeds particle 0;
+    the others are uniform. Positions are clipped into the cube after every ``ask``.
+    Returns the all-time best point, its fitness and the per-generation history.
+    """
+    if population < 2 or generations < 1:
+        raise ValueError(
+            f"PSO: population must be >= 2 and generations >= 1, got {population}, {generations}"
+        )
+    z_first = jnp.asarray(z_first, jnp.result_type(float))
+    strategy = _strategy(population, int(z_first.shape[0]))
+    params = _params(strategy, settings)
+    k_init, k_run = jax.random.split(key)
+    state = _init(k_init, z_first, strategy, params, fitness_fn, args)
+    length = _chunk_length(generations, chunk)
+    keys = jax.random.split(k_run, generations)
+    keys = keys.reshape((generations // length, length, *keys.shape[1:]))
+    best_hist, gen_hist = [], []
+    for i, chunk_keys in enumerate(keys):
+        state, (best, gen_best) = _run_chunk(state, chunk_keys, strategy, params, fitness_fn, args)
+        best_hist.append(np.asarray(best))
+        gen_hist.append(np.asarray(gen_best))
+        if progress is not None:
+            progress((i + 1) * length, float(best[-1]))
+    return SwarmResult(
+        best=np.asarray(state.best_solution),
+        cost=float(state.best_fitness),
+        best_history=np.concatenate(best_hist),
+        generation_history=np.concatenate(gen_hist),
+        population=population,
+    )
+
+
+def _controller_fitness(z_pop, args):
+    space, template, problem, mesh = args
+    return swarm_cost(z_pop, space, template, problem, mesh)
 
 
 def tune(
@@ -187,35 +248,22 @@ def tune(
         template = get_template("cascaded_pi").default(nominal_values(*paper_case()))
         result = tune(template, problem, key=jax.random.key(0), population=32, generations=20)
     """
-    if population < 2 or generations < 1:
-        raise ValueError(
-            f"tune: population must be >= 2 and generations >= 1, got {population}, {generations}"
-        )
     t0 = time.perf_counter()
     mesh = device_mesh(devices)
-    n_dev = mesh.size
-    population = int(math.ceil(population / n_dev) * n_dev)
+    population = int(math.ceil(population / mesh.size) * mesh.size)
     space = ParameterSpace.of(controller)
-    strategy = _strategy(population, space.dim)
-    params = _params(strategy, settings)
-    k_init, k_run = jax.random.split(key)
-    z_first = space.encode(controller)
-    state = _init(k_init, z_first, strategy, params, space, controller, problem, mesh)
-    length = _chunk_length(generations, chunk)
-    keys = jax.random.split(k_run, generations).reshape(generations // length, length, -1)
-    if jax.dtypes.issubdtype(k_run.dtype, jax.dtypes.prng_key):
-        keys = jax.random.split(k_run, generations).reshape(generations // length, length)
-    best_hist, gen_hist = [], []
-    for i, chunk_keys in enumerate(keys):
-        state, (best, gen_best) = _run_chunk(
-            state, chunk_keys, strategy, params, space, controller, problem, mesh
-        )
-        best_hist.append(np.asarray(best))
-        gen_hist.append(np.asarray(gen_best))
-        if progress is not None:
-            progress((i + 1) * length, float(best[-1]))
-    z_best = state.best_solution
-    cost = float(state.best_fitness)
+    swarm = minimize(
+        _controller_fitness,
+        (space, controller, problem, mesh),
+        space.encode(controller),
+        key=key,
+        population=population,
+        generations=generations,
+        chunk=chunk,
+        settings=settings,
+        progress=progress,
+    )
+    z_best, cost = jnp.asarray(swarm.best), swarm.cost
     polish = None
     if polish_steps > 0:
         z_pol, j_pol, hist = _polish(z_best, space, controller, problem, polish_steps, polish_lr)
@@ -231,11 +279,11 @@ def tune(
         controller=best,
         cost=cost,
         unit_point=np.asarray(z_best),
-        best_history=np.concatenate(best_hist),
-        generation_history=np.concatenate(gen_hist),
+        best_history=swarm.best_history,
+        generation_history=swarm.generation_history,
         population=population,
         generations=generations,
-        devices=n_dev,
+        devices=mesh.size,
         wall_time=time.perf_counter() - t0,
         gains=space.describe(best),
         polish=polish,

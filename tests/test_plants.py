@@ -1,0 +1,211 @@
+"""Plant physics against the hand-computed figures of ../shared/cases/paper_boost.md."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import gencontrol_jax as gc
+from gencontrol_jax.controllers import OpenLoop, gain
+from gencontrol_jax.simulate import open_loop_waveform
+
+W50 = {"input_voltage": 50.0, "load_resistance": 50.0}
+
+
+def boost(**kw):
+    return gc.BoostAveraged(inductance=1e-3, capacitance=1100e-6, switching_frequency=20e3, **kw)
+
+
+def switched(**kw):
+    return gc.BoostSwitched(inductance=1e-3, capacitance=1100e-6, switching_frequency=20e3, **kw)
+
+
+def open_loop_run(plant, duty, *, t_end, load=50.0, x0=None):
+    sc = gc.Scenario.build(
+        t_end=t_end,
+        control_period=50e-6,
+        reference=100.0,
+        exogenous={"input_voltage": 50.0, "load_resistance": load},
+        initial_state=x0,
+    )
+    return gc.simulate(plant, OpenLoop(duty=gain(duty)), sc, record=True)
+
+
+@pytest.mark.parametrize(("r_l", "duty", "i_l"), [(0.0, 0.5, 4.0), (0.1, 0.504033, 4.0325)])
+def test_ccm_steady_state(r_l, duty, i_l):
+    plant = boost(inductor_resistance=r_l)
+    d, i, v = plant.steady_state(100.0, 50.0, 50.0)
+    assert d == pytest.approx(duty, rel=5e-3)
+    assert i == pytest.approx(i_l, rel=5e-3)
+    # The operating point is an equilibrium of the averaged vector field...
+    dx = plant.derivative(
+        jnp.array([i, v]), jnp.asarray(d), {k: jnp.asarray(x) for k, x in W50.items()}
+    )
+    assert abs(float(dx[0])) * 1e-3 < 1e-3 and abs(float(dx[1])) * 1100e-6 < 1e-4
+    # ... and the simulation at that duty settles there (within 0.5 %).
+    res = open_loop_run(plant, d, t_end=0.6 if r_l else 3.0, x0=[i * 0.9, v * 0.95])
+    i_end, v_end = np.asarray(res.final_state)
+    assert i_end == pytest.approx(i_l, rel=5e-3)
+    assert v_end == pytest.approx(100.0, rel=5e-3)
+
+
+def test_max_conversion_ratio_with_losses():
+    assert boost(
+        inductor_resistance=0.1,
+    ).max_conversion_ratio(50.0) == pytest.approx(
+        1 / 0.95 * 0.05 / (0.05**2 + 0.1 / 50) * 0.95, rel=1e-6
+    )
+    plant = gc.BoostAveraged(
+        inductance=1e-3,
+        capacitance=1100e-6,
+        switching_frequency=20e3,
+        inductor_resistance=0.1,
+        duty_max=0.99,
+    )
+    assert plant.max_conversion_ratio(50.0) == pytest.approx(11.18, rel=1e-3)
+
+
+@pytest.mark.parametrize(
+    ("r_l", "v_peak", "t_peak", "i_peak"),
+    [(0.0, 194.2, 6.59e-3, 105.8), (0.1, 167.4, 6.67e-3, 91.1)],
+)
+def test_open_loop_startup_from_zero(r_l, v_peak, t_peak, i_peak):
+    res = open_loop_run(boost(inductor_resistance=r_l), 0.5, t_end=0.05, x0=[0.0, 0.0])
+    v = np.asarray(res.trajectory["output"])
+    i = np.asarray(res.trajectory["current"])
+    t = np.asarray(res.trajectory["time"])
+    assert v.max() == pytest.approx(v_peak, rel=1e-2)
+    assert t[np.argmax(v)] == pytest.approx(t_peak, rel=2e-2)
+    assert i.max() == pytest.approx(i_peak, rel=1e-2)
+
+
+@pytest.mark.parametrize(
+    ("r_l", "i_mean", "i_lo", "i_hi"), [(0.0, 3.9999, 3.375, 4.625), (0.1, 4.0327, 3.408, 4.658)]
+)
+def test_switched_ripple(r_l, i_mean, i_lo, i_hi):
+    plant = switched(inductor_resistance=r_l)
+    d, i0, v0 = boost(inductor_resistance=r_l).steady_state(100.0, 50.0, 50.0)
+    # start at the ripple's valley (period start), so the LC resonance is barely excited
+    i_valley = i0 - 50.0 * d * 50e-6 / (2 * 1e-3)
+    _t, x = open_loop_waveform(
+        plant, d, W50, [i_valley, v0], period=50e-6, n_periods=400, points=50
+    )
+    last = x[-100:]  # last period (two segments of 50 points)
+    ripple = last[:, 0].max() - last[:, 0].min()
+    assert ripple == pytest.approx(1.25, rel=2e-2)
+    assert last[:, 0].min() == pytest.approx(i_lo, rel=1e-2)
+    assert last[:, 0].max() == pytest.approx(i_hi, rel=1e-2)
+    # mean over the period, time-weighted: both segments have 50 equal steps
+    dt_on, dt_off = d * 50e-6 / 50, (1 - d) * 50e-6 / 50
+    weights = np.r_[np.full(50, dt_on), np.full(50, dt_off)]
+    assert np.sum(last[:, 0] * weights) / 50e-6 == pytest.approx(i_mean, rel=5e-3)
+    v_ripple = last[:, 1].max() - last[:, 1].min()
+    if r_l == 0.0:
+        assert v_ripple == pytest.approx(45.5e-3, rel=5e-2)
+
+
+def test_switched_cycle_average_matches_averaged_model():
+    """Through a start-up transient, the switched model's per-period mean tracks the average."""
+    d = 0.5
+    x0 = [0.0, 50.0]
+    kwargs = dict(period=50e-6, n_periods=600, points=20)
+    _, xs = open_loop_waveform(switched(), d, W50, x0, **kwargs)
+    _, xa = open_loop_waveform(boost(), d, W50, x0, **kwargs)
+    # mean of each period: switched has 40 points (20 on, 20 off: equal for d = 0.5),
+    # averaged 20 (one segment)
+    vs = xs[:, 1].reshape(600, 40).mean(axis=1)
+    va = xa[:, 1].reshape(600, 20).mean(axis=1)
+    assert np.max(np.abs(vs - va) / va) < 5e-3
+
+
+def test_dcm_boundary_and_no_negative_current():
+    plant = boost()
+    for load, dcm in [(300.0, False), (340.0, True), (1000.0, True)]:
+        res = open_loop_run(plant, 0.5, t_end=1.5, load=load)
+        x = res.final_state
+        w = {"input_voltage": jnp.asarray(50.0), "load_resistance": jnp.asarray(load)}
+        d2 = float(plant.diode_fraction(x, jnp.asarray(0.5), w))
+        if dcm:
+            assert d2 < 0.5 - 1e-3, load
+            # hand-computed DCM conversion ratio M = (1 + sqrt(1 + 4 D^2 / K)) / 2
+            k = 2 * 1e-3 / (load * 50e-6)
+            m = (1 + np.sqrt(1 + 4 * 0.25 / k)) / 2
+            assert float(x[1]) == pytest.approx(50 * m, rel=5e-3)
+        else:
+            assert d2 == pytest.approx(0.5, abs=1e-4), load
+        assert np.min(np.asarray(res.trajectory["current"])) >= 0.0
+    # the switched model's current stops at zero in DCM instead of reversing
+    _, x = open_loop_waveform(
+        switched(),
+        0.5,
+        {"input_voltage": 50.0, "load_resistance": 1000.0},
+        [0.0, 150.0],
+        period=50e-6,
+        n_periods=200,
+        points=20,
+    )
+    assert x[:, 0].min() >= 0.0
+    assert np.mean(x[-40:, 0] == 0.0) > 0.2  # part of each period with zero current
+
+
+def test_buck_ccm_and_dcm():
+    plant = gc.Buck(inductance=100e-6, capacitance=470e-6, switching_frequency=50e3)
+    for load in (5.0, 100.0):
+        sc = gc.Scenario.build(
+            t_end=0.2,
+            control_period=20e-6,
+            reference=6.0,
+            exogenous={"input_voltage": 12.0, "load_resistance": load},
+        )
+        res = gc.simulate(plant, OpenLoop(duty=gain(0.5)), sc)
+        v = float(res.final_state[1])
+        k = 2 * 100e-6 / (load * 20e-6)
+        if k > 1 - 0.5:  # CCM: V = D Vin
+            assert v == pytest.approx(6.0, rel=5e-3)
+        else:  # DCM: M = 2 / (1 + sqrt(1 + 4 K / D^2))
+            assert v == pytest.approx(12 * 2 / (1 + np.sqrt(1 + 4 * k / 0.25)), rel=5e-3)
+    with pytest.raises(ValueError, match="step down"):
+        gc.Scenario.build(
+            t_end=0.01,
+            control_period=20e-6,
+            reference=15.0,
+            exogenous={"input_voltage": 12.0, "load_resistance": 5.0},
+        ).check(plant)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("inductance", -1e-3),
+        ("capacitance", 0.0),
+        ("switching_frequency", float("nan")),
+        ("inductor_resistance", -0.1),
+        ("diode_drop", -0.7),
+    ],
+)
+def test_bad_parameters_name_the_field(field, value):
+    kw = dict(inductance=1e-3, capacitance=1100e-6, switching_frequency=20e3)
+    kw[field] = value
+    with pytest.raises(ValueError, match=field):
+        gc.BoostAveraged(**kw)
+
+
+def test_unreachable_reference():
+    plant = boost()
+    sc = gc.Scenario.build(
+        t_end=0.01,
+        control_period=50e-6,
+        reference=40.0,
+        exogenous={"input_voltage": 50.0, "load_resistance": 50.0},
+    )
+    with pytest.raises(ValueError, match="not above the input voltage"):
+        sc.check(plant)
+    sc = gc.Scenario.build(
+        t_end=0.01,
+        control_period=50e-6,
+        reference=2000.0,
+        exogenous={"input_voltage": 50.0, "load_resistance": 50.0},
+    )
+    with pytest.raises(ValueError, match="conversion ratio"):
+        boost(inductor_resistance=0.1).check_operating_point(2000.0, sc.signals(0)[1]) or sc.check(
+            boost(inductor_resistance=0.1)
+        )
