@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import gencontrol_jax as gc  # first: sets up host devices before JAX starts
+import gencontrol_jax as gc  # before any JAX computation: sets up host devices
 from gencontrol_jax.integrators import RK4
 from gencontrol_jax.simulate import advance
 from gencontrol_jax.tuning import ParameterSpace, Problem, swarm_cost

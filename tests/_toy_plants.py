@@ -1,0 +1,43 @@
+"""Small analytic plants for metric tests (also shows the interface is not boost-shaped)."""
+
+from typing import ClassVar
+
+import jax.numpy as jnp
+
+from gencontrol_jax.plants import AbstractPlant
+from gencontrol_jax.plants._base import array_field
+
+
+class SecondOrder(AbstractPlant):
+    """y'' + 2 zeta w y' + w^2 y = w^2 u; states [y, y']; no exogenous signals."""
+
+    omega: jnp.ndarray = array_field()
+    zeta: jnp.ndarray = array_field()
+    state_names: ClassVar = ("y", "dy")
+    exogenous_names: ClassVar = ()
+    input_name: ClassVar = "u"
+    output_name: ClassVar = "y"
+
+    def derivative(self, x, v, w):
+        return jnp.stack([x[1], self.omega**2 * (v - x[0]) - 2 * self.zeta * self.omega * x[1]])
+
+    def segments(self, u, dt):
+        return ((jnp.asarray(dt, float), u),)
+
+    def measure(self, x, w):
+        return {"y": x[0]}
+
+    def current(self, x):
+        return x[1]
+
+    def input_bounds(self):
+        return (-10.0, 10.0)
+
+    def check_operating_point(self, reference, w):
+        pass
+
+    def rest_state(self, w):
+        return jnp.zeros(2)
+
+    def describe(self):
+        return "second-order test plant"

@@ -1,0 +1,131 @@
+"""PSO engine, parameter space, reproducibility, sharding, compile-once, polish."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import gencontrol_jax as gc
+from gencontrol_jax.controllers import Bound
+from gencontrol_jax.tuning import ParameterSpace, Problem, evaluate, tune
+from gencontrol_jax.tuning import pso as pso_mod
+
+OPTIMUM = jnp.array([0.3, 0.7, 0.55])
+
+
+def shifted_rastrigin(pop, args):
+    z = (pop - OPTIMUM) * 4.0
+    return jnp.sum(z**2 + 0.5 * (1 - jnp.cos(2 * jnp.pi * z)), axis=-1)
+
+
+def test_pso_finds_known_minimum():
+    res = pso_mod.minimize(
+        shifted_rastrigin,
+        None,
+        jnp.full(3, 0.9),
+        key=jax.random.key(1),
+        population=64,
+        generations=80,
+    )
+    np.testing.assert_allclose(res.best, np.asarray(OPTIMUM), atol=1e-2)
+    assert res.cost < 1e-3
+    assert np.all(np.diff(res.best_history) <= 0)  # all-time best never gets worse
+    assert np.all(res.best_history <= res.generation_history + 1e-12)
+
+
+def test_pso_respects_the_unit_cube():
+    # minimum outside the cube: the best must sit on the boundary, never beyond
+    res = pso_mod.minimize(
+        lambda p, a: jnp.sum((p - 1.5) ** 2, axis=-1),
+        None,
+        jnp.zeros(2),
+        key=jax.random.key(0),
+        population=16,
+        generations=30,
+    )
+    assert np.all(res.best <= 1.0) and np.all(res.best >= 0.0)
+    np.testing.assert_allclose(res.best, 1.0, atol=1e-6)
+
+
+def test_parameter_space_maps_linear_and_log(nominal):
+    ctrl = gc.get_template("adaptive_smc").default(nominal)
+    space = ParameterSpace.of(ctrl)
+    assert space.names == tuple(ctrl.bounds())
+    lo = space.decode(jnp.zeros(space.dim), ctrl)
+    hi = space.decode(jnp.ones(space.dim), ctrl)
+    mid = space.decode(jnp.full(space.dim, 0.5), ctrl)
+    for name, b in ctrl.bounds().items():
+        assert float(getattr(lo, name)) == pytest.approx(b.low, rel=1e-5)
+        assert float(getattr(hi, name)) == pytest.approx(b.high, rel=1e-5)
+        want = np.sqrt(b.low * b.high) if b.log else 0.5 * (b.low + b.high)
+        assert float(getattr(mid, name)) == pytest.approx(want, rel=1e-4)
+    back = space.decode(space.encode(ctrl), ctrl)
+    for name in space.names:
+        assert float(getattr(back, name)) == pytest.approx(float(getattr(ctrl, name)), rel=1e-5)
+
+
+def test_bad_bounds_and_gains_name_the_field(nominal):
+    cls = gc.get_template("smc_boundary_layer")
+    good = cls.default(nominal)
+    with pytest.raises(ValueError, match=r"'phi' = 50.*outside its bounds"):
+        cls(kv=good.kv, K=good.K, phi=gc.controllers.gain(50.0))
+
+    class BadBounds(cls):  # a subclass only to break bounds(): exercises the check
+        def bounds(self):
+            return {**super().bounds(), "K": Bound(0.5, 1e-3, log=True)}
+
+    with pytest.raises(ValueError, match="'K' has low > high"):
+        BadBounds(kv=good.kv, K=good.K, phi=good.phi)
+
+
+@pytest.fixture(scope="module")
+def nominal_problem(paper):
+    return Problem.build(*paper)
+
+
+def test_tune_is_reproducible_and_sharding_matches_one_device(nominal_problem, nominal):
+    ctrl = gc.get_template("smc_boundary_layer").default(nominal)
+    kw = dict(population=16, generations=6, chunk=3)
+    a = tune(ctrl, nominal_problem, key=jax.random.key(3), **kw)
+    b = tune(ctrl, nominal_problem, key=jax.random.key(3), **kw)
+    one = tune(ctrl, nominal_problem, key=jax.random.key(3), devices=jax.devices()[:1], **kw)
+    assert a.devices == len(jax.local_devices())
+    assert one.devices == 1
+    np.testing.assert_array_equal(a.unit_point, b.unit_point)
+    np.testing.assert_array_equal(a.best_history, b.best_history)
+    np.testing.assert_allclose(a.best_history, one.best_history, rtol=1e-6)
+    np.testing.assert_allclose(a.unit_point, one.unit_point, rtol=1e-6)
+    c = tune(ctrl, nominal_problem, key=jax.random.key(4), **kw)
+    assert not np.array_equal(a.unit_point, c.unit_point)
+    # the tuned gains are inside the bounds and the result is what evaluate() reports
+    for name, b_ in ctrl.bounds().items():
+        assert b_.low <= float(getattr(a.controller, name)) <= b_.high
+    assert evaluate(nominal_problem, a.controller).cost == pytest.approx(a.cost, rel=1e-5)
+
+
+def test_swarm_cost_compiles_once_per_structure(nominal_problem, nominal):
+    ctrl = gc.get_template("super_twisting").default(nominal)
+    tune(ctrl, nominal_problem, key=jax.random.key(0), population=8, generations=4, chunk=2)
+    traces = pso_mod.TRACE_COUNTS["swarm_cost"]
+    # more generations, more chunks, other gains, other key: no new trace
+    other = gc.get_template("super_twisting").default(nominal)
+    tune(other, nominal_problem, key=jax.random.key(1), population=8, generations=10, chunk=2)
+    assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
+
+
+def test_polish_only_kept_when_it_helps(nominal_problem, nominal):
+    ctrl = gc.get_template("cascaded_pi").default(nominal)
+    res = tune(
+        ctrl,
+        nominal_problem,
+        key=jax.random.key(0),
+        population=8,
+        generations=3,
+        polish_steps=5,
+        polish_lr=0.005,
+    )
+    p = res.polish
+    assert p is not None and p.steps == 5 and len(p.history) == 5
+    assert p.cost_after <= p.cost_before
+    assert res.cost == pytest.approx(p.cost_after)
+    assert (p.gain > 0) == p.accepted
