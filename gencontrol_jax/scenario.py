@@ -290,3 +290,20 @@ def batch_size_of(scenario: Scenario) -> int:
     """Leading batch size of a scenario (0 for a single, unbatched scenario)."""
     vals = scenario.reference.values
     return int(vals.shape[0]) if vals.ndim == 2 else 0
+
+
+def truncated(scenario: Scenario, n_periods: int) -> Scenario:
+    """The first ``n_periods`` of ``scenario`` (schedule changes after that dropped)."""
+    n = min(int(n_periods), scenario.n_periods)
+
+    def cut(s: Schedule) -> Schedule:
+        keep = [i for i, k in enumerate(s.steps) if k < n]
+        return Schedule(steps=tuple(s.steps[i] for i in keep), values=s.values[..., keep])
+
+    return Scenario(
+        control_period=scenario.control_period,
+        n_periods=n,
+        reference=cut(scenario.reference),
+        exogenous={k: cut(v) for k, v in scenario.exogenous.items()},
+        initial_state=scenario.initial_state,
+    )

@@ -50,7 +50,7 @@ class AdaptiveSMC(AbstractController):
 
     @classmethod
     def default(cls, nominal):
-        n = cls.__name__
+        n = "AdaptiveSMC"
         r, vin, vref = (
             nominal_value(nominal, k, n) for k in ("load_resistance", "input_voltage", "reference")
         )

@@ -43,7 +43,7 @@ class CascadedPI(AbstractController):
 
     @classmethod
     def default(cls, nominal):
-        n = cls.__name__
+        n = "CascadedPI"
         r, vin, vref = (
             nominal_value(nominal, k, n) for k in ("load_resistance", "input_voltage", "reference")
         )

@@ -20,7 +20,7 @@ class OpenLoop(AbstractController):
 
     @classmethod
     def default(cls, nominal):
-        n = cls.__name__
+        n = "OpenLoop"
         vin, vref = (nominal_value(nominal, k, n) for k in ("input_voltage", "reference"))
         return cls(duty=gain(min(max(1.0 - vin / vref, 0.0), 1.0)))
 

@@ -37,8 +37,8 @@ class PIVoltage(AbstractController):
         return cls(
             kp=gain(1e-4),
             ki=gain(0.2),
-            duty_min=nominal_value(nominal, "duty_min", cls.__name__),
-            duty_max=nominal_value(nominal, "duty_max", cls.__name__),
+            duty_min=nominal_value(nominal, "duty_min", "PIVoltage"),
+            duty_max=nominal_value(nominal, "duty_max", "PIVoltage"),
         )
 
     def init_state(self, meas, ref):

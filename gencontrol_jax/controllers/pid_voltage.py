@@ -40,8 +40,8 @@ class PIDVoltage(AbstractController):
             ki=gain(0.2),
             kd=gain(1e-7),
             tau=gain(1e-4),
-            duty_min=nominal_value(nominal, "duty_min", cls.__name__),
-            duty_max=nominal_value(nominal, "duty_max", cls.__name__),
+            duty_min=nominal_value(nominal, "duty_min", "PIDVoltage"),
+            duty_max=nominal_value(nominal, "duty_max", "PIDVoltage"),
         )
 
     def init_state(self, meas, ref):

@@ -39,7 +39,7 @@ class SMCBoundaryLayer(AbstractController):
 
     @classmethod
     def default(cls, nominal):
-        n = cls.__name__
+        n = "SMCBoundaryLayer"
         r, vin, vref = (
             nominal_value(nominal, k, n) for k in ("load_resistance", "input_voltage", "reference")
         )

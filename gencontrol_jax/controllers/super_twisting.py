@@ -38,7 +38,7 @@ class SuperTwisting(AbstractController):
 
     @classmethod
     def default(cls, nominal):
-        n = cls.__name__
+        n = "SuperTwisting"
         r, vin, vref = (
             nominal_value(nominal, k, n) for k in ("load_resistance", "input_voltage", "reference")
         )

@@ -133,6 +133,8 @@ class Evaluation:
     passed: bool
     nominal_passed: bool
     terms: dict
+    n_periods: int
+    segment_durations: tuple[float, ...]
     trajectory: dict | None = None
 
 
@@ -161,6 +163,8 @@ def evaluate(problem: Problem, controller: AbstractController, *, record: bool =
         passed=spec.passed(m_host),
         nominal_passed=spec.passed(nominal),
         terms={k: float(np.mean(v)) for k, v in terms.items()},
+        n_periods=problem.scenarios.n_periods,
+        segment_durations=tuple(float(d) for d in problem.table.durations),
         trajectory=jax.tree.map(np.asarray, traj) if record else None,
     )
 
