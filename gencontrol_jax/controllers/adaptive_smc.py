@@ -59,7 +59,7 @@ class AdaptiveSMC(AbstractController):
             K0=gain(0.05),
             phi=gain(1.0),
             gamma_K=gain(10.0),
-            gamma_i=gain(20.0),
+            gamma_i=gain(500.0),
             r_nom=r,
             i_max=4.0 * vref**2 / (r * vin),
         )

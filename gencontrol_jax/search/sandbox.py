@@ -172,10 +172,9 @@ def _check_node(node) -> str | None:
                 return f"import of '{a.name}' is not allowed"
     elif isinstance(node, ast.ImportFrom):
         mod = node.module or ""
-        if (
-            node.level
-            or (mod not in ALLOWED_MODULES
-            and not any(f"{mod}.{a.name}" in ALLOWED_MODULES for a in node.names))
+        if node.level or (
+            mod not in ALLOWED_MODULES
+            and not any(f"{mod}.{a.name}" in ALLOWED_MODULES for a in node.names)
         ):
             return f"import from '{'.' * node.level}{mod}' is not allowed"
         if any(a.name == "*" for a in node.names):

@@ -117,8 +117,8 @@ def _params(strategy: PSO, settings: PSOSettings):
 @eqx.filter_jit
 def _init(key, z_first, strategy, params, fitness_fn, args):
     k_pop, k_init = jax.random.split(key)
-    pop = jax.random.uniform(k_pop, (strategy.population_size, z_first.shape[0]))
-    pop = pop.at[0].set(z_first)
+    pop = jax.random.uniform(k_pop, (strategy.population_size, z_first.shape[-1]))
+    pop = pop.at[: z_first.shape[0]].set(z_first)
     return strategy.init(k_init, pop, fitness_fn(pop, args), params)
 
 
@@ -173,16 +173,16 @@ def minimize(
 
     ``fitness_fn(population, args) -> (population,)`` scores a whole swarm in one call
     (a module-level function, so repeated runs hit the compile cache); ``args`` is a
-    pytree (arrays dynamic, everything else static). ``z_first`` seeds particle 0;
-    the others are uniform. Positions are clipped into the cube after every ``ask``.
+    pytree (arrays dynamic, everything else static). ``z_first`` (``(d,)`` or ``(k, d)``)
+    seeds the first particles; the others are uniform. Positions are clipped into the cube after every ``ask``.
     Returns the all-time best point, its fitness and the per-generation history.
     """
     if population < 2 or generations < 1:
         raise ValueError(
             f"PSO: population must be >= 2 and generations >= 1, got {population}, {generations}"
         )
-    z_first = jnp.asarray(z_first, jnp.result_type(float))
-    strategy = _strategy(population, int(z_first.shape[0]))
+    z_first = jnp.atleast_2d(jnp.asarray(z_first, jnp.result_type(float)))[:population]
+    strategy = _strategy(population, int(z_first.shape[-1]))
     params = _params(strategy, settings)
     k_init, k_run = jax.random.split(key)
     state = _init(k_init, z_first, strategy, params, fitness_fn, args)
@@ -222,6 +222,7 @@ def tune(
     devices=None,
     polish_steps: int = 0,
     polish_lr: float = 0.02,
+    seeds: tuple[AbstractController, ...] = (),
     progress: Callable[[int, float], None] | None = None,
 ) -> TuneResult:
     """Tune ``controller``'s gains on ``problem`` with PSO (then optionally polish).
@@ -238,6 +239,8 @@ def tune(
     - ``devices``: devices to shard the swarm over (default: all local devices).
     - ``polish_steps``: Adam steps on ``jax.grad`` of J from the PSO best (same unit-cube
       parameters and bounds); the polished gains are kept only if J drops.
+    - ``seeds``: more controllers of the same structure whose gains seed particles
+      (for instance the gains a parent structure was tuned to).
     - ``progress``: ``progress(generations_done, best_J)`` after each chunk.
 
     Returns a :class:`TuneResult` with the all-time best controller and the J history.
@@ -255,7 +258,7 @@ def tune(
     swarm = minimize(
         _controller_fitness,
         (space, controller, problem, mesh),
-        space.encode(controller),
+        jnp.stack([space.encode(c) for c in (controller, *seeds)]),
         key=key,
         population=population,
         generations=generations,

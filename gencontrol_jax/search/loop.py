@@ -1,0 +1,489 @@
+"""The bi-level design loop: propose -> check -> tune -> evaluate -> diagnose -> repeat.
+
+:func:`design` starts a run in a run folder, :func:`resume` continues one. Every step
+is appended to the run's event log as it happens; the per-attempt PRNG key is
+``fold_in(seed, attempt_id)`` and the policies are deterministic given the history
+(the LLM policy through its request cache), so a resumed run reaches the same result
+as an uninterrupted one without repeating finished attempts.
+"""
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from ..controllers import TEMPLATES, template_source
+from ..integrators import RK4, Diffrax
+from ..objective import Objective
+from ..plants import BoostAveraged, BoostSwitched
+from ..scenario import nominal_values
+from ..tuning import Problem, evaluate, tune
+from ..tuning.space import ParameterSpace
+from .diagnosis import diagnose
+from .history import Attempt, Candidate, History
+from .policies import AbstractPolicy, DesignContext, RulePolicy
+from .sandbox import load_controller_class, smoke_test
+from .store import RunStore
+
+
+@dataclass(frozen=True)
+class DesignSettings:
+    """Budgets and tuning sizes of a design run (every field has a sensible default)."""
+
+    start: str = "smc"  # a template name, or controller source code
+    population: int = 32
+    generations: int = 20
+    polish_steps: int = 0
+    max_attempts: int = 8
+    extra_rounds: int = 2  # keep improving this many rounds after the spec is met
+    patience: int = 3  # stop after this many rounds without a better J
+    wall_time: float | None = None  # seconds
+    max_tokens: int | None = None
+    max_cost_usd: float | None = None
+    sandbox_timeout: float = 120.0
+    sandbox_memory_mb: int = 3000
+    verify: bool = True
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("population", "generations", "max_attempts"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DesignSettings: {name} must be >= 1, got {getattr(self, name)}")
+        if self.extra_rounds < 0 or self.patience < 1:
+            raise ValueError("DesignSettings: extra_rounds must be >= 0 and patience >= 1")
+
+
+@dataclass
+class DesignResult:
+    run_dir: Path
+    history: History
+    best: Attempt | None
+    controller: object | None
+    stop_reason: str
+    verification: dict = field(default_factory=dict)
+    usage: dict = field(default_factory=dict)
+
+    @property
+    def lineage(self) -> list[Attempt]:
+        """The chain of attempts that led to the best one (oldest first)."""
+        by_id = {a.id: a for a in self.history.attempts}
+        chain, a = [], self.best
+        while a is not None:
+            chain.append(a)
+            a = by_id.get(a.candidate.parent) if a.candidate.parent is not None else None
+        return chain[::-1]
+
+
+def context_of(nominal_problem: Problem, nominal: dict, objective: Objective) -> DesignContext:
+    plant, scenario = nominal_problem.member(0)
+    from ..simulate import initial_state
+
+    r0, w0 = scenario.signals(0)
+    meas = plant.measure(initial_state(plant, scenario), w0)
+    steps = ", ".join(
+        f"{name} "
+        + " -> ".join(f"{float(v):g}" for v in np.atleast_1d(s.values))
+        + f" at t = {', '.join(f'{k * scenario.control_period:g}' for k in s.steps)} s"
+        for name, s in scenario.exogenous.items()
+    )
+    spec = objective.spec
+    spec_text = "; ".join(
+        [
+            f"{k.replace('_', ' ')} < {v:.3g}"
+            + (
+                " of the reference"
+                if k in ("overshoot", "steady_state_error", "undershoot")
+                else ""
+            )
+            for k, v in spec.limits().items()
+        ]
+    ) + (
+        "; robust over the uncertainty batch; J = weighted sum of overshoot, undershoot, "
+        "steady-state error, settling time, ITAE and chattering (lower is better)"
+    )
+    return DesignContext(
+        plant_description=plant.describe(),
+        plant_class=type(plant).__name__,
+        measurements=tuple(k for k in meas if k != "y"),
+        input_name=plant.input_name,
+        input_bounds=tuple(float(b) for b in plant.input_bounds()),
+        control_period=scenario.control_period,
+        scenario_description=f"{scenario.t_end:g} s, reference {float(r0):g}; {steps}",
+        nominal=nominal,
+        spec_text=spec_text,
+        templates=tuple(TEMPLATES),
+    )
+
+
+def _start_candidate(start: str) -> Candidate:
+    if start in TEMPLATES:
+        return Candidate(
+            template_source(start), f"start from the {start} template", "start", None, "start"
+        )
+    return Candidate(start, "start from the user's controller", "start", None, "start")
+
+
+def _expanded_names(space: ParameterSpace, controller) -> tuple[str, ...]:
+    out = []
+    for n in space.names:
+        size = int(np.size(getattr(controller, n)))
+        out += [n] if size == 1 else [f"{n}[{i}]" for i in range(size)]
+    return tuple(out)
+
+
+class _Runner:
+    def __init__(self, store: RunStore, policy: AbstractPolicy, progress: Callable | None):
+        self.store = store
+        self.config = store.config
+        self.settings = DesignSettings(**self.config["settings"])
+        probs = store.problem()
+        self.nominal_problem, self.batch_problem = probs["nominal"], probs["batch"]
+        self.tune_problem = self.batch_problem or self.nominal_problem
+        self.nominal = self.config["nominal"]
+        self.policy = policy
+        self.progress = progress or (lambda e: None)
+        self.context = context_of(
+            self.nominal_problem, self.nominal, self.nominal_problem.objective
+        )
+        self.history = History()
+        self.cache = {}  # (round, source) -> Attempt, from an interrupted previous session
+        self.rounds_done = 0
+        self.elapsed_before = 0.0
+
+    def emit(self, type_, **data):
+        event = self.store.append(type_, **data)
+        self.progress(event)
+        return event
+
+    def replay(self):
+        """Rebuild the history of finished rounds from the event log."""
+        done = {e["round"]: e for e in self.store.events("round_done")}
+        for e in self.store.events("attempt"):
+            a = Attempt.from_dict(e["attempt"])
+            if a.round in done:
+                self.history.attempts.append(a)
+            else:
+                self.cache[(a.round, a.candidate.source)] = a
+        self.rounds_done = len(done)
+        self.elapsed_before = max([d.get("elapsed", 0.0) for d in done.values()] or [0.0])
+        if self.rounds_done:
+            self.emit("resumed", rounds_done=self.rounds_done, attempts=len(self.history.attempts))
+
+    def attempt(self, cand: Candidate, round_: int) -> Attempt:
+        aid = len(self.history.attempts)
+        cached = self.cache.get((round_, cand.source))
+        if cached is not None and cached.id == aid:
+            self.emit("attempt_reused", id=aid)
+            return cached
+        self.emit("proposal", id=aid, round=round_, candidate=cand.to_dict())
+        if cand.reply_error:
+            return Attempt(aid, round_, cand, failure=f"reply: {cand.reply_error}")
+        plant, scenario = self.nominal_problem.member(0)
+        check = smoke_test(
+            cand.source,
+            plant,
+            scenario,
+            self.nominal,
+            timeout=self.settings.sandbox_timeout,
+            memory_mb=self.settings.sandbox_memory_mb,
+        )
+        self.emit(
+            "check", id=aid, ok=check.ok, stage=check.stage, reason=check.reason, info=check.info
+        )
+        if not check.ok:
+            return Attempt(
+                aid,
+                round_,
+                cand,
+                class_name=check.class_name,
+                failure=f"check ({check.stage}): {check.reason}",
+            )
+        try:
+            cls = load_controller_class(cand.source)
+            template = cls.default(self.nominal)
+            key = jax.random.fold_in(jax.random.key(self.settings.seed), aid)
+            res = tune(
+                template,
+                self.tune_problem,
+                key=key,
+                seeds=self.inherited(template, cand),
+                population=self.settings.population,
+                generations=self.settings.generations,
+                polish_steps=self.settings.polish_steps,
+                progress=lambda g, j: self.progress(
+                    {
+                        "type": "generation",
+                        "id": aid,
+                        "generation": g,
+                        "best": j,
+                        "of": self.settings.generations,
+                    }
+                ),
+            )
+            ev_nom = evaluate(self.nominal_problem, res.controller)
+            ev_batch = evaluate(self.batch_problem, res.controller) if self.batch_problem else None
+        except Exception as e:  # untrusted structure: record, go on
+            msg = str(e).strip().splitlines()
+            return Attempt(
+                aid,
+                round_,
+                cand,
+                class_name=check.class_name,
+                failure=f"tuning failed: {type(e).__name__}: {msg[0] if msg else ''}",
+            )
+        space = ParameterSpace.of(template)
+        diag = diagnose(
+            ev_nom, ev_batch, gains_unit=res.unit_point, gain_names=_expanded_names(space, template)
+        )
+        summary = {
+            "nominal": ev_nom.metrics.summary(),
+            "nominal_J": ev_nom.cost,
+            "batch": ev_batch.metrics.summary() if ev_batch else None,
+            "batch_J": ev_batch.cost if ev_batch else None,
+            "terms": ev_batch.terms if ev_batch else ev_nom.terms,
+            "tune_s": res.wall_time,
+            "evaluations": res.evaluations,
+            "best_history": res.best_history.tolist(),
+            "polish_gain": res.polish.gain if res.polish else None,
+        }
+        self.emit(
+            "tuned",
+            id=aid,
+            cost=res.cost,
+            gains=res.gains,
+            best_history=res.best_history.tolist(),
+            tune_s=res.wall_time,
+        )
+        return Attempt(
+            aid,
+            round_,
+            cand,
+            class_name=cls.__name__,
+            ok=True,
+            cost=res.cost,
+            gains=res.gains,
+            unit_point=tuple(float(z) for z in res.unit_point),
+            diagnosis=diag,
+            summary=summary,
+        )
+
+    def inherited(self, template, cand: Candidate) -> tuple:
+        """The template with the gains its parent was tuned to, where the names match."""
+        parent = next((a for a in self.history.attempts if a.id == cand.parent and a.ok), None)
+        if parent is None:
+            return ()
+        shared = {n: v for n, v in parent.gains.items() if n in template.bounds()}
+        if not shared:
+            return ()
+        import equinox as eqx
+        import jax.numpy as jnp
+
+        bounds = template.bounds()
+        values = [
+            jnp.clip(
+                jnp.asarray(shared[n], getattr(template, n).dtype), bounds[n].low, bounds[n].high
+            )
+            for n in shared
+        ]
+        seeded = eqx.tree_at(lambda c: [getattr(c, n) for n in shared], template, values)
+        return (seeded,)
+
+    def controller_of(self, a: Attempt):
+        cls = load_controller_class(a.candidate.source)
+        template = cls.default(self.nominal)
+        space = ParameterSpace.of(template)
+        return space.decode(np.asarray(a.unit_point, dtype=float), template)
+
+    def run(self) -> DesignResult:
+        s = self.settings
+        t0 = time.monotonic()
+        stop = ""
+        best_cost, stale, passed_rounds = math.inf, 0, 0
+        for a in self.history.successful:
+            best_cost = min(best_cost, a.cost)
+        # recompute the counters of the replayed rounds
+        for r in range(self.rounds_done):
+            round_best = min(
+                [a.cost for a in self.history.successful if a.round == r] or [math.inf]
+            )
+            stale = (
+                0
+                if round_best
+                <= min([a.cost for a in self.history.successful if a.round <= r] or [math.inf])
+                else stale + 1
+            )
+            best = min(
+                [a for a in self.history.successful if a.round <= r],
+                default=None,
+                key=lambda a: a.cost,
+            )
+            passed_rounds = passed_rounds + 1 if best and best.diagnosis.passed else 0
+        round_ = self.rounds_done
+        while True:
+            elapsed = self.elapsed_before + time.monotonic() - t0
+            usage = self.policy.usage()
+            best = self.history.best
+            if best is not None and best.diagnosis.passed and passed_rounds > s.extra_rounds:
+                stop = "spec met"
+            elif len(self.history.attempts) >= s.max_attempts:
+                stop = f"attempt budget ({s.max_attempts}) used"
+            elif s.wall_time is not None and elapsed >= s.wall_time:
+                stop = f"wall-time budget ({s.wall_time:g} s) used"
+            elif (
+                s.max_tokens is not None
+                and usage["prompt_tokens"] + usage["completion_tokens"] >= s.max_tokens
+            ):
+                stop = f"token budget ({s.max_tokens}) used"
+            elif s.max_cost_usd is not None and usage["cost_usd"] >= s.max_cost_usd:
+                stop = f"cost budget (${s.max_cost_usd:g}) used"
+            elif stale >= s.patience:
+                stop = f"no improvement for {s.patience} rounds"
+            if stop:
+                break
+            if round_ == 0:
+                cands = [_start_candidate(s.start)]
+            else:
+                cands = self.policy.propose(self.history, self.context)
+                self.emit(
+                    "policy", round=round_, n_candidates=len(cands), usage=self.policy.usage()
+                )
+                if not cands:
+                    stop = "the policy has no further move"
+                    break
+            improved = False
+            for cand in cands[: max(1, s.max_attempts - len(self.history.attempts))]:
+                a = self.attempt(cand, round_)
+                self.history.attempts.append(a)
+                self.emit("attempt", attempt=a.to_dict())
+                if a.ok and a.cost < best_cost:
+                    best_cost, improved = a.cost, True
+                    self.store.save_best(
+                        a.candidate.source,
+                        self.controller_of(a),
+                        {
+                            "id": a.id,
+                            "class": a.class_name,
+                            "cost": a.cost,
+                            "gains": a.gains,
+                            "summary": a.summary,
+                            "diagnosis": a.diagnosis.to_dict(),
+                        },
+                    )
+            stale = 0 if improved else stale + 1
+            best = self.history.best
+            passed_rounds = passed_rounds + 1 if best and best.diagnosis.passed else 0
+            self.emit(
+                "round_done",
+                round=round_,
+                best_id=best.id if best else None,
+                best_cost=best.cost if best else None,
+                elapsed=self.elapsed_before + time.monotonic() - t0,
+            )
+            round_ += 1
+        best = self.history.best
+        controller = self.controller_of(best) if best else None
+        verification = self.verify(controller) if (best and s.verify) else {}
+        self.emit(
+            "finished",
+            stop_reason=stop,
+            best_id=best.id if best else None,
+            best_cost=best.cost if best else None,
+            verification=verification,
+            usage=self.policy.usage(),
+            lineage=[
+                a.id for a in DesignResult(self.store.root, self.history, best, None, stop).lineage
+            ],
+        )
+        return DesignResult(
+            self.store.root, self.history, best, controller, stop, verification, self.policy.usage()
+        )
+
+    def verify(self, controller) -> dict:
+        """Finalist checks: the switched (PWM) model and a tight diffrax reference solve."""
+        out = {}
+        problem = self.nominal_problem
+        plants = problem.plants
+        if isinstance(plants, BoostAveraged):
+            fields = {f.name: getattr(plants, f.name) for f in dataclasses.fields(plants)}
+            switched = BoostSwitched(**fields)
+            ev = evaluate(problem.replace(plants=switched, integrator=RK4(substeps=2)), controller)
+            out["switched"] = {"J": ev.cost, "passed": ev.passed, "summary": ev.metrics.summary()}
+        ev = evaluate(problem.replace(integrator=Diffrax(rtol=1e-6, atol=1e-6)), controller)
+        out["reference_solver"] = {
+            "J": ev.cost,
+            "passed": ev.passed,
+            "summary": ev.metrics.summary(),
+        }
+        self.emit("verification", **out)
+        return out
+
+
+def design(
+    plant,
+    scenario,
+    *,
+    run_dir: Path | str,
+    policy: AbstractPolicy | None = None,
+    objective: Objective | None = None,
+    batch=None,
+    settings: DesignSettings = DesignSettings(),
+    progress: Callable[[dict], None] | None = None,
+    extra_config: dict | None = None,
+) -> DesignResult:
+    """Run the bi-level design loop on ``(plant, scenario)``.
+
+    **Arguments:**
+
+    - ``plant``, ``scenario``: the nominal case.
+    - ``run_dir``: the run folder (created; must not hold a run already).
+    - ``policy``: :class:`RulePolicy` (default, offline) or an ``LLMPolicy``.
+    - ``objective``: spec + weights (default: the paper's spec).
+    - ``batch``: ``(plants, scenarios)`` from ``uncertainty_batch`` to tune and check on
+      (the nominal case is always checked too).
+    - ``settings``: :class:`DesignSettings` (budgets, swarm size, seed, start).
+    - ``progress``: called with every event (dict) as it happens.
+
+    Example::
+
+        plant, scenario = gc.paper_case()
+        result = design(plant, scenario, run_dir="runs/paper", batch=gc.uncertainty_batch(
+            plant, scenario, {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2}))
+        result.best.class_name, result.best.diagnosis.passed
+    """
+    policy = policy or RulePolicy()
+    objective = objective or Objective()
+    nominal_problem = Problem.build(plant, scenario, objective=objective)
+    batch_problem = Problem.build(*batch, objective=objective) if batch is not None else None
+    config = {
+        "settings": asdict(settings),
+        "policy": policy.name,
+        "nominal": nominal_values(plant, scenario),
+        "plant": plant.describe(),
+        **(extra_config or {}),
+    }
+    store = RunStore.create(run_dir, config, {"nominal": nominal_problem, "batch": batch_problem})
+    runner = _Runner(store, policy, progress)
+    return runner.run()
+
+
+def resume(
+    run_dir: Path | str,
+    *,
+    policy: AbstractPolicy | None = None,
+    progress: Callable[[dict], None] | None = None,
+) -> DesignResult:
+    """Continue an interrupted run from its folder, reusing every finished attempt."""
+    store = RunStore(run_dir)
+    if not store.events_path.exists():
+        raise FileNotFoundError(f"{run_dir} holds no run (no events.jsonl)")
+    finished = store.events("finished")
+    runner = _Runner(store, policy or RulePolicy(), progress)
+    runner.replay()
+    if finished and runner.rounds_done:
+        runner.emit("resumed_finished_run")
+    return runner.run()

@@ -1,0 +1,203 @@
+"""Upper-level policies: ``propose(history, context) -> [Candidate]``.
+
+- :class:`RulePolicy`, the offline default: a knowledge-driven mapping from the
+  diagnosis of the current best structure to a structural move over the template
+  library; it emits source code, exactly like a language model, so its candidates
+  take the same path through the sandbox.
+- :class:`LLMPolicy` (``llm.py``): a language model through litellm.
+"""
+
+import abc
+import re
+from dataclasses import dataclass
+
+from ..controllers import TEMPLATES, template_source
+from .diagnosis import Diagnosis
+from .history import Attempt, Candidate, History
+
+
+@dataclass(frozen=True)
+class DesignContext:
+    """What a policy may know about the task (all host data, no JAX objects)."""
+
+    plant_description: str
+    plant_class: str
+    measurements: tuple[str, ...]
+    input_name: str
+    input_bounds: tuple[float, float]
+    control_period: float
+    scenario_description: str
+    nominal: dict
+    spec_text: str
+    templates: tuple[str, ...]
+
+
+class AbstractPolicy(abc.ABC):
+    name: str = "policy"
+
+    @abc.abstractmethod
+    def propose(self, history: History, context: DesignContext) -> list[Candidate]:
+        """Candidates for the next round (empty: no further move)."""
+
+    def usage(self) -> dict:
+        """Token and cost accounting so far (zero for offline policies)."""
+        return {"calls": 0, "prompt_tokens": 0, "completion_tokens": 0, "cost_usd": 0.0}
+
+
+# Structural moves: (template, the facts it answers, the families it applies to, why).
+FAMILY = {
+    "SMC": "smc",
+    "SMCBoundaryLayer": "smc",
+    "AdaptiveSMC": "smc",
+    "SuperTwisting": "smc",
+    "PIVoltage": "pi",
+    "PIDVoltage": "pi",
+    "CascadedPI": "cascade",
+    "OpenLoop": "open",
+}
+SMC_LADDER = ["smc", "smc_boundary_layer", "adaptive_smc", "super_twisting"]
+
+
+def _template_for(class_name: str) -> str | None:
+    return next((k for k, v in TEMPLATES.items() if v.__name__ == class_name), None)
+
+
+class RulePolicy(AbstractPolicy):
+    """Offline structural search driven by the diagnosis (no network, deterministic).
+
+    From the current best attempt it picks the first applicable move not tried yet:
+
+    1. ``unstable`` -> cascaded PI (inner current loop: the voltage path of a boost is
+       non-minimum phase);
+    2. ``chattering`` on a sign-switching law -> boundary layer ``sat(s / phi)``;
+    3. ``steady_state_error`` or ``mismatch_sensitive`` -> integral / adaptive action:
+       the adaptive SMC for the sliding-mode family, the cascaded PI otherwise;
+    4. the next rung of the sliding-mode ladder (boundary layer -> adaptive law ->
+       super-twisting), in the improvement rounds after the spec is met too;
+    5. ``gain_at_bound`` -> the same structure with the saturated gains' search range
+       widened tenfold (a source edit of its ``Bound``);
+    6. the classical cascaded PI.
+    """
+
+    name = "rules"
+
+    def propose(self, history: History, context: DesignContext) -> list[Candidate]:
+        best = history.best
+        if best is None:
+            return self._fallback(history)
+        tried = history.tried_sources()
+        for move, template, why in self._moves(best, context):
+            source = (
+                template
+                if template.lstrip().startswith(('"""', "import", "from"))
+                else (template_source(template))
+            )
+            if source not in tried:
+                return [
+                    Candidate(
+                        source=source, rationale=why, origin="rules", parent=best.id, move=move
+                    )
+                ]
+        return []
+
+    def _fallback(self, history: History) -> list[Candidate]:
+        tried = history.tried_sources()
+        for name in ("cascaded_pi", "smc_boundary_layer"):
+            src = template_source(name)
+            if src not in tried:
+                return [
+                    Candidate(
+                        src,
+                        f"no candidate has worked yet: fall back to the {name} template",
+                        "rules",
+                        None,
+                        "fallback",
+                    )
+                ]
+        return []
+
+    def _moves(self, best: Attempt, context: DesignContext):
+        d: Diagnosis = best.diagnosis
+        family = FAMILY.get(best.class_name, "other")
+        name = _template_for(best.class_name)
+        boost_like = all(m in context.measurements for m in ("v_out", "i_L", "v_in"))
+        if d.has("unstable") and boost_like:
+            yield (
+                "inner current loop",
+                "cascaded_pi",
+                f"{best.class_name} diverged ({d.fact('unstable').detail}); an inner "
+                "current loop with a PI voltage loop avoids the boost's right-half-plane zero",
+            )
+        if d.has("chattering") and best.class_name in ("SMC",):
+            f = d.fact("chattering")
+            yield (
+                "boundary layer",
+                "smc_boundary_layer",
+                f"chattering: {f.detail}; a boundary layer sat(s/phi) replaces sign(s) so the "
+                "law is linear inside |s| < phi",
+            )
+        if (d.has("steady_state_error") or d.has("mismatch_sensitive")) and boost_like:
+            f = d.fact("steady_state_error") or d.fact("mismatch_sensitive")
+            if family == "smc" and best.class_name != "AdaptiveSMC":
+                yield (
+                    "adaptive law",
+                    "adaptive_smc",
+                    f"{f.name}: {f.detail}; an adaptive load-current estimate (integral "
+                    "action) and an adaptive switching gain make the law robust to the load "
+                    "and parameter mismatch",
+                )
+            if family in ("pi", "open", "smc"):
+                yield (
+                    "integral current loop",
+                    "cascaded_pi",
+                    f"{f.name}: {f.detail}; a cascaded PI integrates the voltage error and "
+                    "closes a fast inner current loop",
+                )
+        if family == "smc" and boost_like and name in SMC_LADDER:
+            ess = d.specs.get("steady_state_error", {}).get("worst", 0.0)
+            for nxt in SMC_LADDER[SMC_LADDER.index(name) + 1 :]:
+                why = {
+                    "smc_boundary_layer": "chattering of the sign law",
+                    "adaptive_smc": (
+                        f"the remaining steady-state error ({ess:.2%}) and the "
+                        f"sensitivity to mismatch (J {d.cost:.3g} over the batch) "
+                        "of a fixed-gain surface without integral action"
+                    ),
+                    "super_twisting": "the reaching-law transients: a continuous second-order "
+                    "sliding mode",
+                }[nxt]
+                yield ("improve", nxt, f"spec {'met' if d.passed else 'not met'}; address {why}")
+        if d.has("gain_at_bound") and name is not None:
+            widened, names = _widen_bounds(best.candidate.source, best)
+            if names:
+                yield (
+                    "widen bounds",
+                    widened,
+                    f"tuned gains {', '.join(names)} sit at their search bounds; widen those "
+                    "ranges tenfold and retune the same structure",
+                )
+        if boost_like:
+            yield ("improve", "cascaded_pi", "try the classical average-current-mode cascade")
+
+
+_BOUND = re.compile(r'"(?P<name>\w+)":\s*Bound\((?P<lo>[-+0-9.eE]+),\s*(?P<hi>[-+0-9.eE]+)')
+
+
+def _widen_bounds(source: str, best: Attempt) -> tuple[str, list[str]]:
+    """Widen the Bound of every gain whose tuned unit coordinate is within 1 % of an end."""
+    names = []
+    units = dict(zip(best.gains, best.unit_point))
+
+    def edit(m):
+        name, lo, hi = m["name"], float(m["lo"]), float(m["hi"])
+        z = units.get(name)
+        if z is None or 0.01 <= z <= 0.99:
+            return m.group(0)
+        names.append(name)
+        if z > 0.99:
+            hi = hi * 10 if hi > 0 else hi + 10 * (hi - lo)
+        else:
+            lo = lo / 10 if lo > 0 else lo - 10 * (hi - lo)
+        return f'"{name}": Bound({lo:g}, {hi:g}'
+
+    return _BOUND.sub(edit, source), names
