@@ -26,6 +26,7 @@ from ..tuning import Problem, evaluate, tune
 from ..tuning.space import ParameterSpace
 from .diagnosis import diagnose
 from .history import Attempt, Candidate, History
+from .llm import LLMPolicy
 from .policies import AbstractPolicy, DesignContext, RulePolicy
 from .sandbox import load_controller_class, smoke_test
 from .store import RunStore
@@ -147,6 +148,8 @@ class _Runner:
         self.nominal = self.config["nominal"]
         self.policy = policy
         self.progress = progress or (lambda e: None)
+        if isinstance(policy, LLMPolicy):
+            policy.on_call = lambda rec: self.emit("llm_call", **rec)
         self.context = context_of(
             self.nominal_problem, self.nominal, self.nominal_problem.objective
         )

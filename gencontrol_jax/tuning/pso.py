@@ -174,7 +174,8 @@ def minimize(
     ``fitness_fn(population, args) -> (population,)`` scores a whole swarm in one call
     (a module-level function, so repeated runs hit the compile cache); ``args`` is a
     pytree (arrays dynamic, everything else static). ``z_first`` (``(d,)`` or ``(k, d)``)
-    seeds the first particles; the others are uniform. Positions are clipped into the cube after every ``ask``.
+    seeds the first particles; the others are uniform. Positions are clipped into the
+    cube after every ``ask``.
     Returns the all-time best point, its fitness and the per-generation history.
     """
     if population < 2 or generations < 1:

@@ -1,0 +1,171 @@
+"""Command line: ``gencontrol design | templates``.
+
+``gencontrol design`` runs the bi-level design loop on the paper's boost case,
+offline with the rule policy unless ``--llm MODEL`` is given, and writes a run folder
+that ``--resume`` continues. Bad input exits non-zero with one line naming the
+problem.
+"""
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+UNCERTAINTY = {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2}
+
+
+class Printer:
+    """Plain progress lines (one per event that matters)."""
+
+    def __init__(self, stream=sys.stdout):
+        self.stream, self.t0 = stream, time.monotonic()
+
+    def __call__(self, e: dict) -> None:
+        t = f"[{time.monotonic() - self.t0:6.1f} s]"
+        kind = e["type"]
+        if kind == "proposal":
+            c = e["candidate"]
+            self.say(
+                f"{t} attempt {e['id']} ({c['origin']}, {c['move'] or 'new'}): "
+                f"{c['rationale'][:160]}"
+            )
+        elif kind == "check" and not e["ok"]:
+            self.say(f"{t}   rejected at {e['stage']}: {e['reason']}")
+        elif kind == "tuned":
+            gains = ", ".join(
+                f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                for k, v in e["gains"].items()
+            )
+            self.say(f"{t}   tuned: J = {e['cost']:.4f}  [{gains}]  ({e['tune_s']:.1f} s)")
+        elif kind == "attempt":
+            a = e["attempt"]
+            if a["ok"]:
+                d = a["diagnosis"]
+                facts = ", ".join(f["name"] for f in d["facts"]) or "none"
+                self.say(
+                    f"{t}   {a['class_name']}: spec {'MET' if d['passed'] else 'not met'}"
+                    f"; findings: {facts}"
+                )
+            elif a["failure"].startswith("reply"):
+                self.say(f"{t}   rejected: {a['failure']}")
+        elif kind == "round_done" and e["best_cost"] is not None:
+            self.say(
+                f"{t} round {e['round']} done: best J = {e['best_cost']:.4f} "
+                f"(attempt {e['best_id']})"
+            )
+        elif kind == "verification":
+            for k, v in e.items():
+                if isinstance(v, dict) and "J" in v:
+                    self.say(
+                        f"{t} verified on {k.replace('_', ' ')}: J = {v['J']:.4f}, spec "
+                        f"{'met' if v['passed'] else 'NOT met'}"
+                    )
+        elif kind == "finished":
+            self.say(f"{t} finished: {e['stop_reason']}")
+        elif kind == "policy_error":
+            self.say(f"{t} policy error: {e['error']}")
+
+    def say(self, line: str) -> None:
+        print(line, file=self.stream, flush=True)
+
+
+def _policy(args):
+    from .search import RulePolicy
+
+    if not args.llm:
+        return RulePolicy()
+    from .search.llm import LLMPolicy
+
+    cache = Path(args.out or args.resume or ".") / "llm_cache"
+    return LLMPolicy(
+        args.llm, api_base=args.api_base, n_candidates=args.candidates, cache_dir=cache
+    )
+
+
+def cmd_design(args) -> int:
+    import gencontrol_jax as gc
+    from gencontrol_jax.search import DesignSettings, design, resume
+
+    printer = Printer()
+    if args.resume:
+        result = resume(args.resume, policy=_policy(args), progress=printer)
+    else:
+        out = Path(args.out or f"runs/design-{time.strftime('%Y%m%d-%H%M%S')}")
+        plant, scenario = gc.paper_case()
+        batch = gc.uncertainty_batch(plant, scenario, UNCERTAINTY) if not args.no_batch else None
+        settings = DesignSettings(
+            start=args.start,
+            population=args.population,
+            generations=args.generations,
+            max_attempts=args.max_attempts,
+            seed=args.seed,
+            wall_time=args.wall_time,
+        )
+        printer.say(f"design run in {out} (policy: {args.llm or 'offline rules'})")
+        result = design(
+            plant,
+            scenario,
+            run_dir=out,
+            policy=_policy(args),
+            batch=batch,
+            settings=settings,
+            progress=printer,
+        )
+    best = result.best
+    if best is None:
+        printer.say("no candidate could be tuned")
+        return 1
+    printer.say(
+        "lineage: " + " -> ".join(f"{a.class_name} (J {a.cost:.3f})" for a in result.lineage)
+    )
+    printer.say(
+        f"best: {best.class_name}, J = {best.cost:.4f}, spec "
+        f"{'met' if best.diagnosis.passed else 'NOT met'}; run folder {result.run_dir}"
+    )
+    return 0
+
+
+def cmd_templates(args) -> int:
+    from .controllers import TEMPLATES, template_source
+    from .search.llm import _first_line
+
+    for name, cls in TEMPLATES.items():
+        print(f"{name:20s} {cls.__name__:18s} {_first_line(template_source(name))}")
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="gencontrol", description="Autonomous controller design.")
+    sub = ap.add_subparsers(dest="command", required=True)
+    d = sub.add_parser("design", help="run the bi-level design loop on the paper's boost case")
+    d.add_argument("--llm", metavar="MODEL", help="litellm model string (default: offline rules)")
+    d.add_argument("--api-base", help="OpenAI-compatible server URL for --llm")
+    d.add_argument("--candidates", type=int, default=1, help="LLM candidates per round")
+    d.add_argument("--out", help="run folder (default runs/design-<time>)")
+    d.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--start", default="smc", help="template to start from (default smc)")
+    d.add_argument("--population", type=int, default=32)
+    d.add_argument("--generations", type=int, default=20)
+    d.add_argument("--max-attempts", type=int, default=8)
+    d.add_argument("--wall-time", type=float, default=None, help="seconds")
+    d.add_argument("--no-batch", action="store_true", help="tune on the nominal case only")
+    d.set_defaults(func=cmd_design)
+    t = sub.add_parser("templates", help="list the controller template library")
+    t.set_defaults(func=cmd_templates)
+    args = ap.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError, FileExistsError, ImportError) as e:
+        print(f"gencontrol: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(
+            "gencontrol: interrupted; the run folder is consistent, continue it with --resume",
+            file=sys.stderr,
+        )
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

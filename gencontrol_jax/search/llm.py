@@ -1,0 +1,345 @@
+"""The language-model policy, through litellm (any provider).
+
+Prompts live only in ``prompts/`` (``system.md``, ``propose.md``, ``modify.md``,
+``repair.md`` and ``guidance/*.md``), as ``string.Template`` files filled with the
+plant, spec, template library, current structure and gains, diagnosis and history.
+The reply's code is the fenced Python block that defines a class; a reply without
+one becomes a candidate that fails with that reason (and a repair prompt next).
+
+Provider errors are retried with exponential backoff; every request is cached on
+disk, keyed on its content, so a resumed run replays the same replies; tokens and
+cost are counted per call and per run.
+"""
+
+import hashlib
+import json
+import os
+import re
+import time
+from pathlib import Path
+from string import Template
+
+from ..controllers import TEMPLATES, template_source
+from .history import Candidate, History
+from .policies import AbstractPolicy, DesignContext
+
+PROMPTS = Path(os.environ.get("GENCONTROL_PROMPTS", Path(__file__).parents[2] / "prompts"))
+GUIDANCE = {  # diagnosis fact -> guidance snippet in prompts/guidance/
+    "steady_state_error": "steady_state_error",
+    "chattering": "chattering",
+    "overshoot": "overshoot",
+    "undershoot": "overshoot",
+    "slow_settling": "slow_response",
+    "saturated": "slow_response",
+    "mismatch_sensitive": "mismatch",
+    "unstable": "unstable",
+}
+_FENCE = re.compile(r"```(?:python|py)?[ \t]*\n(.*?)```", re.DOTALL)
+
+
+def prompt(name: str, **fields) -> str:
+    """Fill ``prompts/<name>.md`` (``$field`` placeholders)."""
+    path = PROMPTS / f"{name}.md"
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"prompt template {path} is missing") from None
+    return Template(text).substitute(**fields)
+
+
+def extract_code(reply: str) -> str | None:
+    """The fenced Python block defining a class (the last such block), else ``None``."""
+    blocks = [b.strip() for b in _FENCE.findall(reply or "")]
+    with_class = [b for b in blocks if re.search(r"^class \w+", b, re.MULTILINE)]
+    return with_class[-1] + "\n" if with_class else None
+
+
+def _litellm():
+    os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
+    try:
+        import litellm
+    except ImportError:
+        raise ImportError(
+            "the LLM policy needs litellm: pip install 'gencontrol_jax[llm]'"
+        ) from None
+    return litellm
+
+
+class LLMPolicy(AbstractPolicy):
+    """Proposals from a language model through ``litellm.completion``.
+
+    **Arguments:**
+
+    - ``model``: a litellm model string, e.g. ``"openai/gpt-4o"``,
+      ``"anthropic/claude-sonnet-4-5"``, ``"ollama/qwen2.5-coder"``; with ``api_base`` any
+      OpenAI-compatible server (``"openai/<name>"`` + ``api_base="http://host:port/v1"``).
+    - ``n_candidates``: candidates requested per round (one call each).
+    - ``timeout``, ``max_retries``, ``backoff``: per-call timeout (s), retries on provider
+      errors, first backoff delay (s, doubled each retry).
+    - ``cache_dir``: request cache folder (``None``: no cache).
+    - ``mock_response``: passed to litellm (offline tests and demos).
+    - ``api_key``: optional; otherwise the provider's usual environment variable.
+    """
+
+    def __init__(
+        self,
+        model: str,
+        *,
+        api_base: str | None = None,
+        api_key: str | None = None,
+        n_candidates: int = 1,
+        temperature: float = 0.7,
+        timeout: float = 120.0,
+        max_retries: int = 3,
+        backoff: float = 2.0,
+        cache_dir: Path | str | None = None,
+        mock_response=None,
+        max_history: int = 8,
+        on_call=None,
+    ):
+        if not model or ("/" not in model and not model.startswith(("gpt", "claude"))):
+            raise ValueError(
+                f"LLMPolicy: model {model!r} is not a litellm model string like "
+                "'openai/gpt-4o' or 'ollama/llama3'"
+            )
+        if n_candidates < 1 or max_retries < 0 or timeout <= 0:
+            raise ValueError("LLMPolicy: n_candidates >= 1, max_retries >= 0, timeout > 0")
+        self.model, self.api_base, self.api_key = model, api_base, api_key
+        self.n_candidates, self.temperature, self.timeout = n_candidates, temperature, timeout
+        self.max_retries, self.backoff = max_retries, backoff
+        self.cache_dir = Path(cache_dir) if cache_dir else None
+        self.mock_response, self.max_history, self.on_call = mock_response, max_history, on_call
+        self.name = f"llm:{model}"
+        self.calls: list[dict] = []
+
+    # -- prompts -------------------------------------------------------------------
+    def system_prompt(self, ctx: DesignContext) -> str:
+        nominal = ", ".join(f"{k} = {v:g}" for k, v in ctx.nominal.items())
+        return prompt(
+            "system",
+            plant=ctx.plant_description,
+            measurements=", ".join(ctx.measurements),
+            input_name=ctx.input_name,
+            input_min=f"{ctx.input_bounds[0]:g}",
+            input_max=f"{ctx.input_bounds[1]:g}",
+            control_period=f"{ctx.control_period:g}",
+            scenario=ctx.scenario_description,
+            nominal=nominal,
+            spec=ctx.spec_text,
+        )
+
+    def user_prompt(self, history: History, ctx: DesignContext) -> str:
+        last = history.last
+        if last is not None and not last.ok:
+            return prompt("repair", reason=last.failure, source=last.candidate.source.strip())
+        best = history.best
+        if best is None:
+            n = ctx.nominal
+            library = "\n".join(
+                f"- {name}: {_first_line(template_source(name))}" for name in TEMPLATES
+            )
+            return prompt(
+                "propose",
+                device=ctx.plant_class,
+                library=library,
+                objective=ctx.spec_text,
+                components=", ".join(
+                    f"{k} = {n[k]:g}" for k in n if k not in ("reference", "control_period")
+                ),
+                operating=f"reference = {n.get('reference', 0):g}",
+            )
+        d = best.diagnosis
+        guidance = "\n\n".join(
+            dict.fromkeys(
+                prompt(f"guidance/{GUIDANCE[f.name]}") for f in d.facts if f.name in GUIDANCE
+            )
+        )
+        rows = [
+            f"- #{a.id} {a.class_name or '?'}: "
+            + (
+                f"J = {a.cost:.4g}, spec {'met' if a.diagnosis.passed else 'not met'}"
+                if a.ok
+                else f"rejected ({a.failure[:120]})"
+            )
+            for a in history.attempts[-self.max_history :]
+        ]
+        gains = ", ".join(f"{k} = {v}" for k, v in best.gains.items())
+        return prompt(
+            "modify",
+            class_name=best.class_name,
+            cost=f"{best.cost:.4g}",
+            source=best.candidate.source.strip(),
+            gains=gains,
+            diagnosis=d.to_text(),
+            guidance=guidance or "",
+            history="\n".join(rows),
+        )
+
+    # -- calls ---------------------------------------------------------------------
+    def propose(self, history: History, context: DesignContext) -> list[Candidate]:
+        messages = [
+            {"role": "system", "content": self.system_prompt(context)},
+            {"role": "user", "content": self.user_prompt(history, context)},
+        ]
+        parent = history.best.id if history.best else None
+        last = history.last
+        if last is not None and not last.ok:
+            parent = last.candidate.parent
+        out = []
+        for i in range(self.n_candidates):
+            reply = self.complete(messages, index=i)
+            code = extract_code(reply["text"])
+            rationale = _explanation(reply["text"]) or "(no explanation)"
+            if code is None:
+                out.append(
+                    Candidate(
+                        "",
+                        rationale,
+                        self.name,
+                        parent,
+                        "llm",
+                        reply_error="the reply contained no Python code block defining a class",
+                    )
+                )
+            else:
+                out.append(Candidate(code, rationale, self.name, parent, "llm"))
+        return out
+
+    def complete(self, messages: list[dict], *, index: int = 0) -> dict:
+        request = {
+            "model": self.model,
+            "messages": messages,
+            "temperature": self.temperature,
+            "index": index,
+            "api_base": self.api_base,
+        }
+        key = hashlib.sha256(json.dumps(request, sort_keys=True).encode()).hexdigest()
+        cached = self._cache_get(key)
+        if cached is not None:
+            record = {**cached, "cached": True, "key": key}
+            self._record(record)
+            return record
+        litellm = _litellm()
+        delay, attempt = self.backoff, 0
+        while True:
+            t0 = time.perf_counter()
+            try:
+                kwargs = dict(
+                    model=self.model,
+                    messages=messages,
+                    temperature=self.temperature,
+                    timeout=self.timeout,
+                    api_base=self.api_base,
+                    api_key=self.api_key,
+                )
+                if self.mock_response is not None:
+                    kwargs["mock_response"] = self.mock_response
+                resp = litellm.completion(**{k: v for k, v in kwargs.items() if v is not None})
+                break
+            except Exception as e:  # provider errors: retry with backoff
+                if attempt >= self.max_retries or not _retryable(e, litellm):
+                    self._record(
+                        {
+                            "key": key,
+                            "error": f"{type(e).__name__}: {e}"[:500],
+                            "retries": attempt,
+                            "cached": False,
+                        }
+                    )
+                    raise LLMError(
+                        f"{self.model}: {type(e).__name__}: "
+                        f"{str(e).splitlines()[0] if str(e) else ''}"
+                    ) from e
+                attempt += 1
+                time.sleep(delay)
+                delay *= 2
+        text = resp.choices[0].message.content or ""
+        usage = getattr(resp, "usage", None)
+        prompt_tokens = int(getattr(usage, "prompt_tokens", 0) or 0)
+        completion_tokens = int(getattr(usage, "completion_tokens", 0) or 0)
+        try:
+            cost = float(litellm.completion_cost(completion_response=resp) or 0.0)
+        except Exception:  # unknown price (local model, mock): no cost
+            cost = 0.0
+        record = {
+            "key": key,
+            "text": text,
+            "prompt_tokens": prompt_tokens,
+            "completion_tokens": completion_tokens,
+            "cost_usd": cost,
+            "latency_s": time.perf_counter() - t0,
+            "retries": attempt,
+            "cached": False,
+            "messages": messages,
+        }
+        self._cache_put(key, record)
+        self._record(record)
+        return record
+
+    def _record(self, record: dict) -> None:
+        self.calls.append(record)
+        if self.on_call is not None:
+            self.on_call(record)
+
+    def usage(self) -> dict:
+        fresh = [c for c in self.calls if not c.get("cached") and "text" in c]
+        return {
+            "calls": len(self.calls),
+            "cached_calls": sum(c.get("cached", False) for c in self.calls),
+            "prompt_tokens": sum(c["prompt_tokens"] for c in fresh),
+            "completion_tokens": sum(c["completion_tokens"] for c in fresh),
+            "cost_usd": sum(c["cost_usd"] for c in fresh),
+        }
+
+    def _cache_get(self, key):
+        if self.cache_dir is None:
+            return None
+        path = self.cache_dir / f"{key}.json"
+        if path.exists():
+            try:
+                return json.loads(path.read_text())
+            except json.JSONDecodeError:
+                return None
+        return None
+
+    def _cache_put(self, key, record):
+        if self.cache_dir is None:
+            return
+        self.cache_dir.mkdir(parents=True, exist_ok=True)
+        tmp = self.cache_dir / f"{key}.json.tmp"
+        tmp.write_text(json.dumps(record))
+        tmp.replace(self.cache_dir / f"{key}.json")
+
+
+class LLMError(RuntimeError):
+    """A provider call failed after all retries."""
+
+
+def _retryable(e: Exception, litellm) -> bool:
+    names = (
+        "RateLimitError",
+        "APIConnectionError",
+        "Timeout",
+        "ServiceUnavailableError",
+        "InternalServerError",
+        "APIError",
+        "BadGatewayError",
+    )
+    types = tuple(t for t in (getattr(litellm, n, None) for n in names) if isinstance(t, type))
+    if isinstance(e, types):
+        return not isinstance(e, getattr(litellm, "AuthenticationError", ())) and not isinstance(
+            e, getattr(litellm, "BadRequestError", ())
+        )
+    return isinstance(e, TimeoutError | ConnectionError)
+
+
+def _first_line(source: str) -> str:
+    import ast
+
+    doc = ast.get_docstring(ast.parse(source)) or ""
+    return doc.strip().splitlines()[0] if doc.strip() else ""
+
+
+def _explanation(reply: str) -> str:
+    text = _FENCE.sub("", reply or "").strip()
+    return " ".join(text.split())[:600]
