@@ -62,6 +62,7 @@ def _litellm():
         raise ImportError(
             "the LLM policy needs litellm: pip install 'gencontrol_jax[llm]'"
         ) from None
+    litellm.suppress_debug_info = True
     return litellm
 
 
@@ -224,6 +225,8 @@ class LLMPolicy(AbstractPolicy):
         while True:
             t0 = time.perf_counter()
             try:
+                # max_retries / num_retries = 0: neither the provider SDK nor litellm may
+                # retry behind this backoff loop (it owns the retries and counts them)
                 kwargs = dict(
                     model=self.model,
                     messages=messages,
@@ -231,6 +234,8 @@ class LLMPolicy(AbstractPolicy):
                     timeout=self.timeout,
                     api_base=self.api_base,
                     api_key=self.api_key,
+                    max_retries=0,
+                    num_retries=0,
                 )
                 if self.mock_response is not None:
                     kwargs["mock_response"] = self.mock_response

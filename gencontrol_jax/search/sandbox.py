@@ -273,15 +273,18 @@ def smoke_test(
             )
         )
         env = {**os.environ, "GENCONTROL_HOST_DEVICES": "1", "JAX_PLATFORMS": "cpu"}
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "gencontrol_jax.search._child", str(job), str(out)],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            env=env,
-            start_new_session=True,
-        )
-        reason = _watch(proc, timeout, memory_mb)
-        stderr = proc.stderr.read().decode(errors="replace")[-2000:] if proc.stderr else ""
+        err_path = Path(tmp) / "stderr.txt"
+        with open(err_path, "wb") as err:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "gencontrol_jax.search._child", str(job), str(out)],
+                stdout=subprocess.DEVNULL,
+                stderr=err,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                start_new_session=True,
+            )
+            reason = _watch(proc, timeout, memory_mb)
+        stderr = err_path.read_text(errors="replace")[-2000:]
         if reason:
             return CheckResult(False, reason, "smoke", static.class_name)
         if not out.exists():

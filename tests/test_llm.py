@@ -1,0 +1,119 @@
+"""The LLM path end to end through litellm itself, offline.
+
+Two transports: litellm's ``mock_response`` and a small OpenAI-compatible server on
+127.0.0.1 (``tests/llm_server.py``) serving replies recorded under ``tests/llm_replies``.
+"""
+
+import json
+from pathlib import Path
+
+import pytest
+from llm_server import FakeOpenAI
+
+import gencontrol_jax as gc
+from gencontrol_jax.search import DesignSettings, History, design
+from gencontrol_jax.search.llm import LLMError, LLMPolicy, extract_code
+from gencontrol_jax.search.loop import context_of
+from gencontrol_jax.tuning import Problem
+
+REPLIES = Path(__file__).parent / "llm_replies"
+
+
+def reply(name):
+    return json.loads((REPLIES / f"{name}.json").read_text())["content"]
+
+
+@pytest.fixture
+def server():
+    s = FakeOpenAI()
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def context():
+    plant, sc = gc.paper_case()
+    return context_of(Problem.build(plant, sc), gc.nominal_values(plant, sc), gc.Objective())
+
+
+def test_code_extraction():
+    assert "class AdaptiveSMC" in extract_code(reply("good"))
+    assert extract_code(reply("no_code")) is None
+    assert extract_code("```python\nx = 1\n```") is None  # a block without a class
+
+
+def test_mock_response_good_structure(context, tmp_path):
+    policy = LLMPolicy("openai/gpt-4o", mock_response=reply("good"), cache_dir=tmp_path)
+    (cand,) = policy.propose(History(), context)
+    assert "class AdaptiveSMC(AbstractController)" in cand.source
+    assert "adaptive load-current estimate" in cand.rationale
+    assert cand.origin == "llm:openai/gpt-4o" and not cand.reply_error
+    u = policy.usage()
+    assert u["calls"] == 1 and u["prompt_tokens"] > 0 and u["completion_tokens"] > 0
+    # the request went through the prompt templates in prompts/
+    system = policy.calls[0]["messages"][0]["content"]
+    assert "BoostAveraged" in system and "AbstractController" in system
+
+
+def test_mock_response_provider_error_is_an_llm_error(context):
+    policy = LLMPolicy(
+        "openai/gpt-4o", mock_response=Exception("boom"), max_retries=1, backoff=0.01
+    )
+    with pytest.raises(LLMError):
+        policy.propose(History(), context)
+
+
+def test_server_error_then_success_is_retried(server, context, tmp_path):
+    server.queue += [503, "good"]
+    policy = LLMPolicy(
+        "openai/fake-model", api_base=server.url, api_key="test", backoff=0.01, cache_dir=tmp_path
+    )
+    (cand,) = policy.propose(History(), context)
+    assert "class AdaptiveSMC" in cand.source
+    assert len(server.requests) == 2
+    assert policy.calls[-1]["retries"] == 1
+    assert policy.usage()["prompt_tokens"] == 1200
+
+
+def test_cached_repeat_makes_no_request(server, context, tmp_path):
+    server.queue += ["good"]
+    kw = dict(api_base=server.url, api_key="test", cache_dir=tmp_path)
+    first = LLMPolicy("openai/fake-model", **kw).propose(History(), context)
+    again = LLMPolicy("openai/fake-model", **kw)
+    second = again.propose(History(), context)
+    assert len(server.requests) == 1
+    assert first[0].source == second[0].source
+    assert again.usage()["cached_calls"] == 1 and again.usage()["prompt_tokens"] == 0
+
+
+def test_design_loop_with_llm_replies(server, tmp_path):
+    """Rounds: start (SMC) -> a reply with no code -> (repair prompt) code that fails
+    to trace -> (repair prompt) a good structure. Every step is recorded; the run goes on."""
+    server.queue += ["no_code", "fails_to_trace", "good"]
+    plant, scenario = gc.paper_case()
+    policy = LLMPolicy(
+        "openai/fake-model", api_base=server.url, api_key="test", cache_dir=tmp_path / "cache"
+    )
+    settings = DesignSettings(
+        population=8,
+        generations=3,
+        max_attempts=4,
+        extra_rounds=5,
+        verify=False,
+        sandbox_timeout=120,
+    )
+    res = design(plant, scenario, run_dir=tmp_path / "run", policy=policy, settings=settings)
+    attempts = res.history.attempts
+    assert [a.ok for a in attempts] == [True, False, False, True], res.stop_reason
+    assert "no Python code block" in attempts[1].failure
+    assert attempts[2].failure.startswith("check (smoke)")
+    assert attempts[3].class_name == "AdaptiveSMC"
+    # the second and third requests were repair prompts quoting the failure
+    users = [r["body"]["messages"][1]["content"] for r in server.requests]
+    assert users[0].startswith("The current best controller")
+    assert "rejected before it could be tuned" in users[1] and "no Python code" in users[1]
+    assert "rejected before it could be tuned" in users[2]
+    events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    calls = [e for e in events if e["type"] == "llm_call"]
+    assert len(calls) == 3 and all(c["prompt_tokens"] == 1200 for c in calls)
+    assert res.usage["prompt_tokens"] == 3600
