@@ -1,0 +1,134 @@
+"""The design loop on the paper case: rule-policy evolution, run store, kill and resume."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+import gencontrol_jax as gc
+from gencontrol_jax.search import DesignSettings, design, load_best, resume
+
+UNCERTAINTY = {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2}
+
+
+def events(run_dir):
+    return [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def paper_run(tmp_path_factory, paper):
+    plant, scenario = paper
+    run_dir = tmp_path_factory.mktemp("design") / "paper"
+    res = design(
+        plant,
+        scenario,
+        run_dir=run_dir,
+        batch=gc.uncertainty_batch(plant, scenario, UNCERTAINTY),
+        settings=DesignSettings(population=32, generations=20),
+    )
+    return res
+
+
+def test_rule_policy_evolves_smc_to_adaptive(paper_run):
+    res = paper_run
+    lineage = res.lineage
+    names = [a.class_name for a in lineage]
+    assert names[0] == "SMC"
+    assert "SMCBoundaryLayer" in names
+    assert names.index("SMCBoundaryLayer") < len(names) - 1  # then something better
+    assert names[-1] in ("AdaptiveSMC", "SuperTwisting", "CascadedPI")
+    best = res.best
+    assert best.diagnosis.passed and best.diagnosis.nominal_passed
+    assert best.summary["nominal"]["overshoot"] < 0.05
+    assert best.summary["batch"]["overshoot"] < 0.05
+    assert best.summary["nominal"]["steady_state_error"] < 0.02
+    assert best.summary["batch"]["steady_state_error"] < 0.02
+    assert best.cost < res.history.attempts[0].cost
+    for step in lineage[1:]:
+        assert step.candidate.move and step.candidate.rationale
+    # the boundary layer answered the chattering diagnosis of the plain SMC
+    bl = next(a for a in lineage if a.class_name == "SMCBoundaryLayer")
+    assert "chattering" in bl.candidate.rationale
+    assert res.history.attempts[0].diagnosis.has("chattering")
+    assert res.verification["switched"]["passed"]
+
+
+def test_run_folder_records_everything_and_reloads(paper_run):
+    res = paper_run
+    evs = events(res.run_dir)
+    kinds = {e["type"] for e in evs}
+    assert {
+        "run_started",
+        "proposal",
+        "check",
+        "tuned",
+        "attempt",
+        "round_done",
+        "verification",
+        "finished",
+    } <= kinds
+    assert [e["seq"] for e in evs] == list(range(len(evs)))
+    tuned = [e for e in evs if e["type"] == "tuned"]
+    assert all(len(e["best_history"]) == 20 for e in tuned)
+    loaded = load_best(res.run_dir)
+    assert type(loaded).__name__ == res.best.class_name
+    for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(res.controller)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    summary = json.loads((res.run_dir / "best" / "summary.json").read_text())
+    assert summary["cost"] == pytest.approx(res.best.cost)
+    with pytest.raises(FileExistsError):
+        design(*gc.paper_case(), run_dir=res.run_dir)
+
+
+def test_killed_run_resumes_to_the_same_result(tmp_path, paper):
+    args = ["--population", "16", "--generations", "6", "--max-attempts", "3", "--seed", "3"]
+    killed = tmp_path / "killed"
+    env = {**os.environ}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gencontrol_jax.cli", "design", "--out", str(killed), *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + 300
+    try:
+        while time.monotonic() < deadline:
+            log = killed / "events.jsonl"
+            if log.exists() and any(
+                e["type"] == "proposal" and e["id"] == 1 for e in events(killed)
+            ):
+                break
+            assert proc.poll() is None, "the run ended before it could be killed"
+            time.sleep(0.2)
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    before = events(killed)
+    assert not any(e["type"] == "finished" for e in before)
+    resumed = resume(killed)
+    after = events(killed)
+    assert after[: len(before)] == before  # append-only: no line lost or rewritten
+    assert any(e["type"] == "resumed" for e in after)
+    assert sum(e["type"] == "tuned" and e["id"] == 0 for e in after) == 1  # not repeated
+
+    plant, scenario = paper
+    fresh = design(
+        plant,
+        scenario,
+        run_dir=tmp_path / "fresh",
+        batch=gc.uncertainty_batch(plant, scenario, UNCERTAINTY),
+        settings=DesignSettings(population=16, generations=6, max_attempts=3, seed=3),
+    )
+    assert [a.class_name for a in resumed.history.attempts] == [
+        a.class_name for a in fresh.history.attempts
+    ]
+    assert resumed.best.cost == pytest.approx(fresh.best.cost, rel=1e-6)
+    assert resumed.best.gains == pytest.approx(fresh.best.gains, rel=1e-6)
+    assert resumed.stop_reason == fresh.stop_reason
