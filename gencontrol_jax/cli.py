@@ -1,4 +1,4 @@
-"""Command line: ``gencontrol design | templates``.
+"""Command line: ``gencontrol design | report | templates``.
 
 ``gencontrol design`` runs the bi-level design loop on the paper's boost case,
 offline with the rule policy unless ``--llm MODEL`` is given, and writes a run folder
@@ -122,6 +122,18 @@ def cmd_design(args) -> int:
         f"best: {best.class_name}, J = {best.cost:.4f}, spec "
         f"{'met' if best.diagnosis.passed else 'NOT met'}; run folder {result.run_dir}"
     )
+    if not args.no_report:
+        from .report import build_report
+
+        printer.say(f"report: {build_report(result.run_dir)['html']}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .report import build_report
+
+    paths = build_report(args.run_dir)
+    print(f"wrote {paths['markdown']} and {paths['html']}")
     return 0
 
 
@@ -144,13 +156,19 @@ def main(argv=None) -> int:
     d.add_argument("--out", help="run folder (default runs/design-<time>)")
     d.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
     d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--start", default="smc", help="template to start from (default smc)")
+    d.add_argument(
+        "--start", default="smc", help="template name or a .py file with a controller (default smc)"
+    )
     d.add_argument("--population", type=int, default=32)
     d.add_argument("--generations", type=int, default=20)
     d.add_argument("--max-attempts", type=int, default=8)
     d.add_argument("--wall-time", type=float, default=None, help="seconds")
     d.add_argument("--no-batch", action="store_true", help="tune on the nominal case only")
+    d.add_argument("--no-report", action="store_true", help="skip the report at the end")
     d.set_defaults(func=cmd_design)
+    r = sub.add_parser("report", help="(re)build the Markdown + HTML report of a run folder")
+    r.add_argument("run_dir")
+    r.set_defaults(func=cmd_report)
     t = sub.add_parser("templates", help="list the controller template library")
     t.set_defaults(func=cmd_templates)
     args = ap.parse_args(argv)

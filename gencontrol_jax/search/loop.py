@@ -55,6 +55,11 @@ class DesignSettings:
         for name in ("population", "generations", "max_attempts"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DesignSettings: {name} must be >= 1, got {getattr(self, name)}")
+        if "\n" not in self.start and self.start not in TEMPLATES:
+            raise ValueError(
+                f"DesignSettings: start {self.start!r} is neither a template name "
+                f"({', '.join(TEMPLATES)}) nor controller source code"
+            )
         if self.extra_rounds < 0 or self.patience < 1:
             raise ValueError("DesignSettings: extra_rounds must be >= 0 and patience >= 1")
 

@@ -1,0 +1,327 @@
+"""Build ``report.md`` and a self-contained ``report.html`` from a run folder.
+
+Contents: the convergence of J over design attempts (the paper's figure), output
+voltage / inductor current / duty waveforms of the initial and the final controller
+through start-up and the load steps, the final controller's envelope over the
+uncertainty batch, the spec compliance table (nominal, batch, switched-model and
+reference-solver verification), the structure lineage with the reason for every
+step, the final controller's source and gains, and the policy, tokens, cost and wall
+time. Regenerate it from a run folder at any time: ``gencontrol report RUN``.
+"""
+
+import base64
+import html
+import io
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from ..search.history import Attempt
+from ..search.sandbox import load_controller_class
+from ..search.store import RunStore
+from ..tuning import evaluate
+from ..tuning.space import ParameterSpace
+
+
+def _controller(attempt: Attempt, nominal: dict):
+    cls = load_controller_class(attempt.candidate.source)
+    template = cls.default(nominal)
+    return ParameterSpace.of(template).decode(np.asarray(attempt.unit_point, float), template)
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _convergence(attempts: list[Attempt]) -> bytes:
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    ok = [a for a in attempts if a.ok]
+    ids = [a.id for a in ok]
+    costs = [a.cost for a in ok]
+    best = np.minimum.accumulate(costs) if costs else []
+    ax.semilogy(ids, costs, "o", color="0.6", label="J of each tuned attempt")
+    ax.semilogy(ids, best, "-", color="C0", lw=2, label="best J so far")
+    for a in ok:
+        ax.annotate(
+            a.class_name, (a.id, a.cost), textcoords="offset points", xytext=(4, 4), fontsize=7
+        )
+    for a in attempts:
+        if not a.ok:
+            ax.axvline(a.id, color="C3", alpha=0.3, lw=1)
+    ax.set_xlabel("design attempt")
+    ax.set_ylabel("J (lower is better)")
+    ax.set_title("Convergence of the objective over design iterations")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    return _png(fig)
+
+
+def _waveforms(problem, controllers: dict) -> bytes:
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for (label, ctrl), color in zip(controllers.items(), ("C3", "C0")):
+        traj = evaluate(problem, ctrl, record=True).trajectory
+        t = traj["time"][0]
+        axes[0].plot(t, traj["output"][0], color=color, lw=1, label=label)
+        axes[1].plot(t, traj["current"][0], color=color, lw=1, label=label)
+        axes[2].plot(t, traj["input"][0], color=color, lw=0.6, label=label)
+    axes[0].plot(t, traj["reference"][0], "k--", lw=0.8, label="reference")
+    axes[0].set_ylabel("output voltage (V)")
+    axes[1].set_ylabel("inductor current (A)")
+    axes[2].set_ylabel("duty")
+    axes[2].set_xlabel("time (s)")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize=8)
+    axes[0].set_title("Start-up and load steps: initial vs final controller (nominal)")
+    return _png(fig)
+
+
+def _envelope(problem, ctrl) -> bytes:
+    traj = evaluate(problem, ctrl, record=True).trajectory
+    t, y = traj["time"][0], traj["output"]
+    fig, ax = plt.subplots(figsize=(8, 3.4))
+    ax.fill_between(
+        t,
+        y.min(axis=0),
+        y.max(axis=0),
+        color="C0",
+        alpha=0.3,
+        label=f"envelope over {y.shape[0]} batch members",
+    )
+    ax.plot(t, y[0], color="C0", lw=1, label="nominal")
+    ax.plot(t, traj["reference"][0], "k--", lw=0.8, label="reference")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("output voltage (V)")
+    ax.set_title("Final controller over the uncertainty batch")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    return _png(fig)
+
+
+def _spec_rows(best: Attempt, spec, verification: dict) -> list[list[str]]:
+    rows = []
+    for name, limit in spec.limits().items():
+        key = name
+        cells = [name.replace("_", " "), f"< {limit:.3g}"]
+        for src in (
+            best.summary.get("nominal"),
+            best.summary.get("batch"),
+            (verification.get("switched") or {}).get("summary"),
+            (verification.get("reference_solver") or {}).get("summary"),
+        ):
+            if not src:
+                cells.append("-")
+                continue
+            v = src[key]
+            cells.append(f"{v:.4g} {'pass' if v < limit else 'FAIL'}")
+        rows.append(cells)
+    return rows
+
+
+def _md_table(head, rows) -> str:
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    out += ["| " + " | ".join(str(c).replace("|", "/") for c in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def build_report(run_dir: Path | str) -> dict:
+    """Write ``report.md``, ``report.html`` and the PNGs into ``RUN/report/``."""
+    store = RunStore(run_dir)
+    config = store.config
+    events = store.events()
+    attempts = [Attempt.from_dict(e["attempt"]) for e in events if e["type"] == "attempt"]
+    if not any(a.ok for a in attempts):
+        raise ValueError(f"{run_dir}: no tuned attempt to report on yet")
+    problems = store.problem()
+    nominal_problem, batch_problem = problems["nominal"], problems["batch"]
+    nominal = config["nominal"]
+    best = min((a for a in attempts if a.ok), key=lambda a: a.cost)
+    first = next(a for a in attempts if a.ok)
+    finished = next((e for e in reversed(events) if e["type"] == "finished"), None)
+    verification = next((e for e in reversed(events) if e["type"] == "verification"), {})
+    out = Path(run_dir) / "report"
+    out.mkdir(exist_ok=True)
+    images = {"convergence.png": _convergence(attempts)}
+    final_ctrl = _controller(best, nominal)
+    images["waveforms.png"] = _waveforms(
+        nominal_problem,
+        {
+            f"initial: {first.class_name}": _controller(first, nominal),
+            f"final: {best.class_name}": final_ctrl,
+        },
+    )
+    if batch_problem is not None:
+        images["envelope.png"] = _envelope(batch_problem, final_ctrl)
+    for name, data in images.items():
+        (out / name).write_bytes(data)
+
+    by_id = {a.id: a for a in attempts}
+    lineage, a = [], best
+    while a is not None:
+        lineage.append(a)
+        a = by_id.get(a.candidate.parent) if a.candidate.parent is not None else None
+    lineage.reverse()
+    calls = [e for e in events if e["type"] == "llm_call"]
+    fresh = [c for c in calls if not c.get("cached") and "text" in c]
+    wall = events[-1]["time"] - events[0]["time"]
+    usage = {
+        "calls": len(calls),
+        "prompt tokens": sum(c["prompt_tokens"] for c in fresh),
+        "completion tokens": sum(c["completion_tokens"] for c in fresh),
+        "cost (USD)": f"{sum(c['cost_usd'] for c in fresh):.4f}",
+    }
+    spec = nominal_problem.objective.spec
+    stop = finished["stop_reason"] if finished else "run not finished"
+    md = [
+        f"# Design report: {Path(run_dir).name}",
+        "",
+        f"Plant: {config['plant']}",
+        "",
+        f"Policy: **{config['policy']}**; stop: {stop}; "
+        f"wall time {wall:.0f} s; attempts {len(attempts)} "
+        f"({sum(a.ok for a in attempts)} tuned, {sum(not a.ok for a in attempts)} rejected).",
+        "",
+        "LLM usage: " + ", ".join(f"{k} {v}" for k, v in usage.items()),
+        "",
+        f"**Final controller: {best.class_name}, J = {best.cost:.4g}, spec "
+        f"{'met' if best.diagnosis.passed else 'NOT met'}.**",
+        "",
+        "## Convergence",
+        "",
+        "![convergence](convergence.png)",
+        "",
+        "## Waveforms",
+        "",
+        "![waveforms](waveforms.png)",
+        "",
+    ]
+    if "envelope.png" in images:
+        md += ["## Uncertainty batch", "", "![envelope](envelope.png)", ""]
+    md += [
+        "## Spec compliance (final controller)",
+        "",
+        _md_table(
+            ["metric", "limit", "nominal", "batch (worst)", "switched model", "reference solver"],
+            _spec_rows(best, spec, verification),
+        ),
+        "",
+        "## Lineage",
+        "",
+        _md_table(
+            ["attempt", "structure", "J", "move", "reason"],
+            [
+                [a.id, a.class_name, f"{a.cost:.4g}", a.candidate.move, a.candidate.rationale]
+                for a in lineage
+            ],
+        ),
+        "",
+        "## All attempts",
+        "",
+        _md_table(
+            ["attempt", "origin", "structure", "J", "spec", "result"],
+            [
+                [
+                    a.id,
+                    a.candidate.origin,
+                    a.class_name or "?",
+                    f"{a.cost:.4g}" if a.ok else "-",
+                    ("met" if a.diagnosis.passed else "not met") if a.ok else "-",
+                    "tuned" if a.ok else a.failure,
+                ]
+                for a in attempts
+            ],
+        ),
+        "",
+        "## Final controller",
+        "",
+        "Gains: " + ", ".join(f"`{k} = {v}`" for k, v in best.gains.items()),
+        "",
+        "Diagnosis:",
+        "",
+        "```",
+        best.diagnosis.to_text(),
+        "```",
+        "",
+        "```python",
+        best.candidate.source.rstrip(),
+        "```",
+        "",
+    ]
+    text = "\n".join(md)
+    (out / "report.md").write_text(text)
+    (out / "report.html").write_text(_html(text, images))
+    (out / "report.json").write_text(
+        json.dumps(
+            {"best": best.to_dict(), "usage": usage, "verification": verification}, default=str
+        )
+    )
+    return {
+        "markdown": out / "report.md",
+        "html": out / "report.html",
+        "images": [out / n for n in images],
+    }
+
+
+def _html(markdown: str, images: dict) -> str:
+    """A small Markdown subset to HTML with the PNGs inlined (no external files)."""
+    body, in_code, table = [], False, []
+
+    def flush_table():
+        if table:
+            rows = [r.strip("|").split("|") for r in table if not set(r) <= set("|-")]
+            head, *rest = rows
+            body.append(
+                "<table><tr>"
+                + "".join(f"<th>{html.escape(c.strip())}</th>" for c in head)
+                + "</tr>"
+                + "".join(
+                    "<tr>" + "".join(f"<td>{html.escape(c.strip())}</td>" for c in r) + "</tr>"
+                    for r in rest
+                )
+                + "</table>"
+            )
+            table.clear()
+
+    for line in markdown.splitlines():
+        if line.startswith("```"):
+            flush_table()
+            body.append("</pre>" if in_code else "<pre>")
+            in_code = not in_code
+        elif in_code:
+            body.append(html.escape(line))
+        elif line.startswith("|"):
+            table.append(line)
+            continue
+        else:
+            flush_table()
+            if line.startswith("!["):
+                name = line[line.index("(") + 1 : line.index(")")]
+                data = base64.b64encode(images[name]).decode()
+                body.append(f'<p><img alt="{name}" src="data:image/png;base64,{data}"></p>')
+            elif line.startswith("## "):
+                body.append(f"<h2>{html.escape(line[3:])}</h2>")
+            elif line.startswith("# "):
+                body.append(f"<h1>{html.escape(line[2:])}</h1>")
+            elif line.strip():
+                esc = html.escape(line)
+                esc = esc.replace("**", "<b>", 1).replace("**", "</b>", 1)
+                body.append(f"<p>{esc}</p>")
+    flush_table()
+    style = (
+        "body{font-family:sans-serif;max-width:1000px;margin:2em auto;}"
+        "table{border-collapse:collapse;font-size:90%}td,th{border:1px solid #ccc;"
+        "padding:3px 6px;vertical-align:top}pre{background:#f6f6f6;padding:8px;"
+        "overflow-x:auto}img{max-width:100%}"
+    )
+    return (
+        f"<!doctype html><html><head><meta charset='utf-8'><title>gencontrol report"
+        f"</title><style>{style}</style></head><body>{''.join(body)}</body></html>"
+    )

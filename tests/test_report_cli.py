@@ -1,0 +1,80 @@
+"""Report from a run folder, and the command line's behaviour for users."""
+
+import base64
+import re
+import subprocess
+import sys
+
+import pytest
+
+import gencontrol_jax as gc
+from gencontrol_jax.cli import main
+from gencontrol_jax.report import build_report
+from gencontrol_jax.search import DesignSettings, design
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory, paper):
+    plant, scenario = paper
+    run_dir = tmp_path_factory.mktemp("report") / "run"
+    design(
+        plant,
+        scenario,
+        run_dir=run_dir,
+        batch=gc.uncertainty_batch(plant, scenario, {"inductance": 0.3}),
+        settings=DesignSettings(population=8, generations=3, max_attempts=2, verify=True),
+    )
+    return run_dir
+
+
+def test_report_is_self_contained(small_run):
+    paths = build_report(small_run)
+    md = paths["markdown"].read_text()
+    for section in (
+        "## Convergence",
+        "## Waveforms",
+        "## Uncertainty batch",
+        "## Spec compliance",
+        "## Lineage",
+        "## Final controller",
+    ):
+        assert section in md
+    page = paths["html"].read_text()
+    images = re.findall(r'src="data:image/png;base64,([^"]+)"', page)
+    assert len(images) == 3
+    assert all(base64.b64decode(i)[:8] == b"\x89PNG\r\n\x1a\n" for i in images)
+    assert "<script" not in page and "http" not in page.split("<body>")[1][:2000]
+
+
+def test_cli_report_and_templates(small_run, capsys):
+    assert main(["report", str(small_run)]) == 0
+    assert "report.html" in capsys.readouterr().out
+    assert main(["templates"]) == 0
+    out = capsys.readouterr().out
+    assert "adaptive_smc" in out and "AdaptiveSMC" in out
+
+
+def test_cli_bad_input_is_one_line(tmp_path):
+    res = subprocess.run(
+        [sys.executable, "-m", "gencontrol_jax.cli", "report", str(tmp_path / "missing")],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 2
+    assert res.stderr.strip().count("\n") == 0 and "gencontrol: error:" in res.stderr
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gencontrol_jax.cli",
+            "design",
+            "--start",
+            "pid2",
+            "--out",
+            str(tmp_path / "x"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode != 0
+    assert "pid2" in res.stderr and "Traceback" not in res.stderr
