@@ -1,17 +1,16 @@
-"""Command line: ``gencontrol design | report | templates``.
+"""Command line: ``gencontrol design [CONFIG] | report RUN | templates``.
 
-``gencontrol design`` runs the bi-level design loop on the paper's boost case,
-offline with the rule policy unless ``--llm MODEL`` is given, and writes a run folder
-that ``--resume`` continues. Bad input exits non-zero with one line naming the
-problem.
+``gencontrol design`` runs the bi-level design loop on a TOML config (default: the
+paper's boost case, ``gencontrol_jax/configs/paper_case.toml``), offline with the rule
+policy unless ``--llm MODEL`` (or ``[llm] model``) is given, writes a run folder that
+``--resume`` continues, and builds its report. Bad input exits with status 2 and one
+line naming the problem.
 """
 
 import argparse
 import sys
 import time
 from pathlib import Path
-
-UNCERTAINTY = {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2}
 
 
 class Printer:
@@ -69,47 +68,62 @@ class Printer:
         print(line, file=self.stream, flush=True)
 
 
-def _policy(args):
+def _policy(args, llm: dict):
     from .search import RulePolicy
 
-    if not args.llm:
+    model = args.llm or llm.get("model")
+    if not model:
         return RulePolicy()
     from .search.llm import LLMPolicy
 
     cache = Path(args.out or args.resume or ".") / "llm_cache"
-    return LLMPolicy(
-        args.llm, api_base=args.api_base, n_candidates=args.candidates, cache_dir=cache
-    )
+    opts = {
+        k: v
+        for k, v in llm.items()
+        if k in ("api_base", "n_candidates", "temperature", "timeout", "max_retries")
+    }
+    if args.api_base:
+        opts["api_base"] = args.api_base
+    if args.candidates:
+        opts["n_candidates"] = args.candidates
+    return LLMPolicy(model, cache_dir=cache, **opts)
 
 
 def cmd_design(args) -> int:
-    import gencontrol_jax as gc
-    from gencontrol_jax.search import DesignSettings, design, resume
+    from .config import load_config
+    from .search import DesignSettings, design, resume
 
     printer = Printer()
     if args.resume:
-        result = resume(args.resume, policy=_policy(args), progress=printer)
+        result = resume(args.resume, policy=_policy(args, {}), progress=printer)
     else:
+        cfg = load_config(args.config)
         out = Path(args.out or f"runs/design-{time.strftime('%Y%m%d-%H%M%S')}")
-        plant, scenario = gc.paper_case()
-        batch = gc.uncertainty_batch(plant, scenario, UNCERTAINTY) if not args.no_batch else None
-        settings = DesignSettings(
-            start=args.start,
-            population=args.population,
-            generations=args.generations,
-            max_attempts=args.max_attempts,
-            seed=args.seed,
-            wall_time=args.wall_time,
+        d = dict(cfg.design)
+        for key in ("start", "population", "generations", "max_attempts", "seed", "wall_time"):
+            if getattr(args, key) is not None:
+                d[key] = getattr(args, key)
+        if isinstance(d.get("start"), str) and d["start"].endswith(".py"):
+            d["start"] = Path(d["start"]).read_text()
+        for key in ("max_tokens", "max_cost_usd"):
+            if key in cfg.llm:
+                d[key] = cfg.llm[key]
+        settings = DesignSettings(**d)
+        batch = None if args.no_batch else cfg.batch
+        policy = _policy(args, cfg.llm)
+        printer.say(
+            f"design run in {out} (config: {args.config or 'paper case'}; policy: {policy.name})"
         )
-        printer.say(f"design run in {out} (policy: {args.llm or 'offline rules'})")
         result = design(
-            plant,
-            scenario,
+            cfg.plant,
+            cfg.scenario,
             run_dir=out,
-            policy=_policy(args),
+            policy=policy,
             batch=batch,
+            objective=cfg.objective,
             settings=settings,
             progress=printer,
+            extra_config={"config": cfg.raw},
         )
     best = result.best
     if best is None:
@@ -149,19 +163,20 @@ def cmd_templates(args) -> int:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="gencontrol", description="Autonomous controller design.")
     sub = ap.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("design", help="run the bi-level design loop on the paper's boost case")
+    d = sub.add_parser("design", help="run the bi-level design loop (default: the paper case)")
+    d.add_argument("config", nargs="?", help="TOML config (default: the paper's boost case)")
     d.add_argument("--llm", metavar="MODEL", help="litellm model string (default: offline rules)")
     d.add_argument("--api-base", help="OpenAI-compatible server URL for --llm")
-    d.add_argument("--candidates", type=int, default=1, help="LLM candidates per round")
+    d.add_argument("--candidates", type=int, default=None, help="LLM candidates per round")
     d.add_argument("--out", help="run folder (default runs/design-<time>)")
     d.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--seed", type=int, default=None)
     d.add_argument(
-        "--start", default="smc", help="template name or a .py file with a controller (default smc)"
+        "--start", default=None, help="template name or a .py file with a controller (default smc)"
     )
-    d.add_argument("--population", type=int, default=32)
-    d.add_argument("--generations", type=int, default=20)
-    d.add_argument("--max-attempts", type=int, default=8)
+    d.add_argument("--population", type=int, default=None)
+    d.add_argument("--generations", type=int, default=None)
+    d.add_argument("--max-attempts", type=int, default=None)
     d.add_argument("--wall-time", type=float, default=None, help="seconds")
     d.add_argument("--no-batch", action="store_true", help="tune on the nominal case only")
     d.add_argument("--no-report", action="store_true", help="skip the report at the end")

@@ -1,0 +1,74 @@
+"""TOML configs: the shipped paper case, defaults, and one-line errors naming the key."""
+
+import subprocess
+import sys
+import tomllib
+
+import pytest
+
+from gencontrol_jax.config import PAPER_CASE, ConfigError, build_config, load_config
+
+
+def test_paper_case_config_matches_the_builtin_case(paper):
+    cfg = load_config()
+    plant, scenario = paper
+    assert cfg.scenario.n_periods == scenario.n_periods
+    assert cfg.scenario.segment_starts == scenario.segment_starts
+    assert float(cfg.plant.capacitance) == pytest.approx(float(plant.capacitance))
+    assert cfg.batch[0].inductance.shape == (9,)
+    assert cfg.objective.spec.overshoot == 0.05
+    assert cfg.design["start"] == "smc"
+
+
+def test_every_option_has_a_default():
+    cfg = build_config({})
+    assert cfg.batch is None and cfg.scenario.t_end == pytest.approx(0.75)
+    assert cfg.objective.spec.steady_state_error == 0.02
+
+
+@pytest.mark.parametrize(
+    ("table", "key", "value", "message"),
+    [
+        ("plant", "capacitance", -1100e-6, "plant.capacitance must be > 0 F"),
+        ("plant", "inductanse", 1e-3, "unknown key plant.inductanse"),
+        ("spec", "overshoot", -0.05, "spec.overshoot must be > 0"),
+        ("spec", "rise_time", 0.01, "unknown key spec.rise_time"),
+        ("scenario", "reference", 40.0, "scenario.reference 40 V is not above the input voltage"),
+        ("design", "population", 0, "design.population must be >= 1"),
+        ("design", "generations", "many", "design.generations must be int"),
+        ("uncertainty", "inductance", 1.5, "uncertainty.inductance must be a relative"),
+        ("weights", "itae", -1.0, "weights.itae must be >= 0"),
+        ("llm", "modle", "openai/gpt-4o", "unknown key llm.modle"),
+    ],
+)
+def test_bad_values_name_the_key(table, key, value, message):
+    raw = tomllib.loads(PAPER_CASE.read_text())
+    raw.setdefault(table, {})[key] = value
+    with pytest.raises(ConfigError, match=message):
+        build_config(raw)
+
+
+def test_unknown_table():
+    with pytest.raises(ConfigError, match=r"unknown table \[plnat\]"):
+        build_config({"plnat": {}})
+
+
+def test_cli_bad_config_exits_with_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(PAPER_CASE.read_text().replace("capacitance = 1100e-6", "capacitance = -1e-3"))
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gencontrol_jax.cli",
+            "design",
+            str(bad),
+            "--out",
+            str(tmp_path / "run"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 2
+    assert res.stderr.strip() == ("gencontrol: error: plant.capacitance must be > 0 F, got -0.001")
+    assert not (tmp_path / "run").exists()
