@@ -13,6 +13,7 @@ then scored on both problems. Prints a table of metrics against the spec
 import argparse
 import json
 import time
+import zlib
 from pathlib import Path
 
 import jax
@@ -37,7 +38,10 @@ def run(templates, population, generations, polish_steps, seed, progress=print):
     for name in templates:
         template = gc.get_template(name).default(nominal)
         for tuned_on, problem in probs.items():
-            key = jax.random.fold_in(jax.random.key(seed), hash((name, tuned_on)) % 2**31)
+            # crc32, not hash(): str hashes are salted per process (PYTHONHASHSEED)
+            key = jax.random.fold_in(
+                jax.random.key(seed), zlib.crc32(f"{name}/{tuned_on}".encode())
+            )
             res = tune(
                 template,
                 problem,
