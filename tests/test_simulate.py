@@ -1,0 +1,29 @@
+"""Simulator options: one-period computation delay, ZOH saturation, batched calls."""
+
+import numpy as np
+
+import gencontrol_jax as gc
+
+
+def test_one_period_delay_applies_the_previous_command(paper, nominal):
+    plant, scenario = paper
+    ctrl = gc.get_template("cascaded_pi").default(nominal)
+    now = gc.simulate(plant, ctrl, scenario, record=True).trajectory
+    late = gc.simulate(plant, ctrl, scenario, record=True, delay=True).trajectory
+    u_cmd = np.clip(np.asarray(late["command"]), 0.0, 0.95)
+    u = np.asarray(late["input"])
+    assert u[0] == 0.0  # nothing computed yet: the lower bound is held
+    np.testing.assert_allclose(u[1:], u_cmd[:-1], rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(now["input"]), np.clip(np.asarray(now["command"]), 0.0, 0.95), rtol=1e-6
+    )
+    assert not np.allclose(np.asarray(now["output"]), np.asarray(late["output"]))
+
+
+def test_commands_are_saturated_and_counted(paper, nominal):
+    plant, scenario = paper
+    res = gc.simulate(plant, gc.get_template("smc").default(nominal), scenario, record=True)
+    u, cmd = np.asarray(res.trajectory["input"]), np.asarray(res.trajectory["command"])
+    assert u.min() >= 0.0 and u.max() <= 0.95
+    outside = np.sum((cmd < 0.0) | (cmd > 0.95)) * scenario.control_period
+    assert float(res.metrics.saturation_time) == np.float32(outside)
