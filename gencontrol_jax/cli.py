@@ -1,4 +1,4 @@
-"""Command line: ``gencontrol design [CONFIG] | report RUN | templates``.
+"""Command line: ``gencontrol design | report | simulate | bench | templates``.
 
 ``gencontrol design`` runs the bi-level design loop on a TOML config (default: the
 paper's boost case, ``gencontrol_jax/configs/paper_case.toml``), offline with the rule
@@ -151,6 +151,76 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_simulate(args) -> int:
+    """One closed-loop run of a controller file (or template) on a config, with plots."""
+    import equinox as eqx
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from .config import load_config
+    from .controllers import TEMPLATES, get_template
+    from .scenario import nominal_values
+    from .search.sandbox import load_controller_class, smoke_test
+    from .simulate import simulate
+
+    cfg = load_config(args.config)
+    nominal = nominal_values(cfg.plant, cfg.scenario)
+    if args.controller in TEMPLATES:
+        ctrl = get_template(args.controller).default(nominal)
+    else:
+        path = Path(args.controller)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"controller {args.controller!r} is neither a template "
+                f"({', '.join(TEMPLATES)}) nor a file"
+            )
+        source = path.read_text()
+        check = smoke_test(source, cfg.plant, cfg.scenario, nominal)
+        if not check.ok:
+            raise ValueError(f"{path}: rejected by the sandbox: {check.reason}")
+        ctrl = load_controller_class(source).default(nominal)
+        gains = path.with_name("gains.eqx")
+        if gains.exists():
+            ctrl = eqx.tree_deserialise_leaves(gains, ctrl)
+    res = simulate(cfg.plant, ctrl, cfg.scenario, record=True)
+    spec = cfg.objective.spec.check(res.metrics)
+    for name, v in res.metrics.summary().items():
+        print(f"{name:20s} {v}")
+    print("spec: " + ", ".join(f"{k} {'pass' if c['passed'] else 'FAIL'}" for k, c in spec.items()))
+    traj = res.trajectory
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    t = np.asarray(traj["time"])
+    axes[0].plot(t, np.asarray(traj["output"]), lw=1, label="output")
+    axes[0].plot(t, np.asarray(traj["reference"]), "k--", lw=0.8, label="reference")
+    axes[1].plot(t, np.asarray(traj["current"]), lw=1)
+    axes[2].plot(t, np.asarray(traj["input"]), lw=0.6)
+    for ax, label in zip(axes, ("output", "current", cfg.plant.input_name)):
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize=8)
+    axes[2].set_xlabel("time (s)")
+    axes[0].set_title(f"{type(ctrl).__name__} on {type(cfg.plant).__name__}")
+    out = Path(args.plot)
+    fig.savefig(out, dpi=110, bbox_inches="tight")
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    """Run benchmarks/throughput.py from a source checkout."""
+    import runpy
+
+    script = Path(__file__).parents[1] / "benchmarks" / "throughput.py"
+    if not script.exists():
+        raise FileNotFoundError(f"{script} not found: bench runs from a source checkout")
+    sys.argv = [str(script), *args.rest]
+    runpy.run_path(str(script), run_name="__main__")
+    return 0
+
+
 def cmd_templates(args) -> int:
     from .controllers import TEMPLATES, template_source
     from .search.llm import _first_line
@@ -184,6 +254,18 @@ def main(argv=None) -> int:
     r = sub.add_parser("report", help="(re)build the Markdown + HTML report of a run folder")
     r.add_argument("run_dir")
     r.set_defaults(func=cmd_report)
+    m = sub.add_parser("simulate", help="one closed-loop run of a controller, with plots")
+    m.add_argument("config", nargs="?", help="TOML config (default: the paper case)")
+    m.add_argument(
+        "--controller",
+        required=True,
+        help="template name, or a controller .py file (gains.eqx beside it is loaded)",
+    )
+    m.add_argument("--plot", default="simulation.png", help="output PNG")
+    m.set_defaults(func=cmd_simulate)
+    b = sub.add_parser("bench", help="throughput benchmark (benchmarks/throughput.py)")
+    b.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for throughput.py")
+    b.set_defaults(func=cmd_bench)
     t = sub.add_parser("templates", help="list the controller template library")
     t.set_defaults(func=cmd_templates)
     args = ap.parse_args(argv)
