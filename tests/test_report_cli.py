@@ -82,8 +82,18 @@ def test_cli_bad_input_is_one_line(tmp_path):
 
 def test_cli_simulate_best_controller_of_a_run(small_run, tmp_path, capsys):
     png = tmp_path / "sim.png"
-    assert main(["simulate", "--controller", str(small_run / "best" / "controller.py"),
-                 "--plot", str(png)]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "--controller",
+                str(small_run / "best" / "controller.py"),
+                "--plot",
+                str(png),
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "overshoot" in out and "spec:" in out
     assert png.read_bytes()[:4] == b"\x89PNG"
