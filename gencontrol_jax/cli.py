@@ -13,61 +13,6 @@ import time
 from pathlib import Path
 
 
-class Printer:
-    """Plain progress lines (one per event that matters)."""
-
-    def __init__(self, stream=sys.stdout):
-        self.stream, self.t0 = stream, time.monotonic()
-
-    def __call__(self, e: dict) -> None:
-        t = f"[{time.monotonic() - self.t0:6.1f} s]"
-        kind = e["type"]
-        if kind == "proposal":
-            c = e["candidate"]
-            self.say(
-                f"{t} attempt {e['id']} ({c['origin']}, {c['move'] or 'new'}): "
-                f"{c['rationale'][:160]}"
-            )
-        elif kind == "check" and not e["ok"]:
-            self.say(f"{t}   rejected at {e['stage']}: {e['reason']}")
-        elif kind == "tuned":
-            gains = ", ".join(
-                f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                for k, v in e["gains"].items()
-            )
-            self.say(f"{t}   tuned: J = {e['cost']:.4f}  [{gains}]  ({e['tune_s']:.1f} s)")
-        elif kind == "attempt":
-            a = e["attempt"]
-            if a["ok"]:
-                d = a["diagnosis"]
-                facts = ", ".join(f["name"] for f in d["facts"]) or "none"
-                self.say(
-                    f"{t}   {a['class_name']}: spec {'MET' if d['passed'] else 'not met'}"
-                    f"; findings: {facts}"
-                )
-            elif a["failure"].startswith("reply"):
-                self.say(f"{t}   rejected: {a['failure']}")
-        elif kind == "round_done" and e["best_cost"] is not None:
-            self.say(
-                f"{t} round {e['round']} done: best J = {e['best_cost']:.4f} "
-                f"(attempt {e['best_id']})"
-            )
-        elif kind == "verification":
-            for k, v in e.items():
-                if isinstance(v, dict) and "J" in v:
-                    self.say(
-                        f"{t} verified on {k.replace('_', ' ')}: J = {v['J']:.4f}, spec "
-                        f"{'met' if v['passed'] else 'NOT met'}"
-                    )
-        elif kind == "finished":
-            self.say(f"{t} finished: {e['stop_reason']}")
-        elif kind == "policy_error":
-            self.say(f"{t} policy error: {e['error']}")
-
-    def say(self, line: str) -> None:
-        print(line, file=self.stream, flush=True)
-
-
 def _policy(args, llm: dict):
     from .search import RulePolicy
 
@@ -91,11 +36,19 @@ def _policy(args, llm: dict):
 
 def cmd_design(args) -> int:
     from .config import load_config
+    from .progress import PlainProgress, make_progress
     from .search import DesignSettings, design, resume
 
-    printer = Printer()
     if args.resume:
-        result = resume(args.resume, policy=_policy(args, {}), progress=printer)
+        from .search import RunStore
+
+        attempts = RunStore(args.resume).config["settings"]["max_attempts"]
+        printer = make_progress(attempts)
+        try:
+            result = resume(args.resume, policy=_policy(args, {}), progress=printer)
+        finally:
+            printer.close()
+        printer = PlainProgress()
     else:
         cfg = load_config(args.config)
         out = Path(args.out or f"runs/design-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -111,20 +64,25 @@ def cmd_design(args) -> int:
         settings = DesignSettings(**d)
         batch = None if args.no_batch else cfg.batch
         policy = _policy(args, cfg.llm)
+        printer = make_progress(settings.max_attempts)
         printer.say(
             f"design run in {out} (config: {args.config or 'paper case'}; policy: {policy.name})"
         )
-        result = design(
-            cfg.plant,
-            cfg.scenario,
-            run_dir=out,
-            policy=policy,
-            batch=batch,
-            objective=cfg.objective,
-            settings=settings,
-            progress=printer,
-            extra_config={"config": cfg.raw},
-        )
+        try:
+            result = design(
+                cfg.plant,
+                cfg.scenario,
+                run_dir=out,
+                policy=policy,
+                batch=batch,
+                objective=cfg.objective,
+                settings=settings,
+                progress=printer,
+                extra_config={"config": cfg.raw},
+            )
+        finally:
+            printer.close()
+        printer = PlainProgress()
     best = result.best
     if best is None:
         printer.say("no candidate could be tuned")

@@ -98,3 +98,29 @@ def test_cli_simulate_best_controller_of_a_run(small_run, tmp_path, capsys):
     assert "overshoot" in out and "spec:" in out
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert main(["simulate", "--controller", "nope", "--plot", str(png)]) == 2
+
+
+def test_live_progress_renders_in_a_terminal_and_plain_lines_otherwise(small_run, capsys):
+    import io
+    import json
+
+    from rich.console import Console
+
+    from gencontrol_jax.progress import LiveProgress, PlainProgress, make_progress
+
+    events = [json.loads(x) for x in (small_run / "events.jsonl").read_text().splitlines()]
+    events.insert(3, {"type": "generation", "id": 0, "generation": 2, "best": 1.5, "of": 3})
+    buf = io.StringIO()
+    live = LiveProgress(2, console=Console(file=buf, force_terminal=True, width=120))
+    for e in events:
+        live(e)
+    live.close()
+    screen = buf.getvalue()
+    assert "design" in screen and "best J" in screen and "finished" in screen
+    plain = make_progress(2, live=False)
+    assert isinstance(plain, PlainProgress)
+    for e in events:
+        plain(e)
+    out = capsys.readouterr().out.splitlines()
+    assert any("tuned: J =" in line for line in out)
+    assert all("\x1b[" not in line for line in out)  # no terminal control codes
