@@ -124,3 +124,42 @@ def test_live_progress_renders_in_a_terminal_and_plain_lines_otherwise(small_run
     out = capsys.readouterr().out.splitlines()
     assert any("tuned: J =" in line for line in out)
     assert all("\x1b[" not in line for line in out)  # no terminal control codes
+
+
+def test_report_html_shows_the_plots_in_a_headless_browser(small_run, tmp_path):
+    import os
+    import shutil
+
+    import matplotlib.image as mpimg
+
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    if browser is None:
+        if os.environ.get("CI"):
+            pytest.fail("CI must provide chromium (.ci/run installs it)")
+        pytest.skip("chromium is not installed here")
+    html = build_report(small_run)["html"]
+    shot = tmp_path / "shot.png"
+    subprocess.run(
+        [
+            browser,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            f"--screenshot={shot}",
+            "--window-size=1100,1800",
+            html.as_uri(),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
+    img = mpimg.imread(shot)[..., :3]
+    # the embedded matplotlib figures are there: plenty of C0-blue plot pixels
+    blue = (img[..., 2] > img[..., 0] + 0.25) & (img[..., 2] > 0.5)
+    assert blue.mean() > 0.002, f"only {blue.mean():.4%} blue pixels: plots not rendered"
