@@ -126,6 +126,35 @@ def _spec_rows(best: Attempt, spec, verification: dict) -> list[list[str]]:
     return rows
 
 
+def _comparison_rows(best: Attempt, baselines: list[dict]) -> list[list[str]]:
+    rows = [
+        [
+            f"designed: {best.class_name}",
+            f"{best.cost:.4g}",
+            "met" if best.diagnosis.passed else "not met",
+            _pair(best.summary, "overshoot"),
+            _pair(best.summary, "steady_state_error"),
+        ]
+    ]
+    for b in baselines:
+        rows.append(
+            [
+                f"template: {b['template']}",
+                f"{b['cost']:.4g}",
+                "met" if b["passed"] else "not met",
+                _pair(b, "overshoot"),
+                _pair(b, "steady_state_error"),
+            ]
+        )
+    return rows
+
+
+def _pair(summary: dict, key: str) -> str:
+    nom = summary.get("nominal") or {}
+    bat = summary.get("batch") or {}
+    return f"{nom.get(key, float('nan')):.2%} / " + (f"{bat[key]:.2%}" if key in bat else "-")
+
+
 def _md_table(head, rows) -> str:
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     out += ["| " + " | ".join(str(c).replace("|", "/") for c in r) + " |" for r in rows]
@@ -178,6 +207,7 @@ def build_report(run_dir: Path | str) -> dict:
         "completion tokens": sum(c["completion_tokens"] for c in fresh),
         "cost (USD)": f"{sum(c['cost_usd'] for c in fresh):.4f}",
     }
+    baselines = [e for e in events if e["type"] == "baseline"]
     spec = nominal_problem.objective.spec
     stop = finished["stop_reason"] if finished else "run not finished"
     md = [
@@ -211,6 +241,19 @@ def build_report(run_dir: Path | str) -> dict:
         _md_table(
             ["metric", "limit", "nominal", "batch (worst)", "switched model", "reference solver"],
             _spec_rows(best, spec, verification),
+        ),
+        "",
+        "## Against the tuned templates",
+        "",
+        _md_table(
+            [
+                "controller",
+                "J (same budget)",
+                "spec",
+                "overshoot nominal / batch",
+                "ess nominal / batch",
+            ],
+            _comparison_rows(best, baselines),
         ),
         "",
         "## Lineage",

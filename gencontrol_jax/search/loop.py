@@ -49,6 +49,7 @@ class DesignSettings:
     sandbox_timeout: float = 120.0
     sandbox_memory_mb: int = 3000
     verify: bool = True
+    baselines: tuple[str, ...] = ("cascaded_pi", "pi_voltage")  # templates tuned for comparison
     seed: int = 0
 
     def __post_init__(self):
@@ -396,6 +397,7 @@ class _Runner:
         best = self.history.best
         controller = self.controller_of(best) if best else None
         verification = self.verify(controller) if (best and s.verify) else {}
+        self.tune_baselines()
         self.emit(
             "finished",
             stop_reason=stop,
@@ -410,6 +412,33 @@ class _Runner:
         return DesignResult(
             self.store.root, self.history, best, controller, stop, verification, self.policy.usage()
         )
+
+    def tune_baselines(self) -> None:
+        """Tune library templates with the same budget, for the report's comparison."""
+        done = {e["template"] for e in self.store.events("baseline")}
+        for i, name in enumerate(self.settings.baselines):
+            if name in done or name not in TEMPLATES:
+                continue
+            template = TEMPLATES[name].default(self.nominal)
+            key = jax.random.fold_in(jax.random.key(self.settings.seed), 10_000 + i)
+            res = tune(
+                template,
+                self.tune_problem,
+                key=key,
+                population=self.settings.population,
+                generations=self.settings.generations,
+            )
+            ev_nom = evaluate(self.nominal_problem, res.controller)
+            ev_b = evaluate(self.batch_problem, res.controller) if self.batch_problem else None
+            self.emit(
+                "baseline",
+                template=name,
+                cost=res.cost,
+                gains=res.gains,
+                passed=bool(ev_nom.passed and (ev_b.passed if ev_b else True)),
+                nominal=ev_nom.metrics.summary(),
+                batch=ev_b.metrics.summary() if ev_b else None,
+            )
 
     def verify(self, controller) -> dict:
         """Finalist checks: the switched (PWM) model and a tight diffrax reference solve."""
