@@ -42,10 +42,13 @@ def cmd_design(args) -> int:
     if args.resume:
         from .search import RunStore
 
-        attempts = RunStore(args.resume).config["settings"]["max_attempts"]
-        printer = make_progress(attempts)
+        stored = RunStore(args.resume).config
+        llm = dict(stored.get("config", {}).get("llm", {}))
+        if str(stored.get("policy", "")).startswith("llm:"):
+            llm["model"] = stored["policy"][4:]  # resume with the run's own model
+        printer = make_progress(stored["settings"]["max_attempts"])
         try:
-            result = resume(args.resume, policy=_policy(args, {}), progress=printer)
+            result = resume(args.resume, policy=_policy(args, llm), progress=printer)
         finally:
             printer.close()
         printer = PlainProgress()
