@@ -84,3 +84,28 @@ def scipy_loop(p, g, sched, n_periods, dt, x0, rtol=1e-6, atol=1e-6):
         x = sol.y[:, -1]
         x[0] = max(x[0], 0.0)
     return ys
+
+
+PLANT_KEYS = (
+    "inductance",
+    "capacitance",
+    "switching_frequency",
+    "inductor_resistance",
+    "capacitor_esr",
+    "switch_resistance",
+    "diode_drop",
+)
+
+
+def paper_case_inputs(nominal: dict, controller):
+    """``(plant params, gains, schedule, x0)`` of the paper case for the loops above."""
+    p = {k: float(nominal[k]) for k in PLANT_KEYS}
+    g = {
+        "kv": float(controller.kv),
+        "K": float(controller.K),
+        "phi": float(controller.phi),
+        "r_nom": controller.r_nom,
+        "i_max": controller.i_max,
+    }
+    sched = {"ref": 100.0, "vin": 50.0, "load": [(0.0, 50.0), (0.25, 100.0), (0.5, 50.0)]}
+    return p, g, sched, [0.0, 50.0]

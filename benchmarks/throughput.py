@@ -36,7 +36,7 @@ from gencontrol_jax.tuning import ParameterSpace, Problem, swarm_cost
 from gencontrol_jax.tuning.pso import device_mesh
 
 sys.path.insert(0, str(Path(__file__).parent))
-from baselines import numpy_loop, scipy_loop
+from baselines import numpy_loop, paper_case_inputs, scipy_loop
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -141,27 +141,7 @@ def main(argv=None):
         mesh,
     )
 
-    p = {
-        k: nominal[k]
-        for k in (
-            "inductance",
-            "capacitance",
-            "switching_frequency",
-            "inductor_resistance",
-            "capacitor_esr",
-            "switch_resistance",
-            "diode_drop",
-        )
-    }
-    g = {
-        "kv": float(template.kv),
-        "K": float(template.K),
-        "phi": float(template.phi),
-        "r_nom": template.r_nom,
-        "i_max": template.i_max,
-    }
-    sched = {"ref": 100.0, "vin": 50.0, "load": [(0.0, 50.0), (0.25, 100.0), (0.5, 50.0)]}
-    x0 = [0.0, 50.0]
+    p, g, sched, x0 = paper_case_inputs(nominal, template)
     dt, n = scenario.control_period, scenario.n_periods
     t = time.perf_counter()
     for _ in range(args.numpy_sims):

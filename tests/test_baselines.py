@@ -8,29 +8,16 @@ import numpy as np
 import gencontrol_jax as gc
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
-from baselines import numpy_loop, scipy_loop
+from baselines import numpy_loop, paper_case_inputs, scipy_loop
 
 
 def test_numpy_and_scipy_loops_match_jax(paper, nominal):
     plant, scenario = paper
     ctrl = gc.get_template("smc_boundary_layer").default(nominal)
     y_jax = np.asarray(gc.simulate(plant, ctrl, scenario, record=True).trajectory["output"])
-    p = {
-        k: nominal[k]
-        for k in (
-            "inductance",
-            "capacitance",
-            "switching_frequency",
-            "inductor_resistance",
-            "capacitor_esr",
-            "switch_resistance",
-            "diode_drop",
-        )
-    }
-    g = {"kv": 1.0, "K": 0.05, "phi": 1.0, "r_nom": ctrl.r_nom, "i_max": ctrl.i_max}
-    sched = {"ref": 100.0, "vin": 50.0, "load": [(0.0, 50.0), (0.25, 100.0), (0.5, 50.0)]}
-    y_np = numpy_loop(p, g, sched, scenario.n_periods, scenario.control_period, [0.0, 50.0])
+    p, g, sched, x0 = paper_case_inputs(nominal, ctrl)
+    y_np = numpy_loop(p, g, sched, scenario.n_periods, scenario.control_period, x0)
     assert np.max(np.abs(y_np - y_jax)) < 0.02  # float64 loop vs float32 JAX
     n = 2000
-    y_sp = scipy_loop(p, g, sched, n, scenario.control_period, [0.0, 50.0])
+    y_sp = scipy_loop(p, g, sched, n, scenario.control_period, x0)
     assert np.max(np.abs(y_sp - y_jax[:n])) < 0.05
