@@ -14,6 +14,7 @@ This module is the public surface that generated controller code imports::
 """
 
 import abc
+import dataclasses
 from typing import Any, ClassVar, NamedTuple
 
 import equinox as eqx
@@ -68,6 +69,7 @@ def check_gains(controller: AbstractController) -> None:
     """Raise ``ValueError`` naming the field for bad bounds or out-of-range gains."""
     name = type(controller).__name__
     bounds = controller.bounds()
+    field_names = {f.name for f in dataclasses.fields(controller)}
     if not isinstance(bounds, dict) or not bounds:
         raise ValueError(f"{name}: bounds() must return a non-empty dict of Bound")
     for field, b in bounds.items():
@@ -81,9 +83,7 @@ def check_gains(controller: AbstractController) -> None:
             )
         if b.log and b.low <= 0:
             raise ValueError(f"{name}: log-scale bound of '{field}' needs low > 0, got {b.low:g}")
-        if not hasattr(type(controller), "__dataclass_fields__") or field not in (
-            type(controller).__dataclass_fields__
-        ):
+        if field not in field_names:
             raise ValueError(f"{name}: bounds() names '{field}', which is not a field")
         value = getattr(controller, field)
         if not eqx.is_inexact_array(value):
@@ -99,8 +99,8 @@ def check_gains(controller: AbstractController) -> None:
                     f"{name}: gain '{field}' = {arr.squeeze()} is outside its bounds "
                     f"[{b.low:g}, {b.high:g}]"
                 )
-    for field in type(controller).__dataclass_fields__:
-        value = getattr(controller, field, None)
+    for field in field_names:
+        value = getattr(controller, field)
         if eqx.is_inexact_array(value) and field not in bounds:
             raise ValueError(
                 f"{name}: array field '{field}' has no bound; declare it in bounds() "

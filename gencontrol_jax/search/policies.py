@@ -86,12 +86,7 @@ class RulePolicy(AbstractPolicy):
         if best is None:
             return self._fallback(history)
         tried = history.tried_sources()
-        for move, template, why in self._moves(best, context):
-            source = (
-                template
-                if template.lstrip().startswith(('"""', "import", "from"))
-                else (template_source(template))
-            )
+        for move, source, why in self._moves(best, context):
             if source not in tried:
                 return [
                     Candidate(
@@ -117,6 +112,7 @@ class RulePolicy(AbstractPolicy):
         return []
 
     def _moves(self, best: Attempt, context: DesignContext):
+        """Applicable moves, best first, as ``(move, source, rationale)``."""
         d: Diagnosis = best.diagnosis
         family = FAMILY.get(best.class_name, "other")
         name = _template_for(best.class_name)
@@ -124,7 +120,7 @@ class RulePolicy(AbstractPolicy):
         if d.has("unstable") and boost_like:
             yield (
                 "inner current loop",
-                "cascaded_pi",
+                template_source("cascaded_pi"),
                 f"{best.class_name} diverged ({d.fact('unstable').detail}); an inner "
                 "current loop with a PI voltage loop avoids the boost's right-half-plane zero",
             )
@@ -132,7 +128,7 @@ class RulePolicy(AbstractPolicy):
             f = d.fact("chattering")
             yield (
                 "boundary layer",
-                "smc_boundary_layer",
+                template_source("smc_boundary_layer"),
                 f"chattering: {f.detail}; a boundary layer sat(s/phi) replaces sign(s) so the "
                 "law is linear inside |s| < phi",
             )
@@ -141,7 +137,7 @@ class RulePolicy(AbstractPolicy):
             if family == "smc" and best.class_name != "AdaptiveSMC":
                 yield (
                     "adaptive law",
-                    "adaptive_smc",
+                    template_source("adaptive_smc"),
                     f"{f.name}: {f.detail}; an adaptive load-current estimate (integral "
                     "action) and an adaptive switching gain make the law robust to the load "
                     "and parameter mismatch",
@@ -149,7 +145,7 @@ class RulePolicy(AbstractPolicy):
             if family in ("pi", "open", "smc"):
                 yield (
                     "integral current loop",
-                    "cascaded_pi",
+                    template_source("cascaded_pi"),
                     f"{f.name}: {f.detail}; a cascaded PI integrates the voltage error and "
                     "closes a fast inner current loop",
                 )
@@ -166,7 +162,11 @@ class RulePolicy(AbstractPolicy):
                     "super_twisting": "the reaching-law transients: a continuous second-order "
                     "sliding mode",
                 }[nxt]
-                yield ("improve", nxt, f"spec {'met' if d.passed else 'not met'}; address {why}")
+                yield (
+                    "improve",
+                    template_source(nxt),
+                    f"spec {'met' if d.passed else 'not met'}; address {why}",
+                )
         if d.has("gain_at_bound") and name is not None:
             widened, names = _widen_bounds(best.candidate.source, best)
             if names:
@@ -177,7 +177,11 @@ class RulePolicy(AbstractPolicy):
                     "ranges tenfold and retune the same structure",
                 )
         if boost_like:
-            yield ("improve", "cascaded_pi", "try the classical average-current-mode cascade")
+            yield (
+                "improve",
+                template_source("cascaded_pi"),
+                "try the classical average-current-mode cascade",
+            )
 
 
 _BOUND = re.compile(r'"(?P<name>\w+)":\s*Bound\((?P<lo>[-+0-9.eE]+),\s*(?P<hi>[-+0-9.eE]+)')

@@ -63,7 +63,6 @@ FORBIDDEN_CALLS = {
     "dir",
     "id",
     "hasattr",
-    "classmethod_descriptor",
     "super",
 }
 ALLOWED_DUNDER_DEFS = {"__call__", "__check_init__"}
