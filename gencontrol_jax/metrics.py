@@ -18,6 +18,11 @@ time since the start of the segment holding ``k``.
 - ``settling_time[s, b]``: time from the segment start to the *last exit* from the band
   ``|e| <= settling_bands[b]`` (0 if it never leaves it); ``settled[s, b]`` is False if
   the last sample of the segment is outside the band (then settling time = segment length).
+- ``rise_time[s]``: in a reference-change segment, the time from the first sample at
+  which the output has covered ``rise_limits[0]`` (10 %) of the way from its value at
+  the segment start to the reference, to the first sample at ``rise_limits[1]`` (90 %),
+  as in python-control's ``step_info`` (no interpolation); the segment length if it
+  never gets there; 0 in a disturbance segment.
 - ``itae``: ``sum_k tau_k |e_k| dt`` over all segments (s^2, relative error).
 - ``duty_variation``: total variation of the applied input, ``sum_k |u_k - u_{k-1}|``
   (chattering; per period it is ``duty_variation / n_periods``).
@@ -39,6 +44,7 @@ class MetricsConfig(eqx.Module):
     settling_bands: tuple[float, ...] = eqx.field(static=True, default=(0.02,))
     steady_window: float = eqx.field(static=True, default=0.1)
     divergence: float = eqx.field(static=True, default=10.0)
+    rise_limits: tuple[float, float] = eqx.field(static=True, default=(0.1, 0.9))
 
     def __check_init__(self):
         if not self.settling_bands or any(not 0 < b < 1 for b in self.settling_bands):
@@ -50,6 +56,12 @@ class MetricsConfig(eqx.Module):
             raise ValueError(
                 f"MetricsConfig: steady_window must be in (0, 1], got {self.steady_window}"
             )
+        lo, hi = self.rise_limits
+        if not 0 < lo < hi < 1:
+            raise ValueError(
+                "MetricsConfig: rise_limits must satisfy 0 < low < high < 1, "
+                f"got {self.rise_limits}"
+            )
 
 
 class Metrics(eqx.Module):
@@ -60,6 +72,7 @@ class Metrics(eqx.Module):
     steady_state_error: jax.Array
     settling_time: jax.Array
     settled: jax.Array
+    rise_time: jax.Array
     itae: jax.Array
     duty_variation: jax.Array
     saturation_time: jax.Array
@@ -74,6 +87,7 @@ class Metrics(eqx.Module):
             "steady_state_error": float(np.max(self.steady_state_error)),
             "settling_time": float(np.max(self.settling_time[..., 0])),
             "settled": bool(np.all(self.settled)),
+            "rise_time": float(np.max(self.rise_time)),
             "itae": float(np.max(self.itae)),
             "duty_variation": float(np.max(self.duty_variation)),
             "saturation_time": float(np.max(self.saturation_time)),
@@ -126,6 +140,10 @@ class SegmentAccumulator(eqx.Module):
     direction: jax.Array
     last_out: tuple
     window_sum: jax.Array
+    y_start: jax.Array
+    travel: jax.Array
+    t_low: jax.Array
+    t_high: jax.Array
 
     @classmethod
     def init(cls, reference_step: bool, y0, r0, config: MetricsConfig) -> "SegmentAccumulator":
@@ -140,11 +158,18 @@ class SegmentAccumulator(eqx.Module):
             direction=jnp.asarray(direction, f),
             last_out=tuple(z for _ in config.settling_bands),
             window_sum=z,
+            y_start=jnp.asarray(y0, f),
+            travel=jnp.asarray(r0 - y0, f) if reference_step else jnp.zeros((), f),
+            t_low=jnp.full((), jnp.inf, f),
+            t_high=jnp.full((), jnp.inf, f),
         )
 
-    def update(self, rel, absrel, tau, in_window, dt, config: MetricsConfig):
+    def update(self, rel, absrel, tau, in_window, dt, config: MetricsConfig, y):
         signed = self.direction * rel
         reached = self.reached | (absrel <= config.settling_bands[0])
+        # fraction of the way from the segment's start to the reference
+        progress = (y - self.y_start) / jnp.where(self.travel == 0, 1.0, self.travel)
+        lo, hi = config.rise_limits
         return SegmentAccumulator(
             overshoot=jnp.maximum(self.overshoot, signed),
             undershoot=jnp.where(reached, jnp.maximum(self.undershoot, -signed), self.undershoot),
@@ -155,7 +180,16 @@ class SegmentAccumulator(eqx.Module):
                 for band, last in zip(config.settling_bands, self.last_out)
             ),
             window_sum=self.window_sum + jnp.where(in_window, rel, 0.0),
+            y_start=self.y_start,
+            travel=self.travel,
+            t_low=jnp.where(jnp.isinf(self.t_low) & (progress >= lo), tau, self.t_low),
+            t_high=jnp.where(jnp.isinf(self.t_high) & (progress >= hi), tau, self.t_high),
         )
+
+    def rise_time(self, duration):
+        """10-90 % rise time (segment length if not risen; 0 without a reference step)."""
+        rise = jnp.where(jnp.isinf(self.t_high), duration, self.t_high - self.t_low)
+        return jnp.where(self.travel == 0, 0.0, rise)
 
 
 class RunAccumulator(eqx.Module):
@@ -211,6 +245,7 @@ def finalize(segments: list, run: RunAccumulator, table: SegmentTable, dt: float
         steady_state_error=jnp.abs(window / jnp.asarray(table.n_window)),
         settling_time=last_out,
         settled=last_out < durations - 0.5 * dt,
+        rise_time=jnp.stack([s.rise_time(d) for s, d in zip(segments, table.durations)]),
         itae=run.itae,
         duty_variation=run.duty_variation,
         saturation_time=run.saturated * dt,
@@ -241,6 +276,8 @@ def metrics_from_trajectory(trajectory: dict, scenario, config: MetricsConfig = 
     n_seg = len(table.durations)
     os_, us_, ess = np.zeros(n_seg), np.zeros(n_seg), np.zeros(n_seg)
     ts = np.zeros((n_seg, len(bands)))
+    rise = np.zeros(n_seg)
+    rise_lo, rise_hi = config.rise_limits
     for s in range(n_seg):
         idx = np.flatnonzero(table.seg == s)
         es = e[idx]
@@ -253,6 +290,11 @@ def metrics_from_trajectory(trajectory: dict, scenario, config: MetricsConfig = 
             tail = es
         us_[s] = max(0.0, np.max(-d * tail)) if tail.size else 0.0
         ess[s] = abs(np.mean(es[table.in_window[idx]]))
+        travel = r[idx[0]] - y[idx[0]]
+        if table.reference_steps[s] and travel != 0:
+            prog = (y[idx] - y[idx[0]]) / travel
+            i_lo, i_hi = np.flatnonzero(prog >= rise_lo), np.flatnonzero(prog >= rise_hi)
+            rise[s] = (i_hi[0] - i_lo[0]) * dt if i_hi.size else table.durations[s]
         for b, band in enumerate(bands):
             out = np.flatnonzero(np.abs(es) > band)
             ts[s, b] = (out[-1] + 1) * dt if out.size else 0.0
@@ -263,9 +305,53 @@ def metrics_from_trajectory(trajectory: dict, scenario, config: MetricsConfig = 
         steady_state_error=ess,
         settling_time=ts,
         settled=ts < table.durations[:, None] - 0.5 * dt,
+        rise_time=rise,
         itae=float(np.sum(table.tau * np.abs(e) * dt)),
         duty_variation=float(np.sum(du)),
         saturation_time=float(np.sum((u_cmd < lo) | (u_cmd > hi)) * dt),
         peak_current=float(np.max(np.abs(cur))),
         diverged=bool(np.any(~finite) or np.any(np.abs(e) > config.divergence)),
     )
+
+
+def step_response_metrics(
+    y,
+    dt: float,
+    *,
+    final=None,
+    settling_band: float = 0.02,
+    rise_limits: tuple[float, float] = (0.1, 0.9),
+) -> dict:
+    """Step-response figures of a sampled response ``y[k] = y(k dt)`` (JAX, jittable).
+
+    ``final`` is the value the response should settle to (default: the last sample).
+    The definitions are python-control's ``step_info`` for a response starting at 0:
+    rise time from the first sample at ``rise_limits[0] * final`` to the first at
+    ``rise_limits[1] * final``; settling time is the time of the sample after the last
+    one with ``|y / final - 1| >= settling_band``; overshoot and undershoot are
+    fractions of ``|final|`` (not percent); ``peak`` and ``peak_time`` of ``|y|``.
+    """
+    y = jnp.asarray(y)
+    final = y[-1] if final is None else jnp.asarray(final, y.dtype)
+    t = jnp.arange(y.shape[-1]) * dt
+    sgn = jnp.sign(final)
+    n = y.shape[-1]
+
+    def first(mask):
+        return jnp.where(jnp.any(mask), jnp.argmax(mask), n - 1)
+
+    i_lo = first(sgn * (y - rise_limits[0] * final) >= 0)
+    i_hi = first(sgn * (y - rise_limits[1] * final) >= 0)
+    outside = jnp.abs(y / final - 1.0) >= settling_band
+    last_out = jnp.where(jnp.any(outside), n - 1 - jnp.argmax(outside[::-1]), -1)
+    settle_idx = jnp.minimum(last_out + 1, n - 1)
+    i_peak = jnp.argmax(jnp.abs(y))
+    return {
+        "rise_time": t[i_hi] - t[i_lo],
+        "settling_time": t[settle_idx],
+        "overshoot": jnp.maximum(0.0, jnp.max(sgn * y) / jnp.abs(final) - 1.0),
+        "undershoot": jnp.maximum(0.0, -jnp.min(sgn * y) / jnp.abs(final)),
+        "peak": jnp.abs(y[i_peak]),
+        "peak_time": t[i_peak],
+        "steady_state_error": jnp.abs(y[-1] - final) / jnp.abs(final),
+    }

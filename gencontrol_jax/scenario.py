@@ -185,6 +185,37 @@ def paper_case(*, inductor_resistance: float = 0.0, t_end: float = 0.75):
     return plant, scenario
 
 
+def step_scenario(
+    plant,
+    *,
+    t_end: float | None = None,
+    control_period: float | None = None,
+    reference: float = 1.0,
+    disturbance: ScheduleLike = 0.0,
+):
+    """A reference step for a transfer-function plant, from rest at t = 0.
+
+    ``control_period`` defaults to the plant's :meth:`suggested_period` (from its
+    fastest pole or zero, a whole fraction of the delay); ``t_end`` to 20 time
+    constants of the slowest nonzero pole or zero plus 10 delays, rounded to whole
+    periods. ``disturbance`` is an input-disturbance schedule (``[(t, d), ...]``).
+    """
+    dt = float(control_period) if control_period is not None else plant.suggested_period()
+    if t_end is None:
+        mags = [abs(p) for p in (*plant.poles(), *plant.zeros()) if abs(p) > 1e-12]
+        slow = min(mags) if mags else plant.characteristic_frequency()
+        t_end = 20.0 / slow + 10.0 * plant.delay
+    n = max(10, round(t_end / dt))
+    scenario = Scenario.build(
+        t_end=n * dt,
+        control_period=dt,
+        reference=reference,
+        exogenous={"input_disturbance": disturbance},
+    )
+    scenario.check(plant)
+    return scenario
+
+
 # --- batches -------------------------------------------------------------------------
 
 
@@ -266,8 +297,10 @@ def nominal_values(plant: AbstractPlant, scenario: Scenario) -> dict[str, float]
     """What a controller designer knows: nominal plant parameters and signals at t = 0.
 
     For a batch, the first member (the nominal case of :func:`uncertainty_batch`).
-    Keys: the plant's array parameters, its duty/input limits (``duty_min``,
-    ``duty_max``), ``reference``, each exogenous signal, ``control_period``.
+    Keys: the plant's scalar array parameters, its input limits (``duty_min``,
+    ``duty_max`` and the same as ``input_min``, ``input_max``), the plant's
+    :meth:`~AbstractPlant.design_values`, ``reference``, each exogenous signal,
+    ``control_period``.
     """
     first = jax.tree.map(lambda a: a[0], (plant, scenario)) if batch_size_of(scenario) else None
     if first is not None:
@@ -275,10 +308,12 @@ def nominal_values(plant: AbstractPlant, scenario: Scenario) -> dict[str, float]
     out = {}
     for name in type(plant).__dataclass_fields__:
         v = getattr(plant, name)
-        if isinstance(v, jax.Array):
+        if isinstance(v, jax.Array) and v.size == 1:
             out[name] = float(v)
     lo, hi = plant.input_bounds()
     out["duty_min"], out["duty_max"] = float(lo), float(hi)
+    out["input_min"], out["input_max"] = float(lo), float(hi)
+    out.update({k: float(v) for k, v in plant.design_values().items()})
     r0, w0 = scenario.signals(0)
     out["reference"] = float(r0)
     out.update({k: float(v) for k, v in w0.items()})

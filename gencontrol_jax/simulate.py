@@ -1,10 +1,12 @@
 """Closed-loop simulation: ``lax.scan`` over control periods.
 
 Per period ``k``: sample ``meas = plant.measure(x, w)``, run the controller once,
-sanitise its command (non-finite -> the lower input bound) and saturate it to the
-plant's input bounds, hold it (ZOH; with ``delay=True`` the command computed at
-``k`` is applied in period ``k + 1``, a one-period computation delay), and advance
-the plant through the period's segments with the integrator. Metrics accumulate
+sanitise its command (non-finite -> the rest input, 0 clipped to the bounds) and
+saturate it to the plant's input bounds, hold it (ZOH; with ``delay=True`` the
+command computed at ``k`` is applied in period ``k + 1``, a one-period computation
+delay; a plant's dead time adds whole periods from a buffer and a fractional part
+split inside the period, see :func:`delay_split`), and advance the plant through
+the period's segments with the integrator. Metrics accumulate
 online in the scan carry; the trajectory is stored only when ``record=True``.
 """
 
@@ -34,6 +36,8 @@ class SimResult(eqx.Module):
     metrics: Metrics
     final_state: jax.Array
     trajectory: dict | None = None
+    final_controller_state: object = None
+    final_input: jax.Array | None = None
 
 
 def advance(plant: AbstractPlant, integrator: AbstractIntegrator, x, u, w, dt):
@@ -41,7 +45,20 @@ def advance(plant: AbstractPlant, integrator: AbstractIntegrator, x, u, w, dt):
     for h, v in plant.segments(u, dt):
         x = integrator.integrate(lambda s, v=v: plant.derivative(s, v, w), x, h)
         x = plant.project(x)
-    return x
+    return plant.latch(x, u)
+
+
+def delay_split(plant: AbstractPlant, dt: float, computation_delay: bool) -> tuple[int, float]:
+    """Total input delay as ``(m, f)``: ``m`` whole control periods and a fraction ``f``.
+
+    During period ``k`` the plant sees ``u[k-m-1]`` for the first ``f dt`` and
+    ``u[k-m]`` for the rest (``f = 0``: ``u[k-m]`` throughout). The plant's dead
+    time and the optional one-period computation delay add up.
+    """
+    periods = plant.input_delay() / dt + (1.0 if computation_delay else 0.0)
+    m = int(np.floor(periods + 1e-9))
+    f = periods - m
+    return (m, 0.0) if f < 1e-9 else (m, float(f))
 
 
 def initial_state(plant: AbstractPlant, scenario: Scenario) -> jax.Array:
@@ -78,21 +95,27 @@ def rollout(
     def body(carry, step):
         # The state travels as separate components (see RK4): stacking them here and
         # splitting below is folded away by XLA, leaving particle-contiguous arrays.
-        (x_parts, cstate, u_held, run), seg_acc = carry
+        (x_parts, cstate, past, run), seg_acc = carry
         k, tau, in_window = step
         x = jnp.stack(x_parts)
         r, w = scenario.signals(k)
         meas = plant.measure(x, w)
         u_cmd, cstate = controller(meas, r, cstate, dt)
         u_cmd = jnp.reshape(jnp.asarray(u_cmd, f), ())
-        u_cmd = jnp.where(jnp.isfinite(u_cmd), u_cmd, lo)
+        u_cmd = jnp.where(jnp.isfinite(u_cmd), u_cmd, u_rest)
         u_new = jnp.clip(u_cmd, lo, hi)
-        u = u_held if delay else u_new
+        # past = (u[k-1], ..., u[k-n_past]); the plant sees u[k-m] (and u[k-m-1] first)
+        hist = (u_new, *past)
+        u = hist[m]
         rel, absrel, finite = relative_error(meas["y"], r, config)
-        seg_acc = seg_acc.update(rel, absrel, tau, in_window, dt, config)
+        seg_acc = seg_acc.update(rel, absrel, tau, in_window, dt, config, meas["y"])
         current = plant.current(x)
         run = run.update(k, absrel, finite, tau, u, u_cmd, current, (lo, hi), dt, config)
-        x_next = advance(plant, integrator, x, u, w, dt)
+        if frac:
+            x_mid = advance(plant, integrator, x, hist[m + 1], w, frac * dt)
+            x_next = advance(plant, integrator, x_mid, u, w, (1.0 - frac) * dt)
+        else:
+            x_next = advance(plant, integrator, x, u, w, dt)
         x_next = jnp.where(run.diverged | ~jnp.all(jnp.isfinite(x_next)), x, x_next)
         out = None
         if record:
@@ -105,12 +128,17 @@ def rollout(
                 "current": current,
                 "exogenous": w,
             }
-        return ((tuple(x_next[i] for i in range(n_x)), cstate, u_new, run), seg_acc), out
+        return ((tuple(x_next[i] for i in range(n_x)), cstate, hist[:n_keep], run), seg_acc), out
 
+    m, frac = delay_split(plant, dt, delay)
+    n_past = m + (1 if frac else 0)
+    n_keep = max(n_past, 1)  # the last command is kept too (the operating point's input)
+    # before t = 0 the plant saw its rest input (0, or the nearest limit)
+    u_rest = jnp.clip(jnp.zeros((), f), lo, hi)
     carry = (
         tuple(x0[i] for i in range(n_x)),
         controller.init_state(plant.measure(x0, w0), r0),
-        jnp.asarray(lo, f),
+        tuple(u_rest for _ in range(n_keep)),
         RunAccumulator.init(),
     )
     segments, trajs = [], []
@@ -135,7 +163,13 @@ def rollout(
         traj = jax.tree.map(lambda *a: jnp.concatenate(a), *trajs)
         traj["time"] = jnp.asarray(table.k * dt, f)
         traj["input_bounds"] = (lo, hi)
-    return SimResult(metrics=metrics, final_state=x_end, trajectory=traj)
+    return SimResult(
+        metrics=metrics,
+        final_state=x_end,
+        trajectory=traj,
+        final_controller_state=carry[1],
+        final_input=carry[2][0],
+    )
 
 
 _rollout_jit = eqx.filter_jit(rollout)

@@ -5,7 +5,7 @@ import pytest
 from _toy_plants import SecondOrder
 
 import gencontrol_jax as gc
-from gencontrol_jax.controllers import OpenLoop, gain
+from gencontrol_jax.controllers import OpenLoop, gain, templates_for
 from gencontrol_jax.metrics import MetricsConfig, metrics_from_trajectory
 
 
@@ -52,7 +52,7 @@ def test_divergence_is_finite_and_flagged():
     assert np.isfinite(float(j)) and float(j) >= 1000
 
 
-@pytest.mark.parametrize("name", sorted(gc.TEMPLATES))
+@pytest.mark.parametrize("name", sorted(templates_for("BoostAveraged")))
 def test_online_metrics_match_trajectory(paper, nominal, name):
     plant, scenario = paper
     ctrl = gc.get_template(name).default(nominal)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import gencontrol_jax as gc
+from gencontrol_jax.controllers import templates_for
 from gencontrol_jax.tuning import Problem, evaluate, tune
 
 
@@ -15,7 +16,7 @@ def problem(paper):
     return Problem.build(*paper)
 
 
-@pytest.mark.parametrize("name", sorted(gc.TEMPLATES))
+@pytest.mark.parametrize("name", sorted(templates_for("BoostAveraged")))
 def test_template_is_stable_somewhere_in_its_bounds(name, problem, nominal):
     cls = gc.get_template(name)
     ctrl = cls.default(nominal)

@@ -13,8 +13,11 @@ from .base import Bound as Bound
 from .base import check_gains as check_gains
 from .base import gain as gain
 from .cascaded_pi import CascadedPI as CascadedPI
+from .lead_lag import LeadLag as LeadLag
 from .open_loop import OpenLoop as OpenLoop
+from .pi import PI as PI
 from .pi_voltage import PIVoltage as PIVoltage
+from .pid import PID as PID
 from .pid_voltage import PIDVoltage as PIDVoltage
 from .smc import SMC as SMC
 from .smc_boundary_layer import SMCBoundaryLayer as SMCBoundaryLayer
@@ -29,9 +32,21 @@ TEMPLATES: dict[str, type[AbstractController]] = {
     "smc_boundary_layer": SMCBoundaryLayer,
     "adaptive_smc": AdaptiveSMC,
     "super_twisting": SuperTwisting,
+    "pi": PI,
+    "pid": PID,
+    "lead_lag": LeadLag,
 }
 
 _HERE = Path(__file__).parent
+
+
+def templates_for(plant_class: str) -> tuple[str, ...]:
+    """Names of the templates written for a plant class (``applies_to``), in order."""
+    return tuple(
+        name
+        for name, cls in TEMPLATES.items()
+        if plant_class in cls.applies_to or "any" in cls.applies_to
+    )
 
 
 def get_template(name: str) -> type[AbstractController]:

@@ -139,3 +139,42 @@ def conditional_integral(z, e, dt, u_unclipped, lo, hi):
 def boost_equivalent_duty(v_in, v_out):
     """Ideal boost duty that holds the inductor current: ``1 - v_in / v_out``."""
     return 1.0 - v_in / jnp.maximum(v_out, 1e-3)
+
+
+# --- discretisation of continuous-time sections (Tustin) ------------------------------
+
+
+def tustin_section(b1, b0, a0, dt):
+    """Tustin (bilinear, no prewarp) coefficients of ``H(s) = (b1 s + b0) / (s + a0)``.
+
+    Returns ``(beta0, beta1, alpha1)`` of ``H(z) = (beta0 + beta1 z^-1) / (1 + alpha1 z^-1)``,
+    from ``s = (2 / dt) (z - 1) / (z + 1)``. Run it with :func:`section_step`.
+    """
+    c = 2.0 / dt
+    den = c + a0
+    return (c * b1 + b0) / den, (b0 - c * b1) / den, (a0 - c) / den
+
+
+def section_step(coeffs, state, x):
+    """One sample of a first-order section in transposed direct form II.
+
+    ``coeffs`` from :func:`tustin_section`; returns ``(y, new_state)`` with
+    ``y = beta0 x + state`` and ``new_state = beta1 x - alpha1 y``.
+    """
+    beta0, beta1, alpha1 = coeffs
+    y = beta0 * x + state
+    return y, beta1 * x - alpha1 * y
+
+
+def tustin_integral(z, e, e_prev, dt):
+    """Trapezoidal (Tustin) integral update ``z + dt (e + e_prev) / 2``."""
+    return z + 0.5 * dt * (e + e_prev)
+
+
+def freeze_if_pushing(z_new, z, u_unclipped, direction, lo, hi):
+    """Anti-windup: keep ``z`` while the unclipped output is beyond a limit and the
+    integrator (whose effect on the output has sign ``direction``) would push it
+    further; otherwise take ``z_new``."""
+    push = direction * (z_new - z)
+    frozen = ((u_unclipped > hi) & (push > 0)) | ((u_unclipped < lo) & (push < 0))
+    return jnp.where(frozen, z, z_new)

@@ -7,9 +7,11 @@ from .boost import AbstractBoost as AbstractBoost
 from .boost import BoostAveraged as BoostAveraged
 from .boost import BoostSwitched as BoostSwitched
 from .buck import Buck as Buck
+from .tf import TransferFunctionPlant as TransferFunctionPlant
 
 PLANTS: dict[str, type[AbstractPlant]] = {
     "boost": BoostAveraged,
     "boost_switched": BoostSwitched,
     "buck": Buck,
+    "tf": TransferFunctionPlant,
 }

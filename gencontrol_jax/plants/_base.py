@@ -69,6 +69,26 @@ class AbstractPlant(eqx.Module):
         """Map a state back onto its physical domain after a step (identity by default)."""
         return x
 
+    def input_delay(self) -> float:
+        """Dead time (s) between the held input and the plant (0 by default).
+
+        The simulator applies it exactly as a buffer of past control periods, with a
+        fractional remainder split inside the period (no Pade approximation).
+        """
+        return 0.0
+
+    def latch(self, x: jax.Array, u: jax.Array) -> jax.Array:
+        """Record the input just applied at the end of a period (identity by default).
+
+        A plant whose output has direct feedthrough keeps the last input in its
+        state here, so that ``measure`` sees ``y = C x + D u`` of the held input.
+        """
+        return x
+
+    def design_values(self) -> dict[str, float]:
+        """Extra scalars a controller template may scale its gains with (optional)."""
+        return {}
+
     def output(self, x: jax.Array, w: Exogenous) -> jax.Array:
         """The controlled output ``y`` (defaults to ``measure(x, w)["y"]``)."""
         return self.measure(x, w)["y"]

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from string import Template
 
-from ..controllers import TEMPLATES, template_source
+from ..controllers import template_source
 from .history import Candidate, History
 from .policies import AbstractPolicy, DesignContext
 
@@ -137,7 +137,7 @@ class LLMPolicy(AbstractPolicy):
         if best is None:
             n = ctx.nominal
             library = "\n".join(
-                f"- {name}: {_first_line(template_source(name))}" for name in TEMPLATES
+                f"- {name}: {_first_line(template_source(name))}" for name in ctx.templates
             )
             return prompt(
                 "propose",

@@ -17,7 +17,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from ..controllers import TEMPLATES, template_source
+from ..controllers import TEMPLATES, template_source, templates_for
 from ..integrators import RK4, Diffrax
 from ..objective import Objective
 from ..plants import BoostAveraged, BoostSwitched
@@ -123,7 +123,7 @@ def context_of(nominal_problem: Problem, nominal: dict, objective: Objective) ->
         scenario_description=f"{scenario.t_end:g} s, reference {float(r0):g}; {steps}",
         nominal=nominal,
         spec_text=spec_text,
-        templates=tuple(TEMPLATES),
+        templates=templates_for(type(plant).__name__),
     )
 
 

@@ -85,35 +85,49 @@ class Problem(eqx.Module):
 
         return jax.vmap(one)(self.plants, self.scenarios)
 
-    def costs(self, controller: AbstractController) -> tuple[jax.Array, Metrics]:
-        """Per-member J (shape ``(batch,)``) and metrics (jittable, vmappable)."""
-        res = self._run(controller)
-        table = self.table
-        j = jax.vmap(lambda m: self.objective.cost(m, table.durations, self.scenarios.n_periods))(
-            res.metrics
+    def figures(self, plant, controller, scenario, res):
+        """Linear figures of one member's loop at the state its run ended in (or ``None``
+        when the spec sets no linear limit)."""
+        if not self.objective.spec.needs_linear:
+            return None
+        from ..analysis.linear import linearise, loop_figures, op_from_result
+
+        r, w = scenario.signals(scenario.n_periods - 1)
+        lin = linearise(
+            plant,
+            controller,
+            op_from_result(res, r, w),
+            scenario.control_period,
+            integrator=self.integrator,
+            delay=self.delay,
         )
-        return j, res.metrics
+        return loop_figures(lin)
+
+    def _scored(self, plant, controller, scenario):
+        res = rollout(
+            plant,
+            controller,
+            scenario,
+            integrator=self.integrator,
+            delay=self.delay,
+            config=self.metrics,
+        )
+        fig = self.figures(plant, controller, scenario, res)
+        j = self.objective.cost(res.metrics, self.table.durations, scenario.n_periods, fig)
+        return j, res.metrics, fig
+
+    def costs(self, controller: AbstractController):
+        """Per-member J (shape ``(batch,)``), metrics and linear figures (or ``None``)."""
+        return jax.vmap(lambda p, s: self._scored(p, controller, s))(self.plants, self.scenarios)
 
     def member_swarm_costs(self, controllers: AbstractController) -> jax.Array:
         """J of a swarm (controllers with a leading particle axis) on every member.
 
         Returns shape ``(batch, particles)``.
         """
-        table = self.table
 
         def member(plant, scenario):
-            def one(ctrl):
-                m = rollout(
-                    plant,
-                    ctrl,
-                    scenario,
-                    integrator=self.integrator,
-                    delay=self.delay,
-                    config=self.metrics,
-                ).metrics
-                return self.objective.cost(m, table.durations, scenario.n_periods)
-
-            return jax.vmap(one)(controllers)
+            return jax.vmap(lambda ctrl: self._scored(plant, ctrl, scenario)[0])(controllers)
 
         return jax.vmap(member)(self.plants, self.scenarios)
 
@@ -136,36 +150,54 @@ class Evaluation:
     n_periods: int
     segment_durations: tuple[float, ...]
     trajectory: dict | None = None
+    figures: object = None  # LoopFigures with a batch axis, when the spec needs them
+
+    def linear_summary(self) -> dict | None:
+        """Worst-case linear figures over the batch (host floats), if computed."""
+        if self.figures is None:
+            return None
+        f = self.figures
+        return {
+            "phase_margin": float(np.min(f.phase_margin)),
+            "gain_margin": float(np.min(f.gain_margin)),
+            "sensitivity_peak": float(np.max(f.sensitivity_peak)),
+            "max_pole_real": float(np.max(f.max_pole_real)),
+            "spectral_radius": float(np.max(f.spectral_radius)),
+            "bandwidth": float(np.min(f.bandwidth)),
+        }
 
 
 @eqx.filter_jit
 def _evaluate(problem: Problem, controller, record: bool):
-    j, m = problem.costs(controller)
+    j, m, fig = problem.costs(controller)
     table = problem.table
     terms = jax.vmap(
-        lambda mm: problem.objective.terms(mm, table.durations, problem.scenarios.n_periods)
-    )(m)
+        lambda mm, ff: problem.objective.terms(mm, table.durations, problem.scenarios.n_periods, ff)
+    )(m, fig)
     traj = problem._run(controller, record=True).trajectory if record else None
-    return problem.objective.combine(j), j, m, terms, traj
+    return problem.objective.combine(j), j, m, terms, traj, fig
 
 
 def evaluate(problem: Problem, controller: AbstractController, *, record: bool = False):
     """Score ``controller``: J, per-member J, metrics, spec check (worst case and nominal)."""
-    j, js, m, terms, traj = _evaluate(problem, controller, record)
+    j, js, m, terms, traj, fig = _evaluate(problem, controller, record)
     m_host = jax.tree.map(np.asarray, m)
+    fig = jax.tree.map(np.asarray, fig) if fig is not None else None
     spec = problem.objective.spec
     nominal = jax.tree.map(lambda a: a[0], m_host)
+    fig_nominal = jax.tree.map(lambda a: a[0], fig) if fig is not None else None
     return Evaluation(
         cost=float(j),
         member_costs=np.asarray(js),
         metrics=m_host,
-        spec=spec.check(m_host),
-        passed=spec.passed(m_host),
-        nominal_passed=spec.passed(nominal),
+        spec=spec.check(m_host, fig),
+        passed=spec.passed(m_host, fig),
+        nominal_passed=spec.passed(nominal, fig_nominal),
         terms={k: float(np.mean(v)) for k, v in terms.items()},
         n_periods=problem.scenarios.n_periods,
         segment_durations=tuple(float(d) for d in problem.table.durations),
         trajectory=jax.tree.map(np.asarray, traj) if record else None,
+        figures=fig,
     )
 
 
