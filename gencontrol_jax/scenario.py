@@ -308,7 +308,7 @@ def nominal_values(plant: AbstractPlant, scenario: Scenario) -> dict[str, float]
     out = {}
     for name in type(plant).__dataclass_fields__:
         v = getattr(plant, name)
-        if isinstance(v, jax.Array) and v.size == 1:
+        if isinstance(v, jax.Array) and v.ndim == 0:
             out[name] = float(v)
     lo, hi = plant.input_bounds()
     out["duty_min"], out["duty_max"] = float(lo), float(hi)

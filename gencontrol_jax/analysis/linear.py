@@ -475,9 +475,9 @@ def analyse(
     i_gm = int(np.argmin(np.abs(gm))) if gm.size else None
     a_cl = np.asarray(lin64.closed_loop_matrix(xp=np))
     poles_z = np.linalg.eigvals(a_cl) if a_cl.size else np.zeros(0, complex)
-    with np.errstate(divide="ignore"):
-        poles_s = np.log(poles_z.astype(complex)) / lin.dt
-    poles_s = np.where(np.abs(poles_z) == 0, -np.inf + 0j, poles_s)
+    zero = np.abs(poles_z) == 0  # delay-buffer and dead-beat poles: s = -inf
+    poles_s = np.full(poles_z.shape, -np.inf + 0j)
+    poles_s[~zero] = np.log(poles_z[~zero].astype(complex)) / lin.dt
     tmag = np.abs(t_ry)
     below = np.flatnonzero(tmag < tmag[0] / np.sqrt(2.0))
     return LoopAnalysis(

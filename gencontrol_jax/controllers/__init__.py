@@ -18,6 +18,7 @@ from .open_loop import OpenLoop as OpenLoop
 from .pi import PI as PI
 from .pi_voltage import PIVoltage as PIVoltage
 from .pid import PID as PID
+from .pid_2dof import PID2DOF as PID2DOF
 from .pid_voltage import PIDVoltage as PIDVoltage
 from .smc import SMC as SMC
 from .smc_boundary_layer import SMCBoundaryLayer as SMCBoundaryLayer
@@ -35,6 +36,7 @@ TEMPLATES: dict[str, type[AbstractController]] = {
     "pi": PI,
     "pid": PID,
     "lead_lag": LeadLag,
+    "pid_2dof": PID2DOF,
 }
 
 _HERE = Path(__file__).parent

@@ -161,12 +161,18 @@ class TransferFunctionPlant(AbstractPlant):
             return np.inf
         return g * self.num[-1] / self.den[-1]
 
-    def low_frequency_sign(self) -> float:
-        """Sign of the plant's low-frequency asymptote ``c s^k`` (of the DC gain if finite)."""
+    def feedback_sign(self) -> float:
+        """The sign a negative-feedback gain must carry to stabilise the plant.
+
+        The sign of the low-frequency asymptote ``c s^k`` (the DC gain if finite),
+        flipped once per right-half-plane pole: for a stable plant the DC sign (so the
+        integral acts the right way), for ``K / (tau s - 1)`` the high-frequency sign.
+        """
         g = float(np.ravel(concrete(self.gain))[0])
         n_low = next(c for c in reversed(self.num) if c != 0)
         d_low = next(c for c in reversed(self.den) if c != 0)
-        return float(np.sign(g * n_low / d_low))
+        flips = int(np.sum(self.poles().real > 0))
+        return float(np.sign(g * n_low / d_low) * (-1.0) ** flips)
 
     def characteristic_frequency(self) -> float:
         """Geometric mean of the nonzero pole/zero magnitudes and ``1/delay`` (rad/s)."""
@@ -256,7 +262,7 @@ class TransferFunctionPlant(AbstractPlant):
         k0 = self.dc_gain()
         return {
             "plant_gain_at_w0": mag,
-            "plant_sign": self.low_frequency_sign(),
+            "plant_sign": self.feedback_sign(),
             # steady input per unit of output (1 / |G(j w0)| for an integrating plant)
             "input_per_output": 1.0 / abs(k0) if np.isfinite(k0) and k0 != 0 else 1.0 / mag,
             "w0": w0,

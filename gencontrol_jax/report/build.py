@@ -110,7 +110,8 @@ def _spec_rows(best: Attempt, spec, verification: dict) -> list[list[str]]:
     rows = []
     for name, limit in spec.limits().items():
         key = name
-        cells = [name.replace("_", " "), f"< {limit:.3g}"]
+        minimum = spec.kind(name) == "min"
+        cells = [name.replace("_", " "), f"{'>' if minimum else '<'} {limit:.3g}"]
         for src in (
             best.summary.get("nominal"),
             best.summary.get("batch"),
@@ -120,8 +121,12 @@ def _spec_rows(best: Attempt, spec, verification: dict) -> list[list[str]]:
             if not src:
                 cells.append("-")
                 continue
-            v = src[key]
-            cells.append(f"{v:.4g} {'pass' if v < limit else 'FAIL'}")
+            v = src.get(key)
+            if v is None:
+                cells.append("-")
+                continue
+            ok = v > limit if minimum else v < limit
+            cells.append(f"{v:.4g} {'pass' if ok else 'FAIL'}")
         rows.append(cells)
     return rows
 

@@ -12,7 +12,10 @@ of named **facts**, each with the numbers that triggered it:
 - ``saturated``: the input was saturated for more than 2 % of the time;
 - ``mismatch_sensitive``: the batch worst J is more than ``mismatch_ratio`` times the
   nominal J, or the batch fails a spec the nominal case meets;
-- ``gain_at_bound``: a tuned gain sits within 1 % of its search bound.
+- ``gain_at_bound``: a tuned gain sits within 1 % of its search bound;
+- ``low_phase_margin`` / ``low_gain_margin`` / ``high_sensitivity`` / ``slow_poles``:
+  a frequency-domain limit of the spec fails (from the loop's linear analysis);
+- ``linear_unstable``: the linearised closed loop has a pole outside the unit circle.
 """
 
 from dataclasses import asdict, dataclass, field
@@ -92,12 +95,18 @@ def diagnose(
         if name == "stable":
             continue
         nom = nominal.spec[name]["value"]
+        lim = chk["limit"]
+        if chk.get("kind") == "min":
+            margin = (min(nom, chk["value"]) - lim) / abs(lim)
+        else:
+            margin = (lim - max(nom, chk["value"])) / abs(lim)
         specs[name] = {
             "nominal": nom,
             "worst": chk["value"],
-            "limit": chk["limit"],
+            "limit": lim,
+            "kind": chk.get("kind", "max"),
             "passed": chk["passed"] and nominal.spec[name]["passed"],
-            "margin": 1.0 - max(nom, chk["value"]) / chk["limit"],
+            "margin": margin,
         }
     facts = []
     if sm["diverged"] or sw["diverged"]:
@@ -138,7 +147,9 @@ def diagnose(
         )
     seg = min(nominal.segment_durations)
     ts = max(sm["settling_time"], sw["settling_time"])
-    if not (sm["settled"] and sw["settled"]) or ts > slow_fraction * seg:
+    ts_limit = limits.get("settling_time")
+    slow = ts > ts_limit if ts_limit is not None else ts > slow_fraction * seg
+    if not (sm["settled"] and sw["settled"]) or slow:
         facts.append(
             Fact(
                 "slow_settling",
@@ -161,6 +172,34 @@ def diagnose(
                     ratio,
                 )
             )
+    linear_facts = {
+        "phase_margin": ("low_phase_margin", "phase margin {v:.1f} deg (limit {lim:g} deg)"),
+        "gain_margin": ("low_gain_margin", "gain margin {v:.1f} dB (limit {lim:g} dB)"),
+        "sensitivity_peak": ("high_sensitivity", "sensitivity peak Ms = {v:.2f} (limit {lim:g})"),
+        "max_pole_real": (
+            "slow_poles",
+            "slowest closed-loop pole at Re s = {v:.3g} 1/s (limit {lim:g})",
+        ),
+    }
+    for name, (fact, text) in linear_facts.items():
+        if name in specs and not specs[name]["passed"]:
+            s = specs[name]
+            v = (
+                min(s["nominal"], s["worst"])
+                if s["kind"] == "min"
+                else max(s["nominal"], s["worst"])
+            )
+            facts.append(Fact(fact, text.format(v=v, lim=s["limit"]), float(v)))
+    stable_lin = worst.spec.get("stable", {})
+    if stable_lin.get("passed") is False and not (sm["diverged"] or sw["diverged"]):
+        facts.append(
+            Fact(
+                "linear_unstable",
+                "the linearised closed loop has a pole outside the unit circle "
+                "(it may diverge after the simulated time)",
+                1.0,
+            )
+        )
     if gains_unit is not None:
         at = [n for n, z in zip(gain_names, np.atleast_1d(gains_unit)) if z < 0.01 or z > 0.99]
         if at:

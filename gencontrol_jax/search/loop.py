@@ -99,17 +99,7 @@ def context_of(nominal_problem: Problem, nominal: dict, objective: Objective) ->
         for name, s in scenario.exogenous.items()
     )
     spec = objective.spec
-    spec_text = "; ".join(
-        [
-            f"{k.replace('_', ' ')} < {v:.3g}"
-            + (
-                " of the reference"
-                if k in ("overshoot", "steady_state_error", "undershoot")
-                else ""
-            )
-            for k, v in spec.limits().items()
-        ]
-    ) + (
+    spec_text = "; ".join(spec.describe(k) for k in spec.limits()) + (
         "; robust over the uncertainty batch; J = weighted sum of overshoot, undershoot, "
         "steady-state error, settling time, ITAE and chattering (lower is better)"
     )
@@ -250,9 +240,9 @@ class _Runner:
             ev_nom, ev_batch, gains_unit=res.unit_point, gain_names=_expanded_names(space, template)
         )
         summary = {
-            "nominal": ev_nom.metrics.summary(),
+            "nominal": ev_nom.summary(),
             "nominal_J": ev_nom.cost,
-            "batch": ev_batch.metrics.summary() if ev_batch else None,
+            "batch": ev_batch.summary() if ev_batch else None,
             "batch_J": ev_batch.cost if ev_batch else None,
             "terms": ev_batch.terms if ev_batch else ev_nom.terms,
             "tune_s": res.wall_time,
@@ -362,7 +352,8 @@ class _Runner:
                     "policy", round=round_, n_candidates=len(cands), usage=self.policy.usage()
                 )
                 if not cands:
-                    stop = "the policy has no further move"
+                    met = self.history.best is not None and self.history.best.diagnosis.passed
+                    stop = ("spec met; " if met else "") + "the policy has no further move"
                     break
             improved = False
             for cand in cands[: max(1, s.max_attempts - len(self.history.attempts))]:
@@ -416,7 +407,11 @@ class _Runner:
     def tune_baselines(self) -> None:
         """Tune library templates with the same budget, for the report's comparison."""
         done = {e["template"] for e in self.store.events("baseline")}
-        for i, name in enumerate(self.settings.baselines):
+        fits = self.context.templates
+        asked = self.settings.baselines
+        # boost baselines on another plant: that plant's first two templates instead
+        names = [n for n in asked if n in fits] or (list(fits[:2]) if asked else [])
+        for i, name in enumerate(names):
             if name in done or name not in TEMPLATES:
                 continue
             template = TEMPLATES[name].default(self.nominal)
@@ -436,8 +431,8 @@ class _Runner:
                 cost=res.cost,
                 gains=res.gains,
                 passed=bool(ev_nom.passed and (ev_b.passed if ev_b else True)),
-                nominal=ev_nom.metrics.summary(),
-                batch=ev_b.metrics.summary() if ev_b else None,
+                nominal=ev_nom.summary(),
+                batch=ev_b.summary() if ev_b else None,
             )
 
     def verify(self, controller) -> dict:
@@ -449,12 +444,12 @@ class _Runner:
             fields = {f.name: getattr(plants, f.name) for f in dataclasses.fields(plants)}
             switched = BoostSwitched(**fields)
             ev = evaluate(problem.replace(plants=switched, integrator=RK4(substeps=2)), controller)
-            out["switched"] = {"J": ev.cost, "passed": ev.passed, "summary": ev.metrics.summary()}
+            out["switched"] = {"J": ev.cost, "passed": ev.passed, "summary": ev.summary()}
         ev = evaluate(problem.replace(integrator=Diffrax(rtol=1e-6, atol=1e-6)), controller)
         out["reference_solver"] = {
             "J": ev.cost,
             "passed": ev.passed,
-            "summary": ev.metrics.summary(),
+            "summary": ev.summary(),
         }
         self.emit("verification", **out)
         return out
@@ -494,6 +489,13 @@ def design(
     """
     policy = policy or RulePolicy()
     objective = objective or Objective()
+    fits = templates_for(type(plant).__name__)
+    if settings.start in TEMPLATES and settings.start not in fits:
+        raise ValueError(
+            f"design: the start template {settings.start!r} is written for "
+            f"{', '.join(TEMPLATES[settings.start].applies_to)}; for "
+            f"{type(plant).__name__} start from one of {', '.join(fits)}"
+        )
     nominal_problem = Problem.build(plant, scenario, objective=objective)
     batch_problem = Problem.build(*batch, objective=objective) if batch is not None else None
     config = {

@@ -54,8 +54,19 @@ FAMILY = {
     "PIDVoltage": "pi",
     "CascadedPI": "cascade",
     "OpenLoop": "open",
+    "PI": "linear",
+    "PID": "linear",
+    "LeadLag": "linear",
+    "PID2DOF": "linear",
 }
 SMC_LADDER = ["smc", "smc_boundary_layer", "adaptive_smc", "super_twisting"]
+LINEAR_LADDER = ["pi", "pid", "lead_lag"]
+LINEAR_WHY = {
+    "pid": "derivative action adds phase lead near crossover, so the loop can cross over "
+    "faster with the same phase margin (and stabilise a second-order unstable plant)",
+    "lead_lag": "a lead section places its phase maximum at the crossover independently "
+    "of the integral lag (a PID's lead is tied to its integral and derivative corners)",
+}
 
 
 def _template_for(class_name: str) -> str | None:
@@ -84,7 +95,7 @@ class RulePolicy(AbstractPolicy):
     def propose(self, history: History, context: DesignContext) -> list[Candidate]:
         best = history.best
         if best is None:
-            return self._fallback(history)
+            return self._fallback(history, context)
         tried = history.tried_sources()
         for move, source, why in self._moves(best, context):
             if source not in tried:
@@ -95,9 +106,11 @@ class RulePolicy(AbstractPolicy):
                 ]
         return []
 
-    def _fallback(self, history: History) -> list[Candidate]:
+    def _fallback(self, history: History, context: DesignContext) -> list[Candidate]:
         tried = history.tried_sources()
-        for name in ("cascaded_pi", "smc_boundary_layer"):
+        boost_like = all(m in context.measurements for m in ("v_out", "i_L", "v_in"))
+        order = ("cascaded_pi", "smc_boundary_layer") if boost_like else ("pid", "lead_lag")
+        for name in (n for n in order if n in context.templates):
             src = template_source(name)
             if src not in tried:
                 return [
@@ -167,6 +180,25 @@ class RulePolicy(AbstractPolicy):
                     template_source(nxt),
                     f"spec {'met' if d.passed else 'not met'}; address {why}",
                 )
+        if family == "linear" and not d.passed and d.has("overshoot") and name != "pid_2dof":
+            f = d.fact("overshoot")
+            yield (
+                "setpoint weighting",
+                template_source("pid_2dof"),
+                f"{f.detail}: with the margins in hand, weight the setpoint in the "
+                "proportional term (2-DOF PID) so reference steps do not kick the loop; "
+                "the feedback loop and its margins are unchanged",
+            )
+        if family == "linear" and name in LINEAR_LADDER and not d.passed:
+            failing = [k for k, v in d.specs.items() if not v["passed"]]
+            for nxt in LINEAR_LADDER[LINEAR_LADDER.index(name) + 1 :]:
+                if nxt in context.templates:
+                    yield (
+                        "add phase lead",
+                        template_source(nxt),
+                        f"{best.class_name} misses {', '.join(failing) or 'the spec'} "
+                        f"(J {d.cost:.3g}); {LINEAR_WHY[nxt]}",
+                    )
         if d.has("gain_at_bound") and name is not None:
             widened, names = _widen_bounds(best.candidate.source, best)
             if names:

@@ -93,12 +93,15 @@ class Problem(eqx.Module):
         from ..analysis.linear import linearise, loop_figures, op_from_result
 
         r, w = scenario.signals(scenario.n_periods - 1)
+        # the period map is differentiated forward-mode; an adaptive diffrax solve is
+        # not (custom VJP), so a reference-solver problem linearises with fine RK4
+        integrator = self.integrator if isinstance(self.integrator, RK4) else RK4(substeps=8)
         lin = linearise(
             plant,
             controller,
             op_from_result(res, r, w),
             scenario.control_period,
-            integrator=self.integrator,
+            integrator=integrator,
             delay=self.delay,
         )
         return loop_figures(lin)
@@ -151,6 +154,16 @@ class Evaluation:
     segment_durations: tuple[float, ...]
     trajectory: dict | None = None
     figures: object = None  # LoopFigures with a batch axis, when the spec needs them
+
+    def summary(self) -> dict:
+        """Worst-case metrics plus every spec quantity (linear figures included when
+        computed), as host floats: what reports and the run log show."""
+        from ..objective import spec_values
+
+        out = self.metrics.summary()
+        out.update(spec_values(self.metrics, self.figures))
+        out.update({f"linear_{k}": v for k, v in (self.linear_summary() or {}).items()})
+        return out
 
     def linear_summary(self) -> dict | None:
         """Worst-case linear figures over the batch (host floats), if computed."""
