@@ -27,12 +27,15 @@ from .objective import Weights as Weights  # noqa: E402
 from .plants import BoostAveraged as BoostAveraged  # noqa: E402
 from .plants import BoostSwitched as BoostSwitched  # noqa: E402
 from .plants import Buck as Buck  # noqa: E402
+from .plants import TransferFunctionPlant as TransferFunctionPlant  # noqa: E402
 from .precision import enable_float64 as enable_float64  # noqa: E402
 from .scenario import Scenario as Scenario  # noqa: E402
 from .scenario import nominal_values as nominal_values  # noqa: E402
 from .scenario import paper_case as paper_case  # noqa: E402
+from .scenario import step_scenario as step_scenario  # noqa: E402
 from .scenario import uncertainty_batch as uncertainty_batch  # noqa: E402
 from .simulate import simulate as simulate  # noqa: E402
+from .tracking import tracking_case as tracking_case  # noqa: E402
 from .tuning import Problem as Problem  # noqa: E402
 from .tuning import evaluate as evaluate  # noqa: E402
 from .tuning import tune as tune  # noqa: E402

@@ -11,9 +11,9 @@ import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from .objective import Objective, Spec, Weights
-from .plants import PLANTS
-from .scenario import Scenario, uncertainty_batch
+from .objective import UNITS, Objective, Spec, Weights
+from .plants import PLANTS, TransferFunctionPlant
+from .scenario import Scenario, step_scenario, uncertainty_batch
 
 PAPER_CASE = Path(__file__).parent / "configs" / "paper_case.toml"
 
@@ -95,22 +95,8 @@ def build_config(raw: dict) -> DesignConfig:
     kind = p.pop("type", "boost")
     if kind not in PLANTS:
         raise ConfigError(f"plant.type must be one of {sorted(PLANTS)}, got {kind!r}")
-    cls = PLANTS[kind]
-    allowed = {f.name for f in fields(cls)}
-    for k, v in p.items():
-        if k not in allowed:
-            raise ConfigError(f"unknown key plant.{k}; {kind} takes {sorted(allowed)}")
-        _check_type(f"plant.{k}", v, float)
-    try:
-        plant = cls(
-            **{k: float(v) for k, v in p.items()}
-            if p
-            else {"inductance": 1e-3, "capacitance": 1100e-6, "switching_frequency": 20e3}
-        )
-    except TypeError as e:
-        raise ConfigError(f"plant: {e}") from None
-    except ValueError as e:
-        raise ConfigError(_as_key(str(e), "plant")) from None
+    plant = _build_plant(kind, p)
+    tracking = isinstance(plant, TransferFunctionPlant)
 
     s = dict(raw.get("scenario", {}))
     exo_names = set(plant.exogenous_names)
@@ -119,16 +105,39 @@ def build_config(raw: dict) -> DesignConfig:
             raise ConfigError(
                 f"unknown key scenario.{k}; allowed: {sorted(set(SCENARIO_KEYS) | exo_names)}"
             )
-    period = s.get("control_period", 1.0 / float(plant.switching_frequency))
-    defaults = {"input_voltage": 50.0, "load_resistance": [[0.0, 50.0], [0.25, 100.0], [0.5, 50.0]]}
+    spec_early = raw.get("spec", {})
     try:
-        scenario = Scenario.build(
-            t_end=float(s.get("t_end", 0.75)),
-            control_period=float(period),
-            reference=_schedule(s.get("reference", 100.0)),
-            exogenous={n: _schedule(s.get(n, defaults.get(n, 0.0))) for n in exo_names},
-            initial_state=s.get("initial_state"),
-        )
+        if tracking:
+            t_end = s.get("t_end")
+            if t_end is None and _num(spec_early.get("settling_time")):
+                t_end = 3.0 * spec_early["settling_time"]
+            period = s.get("control_period")
+            if period is None:
+                period = plant.suggested_period()
+                if t_end is not None and t_end / period > 2000:
+                    period = t_end / 2000
+                    if plant.delay > 0:
+                        period = plant.delay / max(1.0, float(int(plant.delay / period)))
+            scenario = step_scenario(
+                plant,
+                t_end=t_end,
+                control_period=float(period),
+                reference=float(s.get("reference", 1.0)),
+                disturbance=_schedule(s.get("input_disturbance", 0.0)),
+            )
+        else:
+            period = s.get("control_period", 1.0 / float(plant.switching_frequency))
+            defaults = {
+                "input_voltage": 50.0,
+                "load_resistance": [[0.0, 50.0], [0.25, 100.0], [0.5, 50.0]],
+            }
+            scenario = Scenario.build(
+                t_end=float(s.get("t_end", 0.75)),
+                control_period=float(period),
+                reference=_schedule(s.get("reference", 100.0)),
+                exogenous={n: _schedule(s.get(n, defaults.get(n, 0.0))) for n in exo_names},
+                initial_state=s.get("initial_state"),
+            )
         scenario.check(plant)
     except ValueError as e:
         raise ConfigError(_as_key(str(e), "scenario")) from None
@@ -161,8 +170,10 @@ def build_config(raw: dict) -> DesignConfig:
         if k not in spec_fields:
             raise ConfigError(f"unknown key spec.{k}; allowed: {sorted(spec_fields)}")
         _check_type(f"spec.{k}", v, float)
-        if v <= 0:
-            raise ConfigError(f"spec.{k} must be > 0 (a fraction, 0.05 = 5 %), got {v}")
+        if v <= 0 and k != "max_pole_real":
+            unit = UNITS.get(k)
+            what = f"in {unit}" if unit else "a fraction, 0.05 = 5 %"
+            raise ConfigError(f"spec.{k} must be > 0 ({what}), got {v}")
     w_raw = dict(raw.get("weights", {}))
     w_fields = {f.name for f in fields(Weights)}
     for k, v in w_raw.items():
@@ -177,7 +188,21 @@ def build_config(raw: dict) -> DesignConfig:
     agg = o_raw.get("aggregate", "mean")
     if agg not in ("mean", "worst"):
         raise ConfigError(f"objective.aggregate must be 'mean' or 'worst', got {agg!r}")
-    objective = Objective(spec=Spec(**spec_raw), weights=Weights(**w_raw), aggregate=agg)
+    try:
+        spec = Spec(**spec_raw)
+        if tracking:
+            from .scenario import nominal_values
+
+            scale = (
+                float(scenario.reference.values[0])
+                * nominal_values(plant, scenario)["input_per_output"]
+            )
+            weights = Weights.for_tracking(scenario, scale, **w_raw)
+        else:
+            weights = Weights(**w_raw)
+    except ValueError as e:
+        raise ConfigError(_as_key(str(e), "spec")) from None
+    objective = Objective(spec=spec, weights=weights, aggregate=agg)
 
     design = dict(raw.get("design", {}))
     for k, v in design.items():
@@ -186,12 +211,54 @@ def build_config(raw: dict) -> DesignConfig:
         _check_type(f"design.{k}", v, DESIGN_KEYS[k])
         if DESIGN_KEYS[k] is int and k != "seed" and v < (0 if k == "extra_rounds" else 1):
             raise ConfigError(f"design.{k} must be >= {0 if k == 'extra_rounds' else 1}, got {v}")
+    if tracking:
+        design.setdefault("start", "pi")
     llm = dict(raw.get("llm", {}))
     for k, v in llm.items():
         if k not in LLM_KEYS:
             raise ConfigError(f"unknown key llm.{k}; allowed: {sorted(LLM_KEYS)}")
         _check_type(f"llm.{k}", v, LLM_KEYS[k])
     return DesignConfig(plant, scenario, batch, objective, design, llm, raw)
+
+
+TF_KEYS = {"num": list, "den": list, "delay": float, "gain": float, "input_limits": list}
+
+
+def _build_plant(kind: str, p: dict):
+    cls = PLANTS[kind]
+    if cls is TransferFunctionPlant:
+        for k, v in p.items():
+            if k not in TF_KEYS:
+                raise ConfigError(f"unknown key plant.{k}; {kind} takes {sorted(TF_KEYS)}")
+            if TF_KEYS[k] is list:
+                if not (isinstance(v, list) and v and all(_num(x) for x in v)):
+                    raise ConfigError(f"plant.{k} must be a list of numbers, got {v!r}")
+            else:
+                _check_type(f"plant.{k}", v, float)
+        for k in ("num", "den"):
+            if k not in p:
+                raise ConfigError(f"plant.{k} is required for plant.type = 'tf'")
+        if "input_limits" in p and len(p["input_limits"]) != 2:
+            raise ConfigError(f"plant.input_limits must be [low, high], got {p['input_limits']}")
+        try:
+            return cls(**p)
+        except ValueError as e:
+            raise ConfigError("plant: " + str(e).partition(": ")[2]) from None
+    allowed = {f.name for f in fields(cls)}
+    for k, v in p.items():
+        if k not in allowed:
+            raise ConfigError(f"unknown key plant.{k}; {kind} takes {sorted(allowed)}")
+        _check_type(f"plant.{k}", v, float)
+    try:
+        return cls(
+            **{k: float(v) for k, v in p.items()}
+            if p
+            else {"inductance": 1e-3, "capacitance": 1100e-6, "switching_frequency": 20e3}
+        )
+    except TypeError as e:
+        raise ConfigError(f"plant: {e}") from None
+    except ValueError as e:
+        raise ConfigError(_as_key(str(e), "plant")) from None
 
 
 def _schedule(v):

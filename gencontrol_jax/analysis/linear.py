@@ -519,6 +519,7 @@ def plot_bode(analysis: LoopAnalysis, ax=None):
     for k in range(-3, 2):
         if phase.min() < -180 + 360 * k < phase.max() and k:
             ax[1].axhline(-180.0 + 360 * k, color="0.85", lw=0.8)
+    ax[1].set_ylim(max(phase.min(), -540.0) - 10.0, phase.max() + 10.0)
     ax[1].set_ylabel("angle L (deg)")
     ax[1].set_xlabel("frequency (rad/s)")
     if np.isfinite(analysis.gain_crossover):
@@ -557,7 +558,7 @@ def plot_nyquist(analysis: LoopAnalysis, ax=None):
         ls=":",
         label=f"1/Ms = {1 / ms:.2f}",
     )
-    lim = max(2.0, min(10.0, 1.2 * float(np.max(np.abs(loop[~far])) if np.any(~far) else 2.0)))
+    lim = 2.5  # the region around -1 that the margins are about
     ax.set_xlim(-lim, lim)
     ax.set_ylim(-lim, lim)
     ax.set_aspect("equal")

@@ -106,6 +106,34 @@ def _envelope(problem, ctrl) -> bytes:
     return _png(fig)
 
 
+def _linear(problem, controller):
+    """Bode + Nyquist PNG and the figures of the final loop, or a one-line reason."""
+    from ..analysis import analyse, plot_bode, plot_nyquist
+
+    plant, scenario = problem.member(0)
+    try:
+        a = analyse(plant, controller, scenario, integrator=problem.integrator, delay=problem.delay)
+    except Exception as e:  # a structure the linearisation cannot handle
+        return None, None, f"linear analysis unavailable: {type(e).__name__}: {e}"
+    fig = plt.figure(figsize=(11, 4.2))
+    ax_mag = fig.add_subplot(2, 2, 1)
+    ax_ph = fig.add_subplot(2, 2, 3, sharex=ax_mag)
+    ax_ny = fig.add_subplot(1, 2, 2)
+    plot_bode(a, ax=[ax_mag, ax_ph])
+    plot_nyquist(a, ax=ax_ny)
+    fig.tight_layout()
+    rows = [
+        ["phase margin", f"{a.phase_margin:.2f} deg at {a.gain_crossover:.4g} rad/s"],
+        ["gain margin", f"{a.gain_margin_db:.2f} dB at {a.phase_crossover:.4g} rad/s"],
+        ["sensitivity peak Ms", f"{a.sensitivity_peak:.3f}"],
+        ["closed-loop bandwidth (-3 dB)", f"{a.bandwidth:.4g} rad/s"],
+        ["slowest pole (continuous equivalent)", f"Re s = {a.max_pole_real:.4g} 1/s"],
+        ["linearised loop stable", "yes" if a.stable else "NO"],
+        ["measurements in the loop", ", ".join(a.measurement_names)],
+    ]
+    return _png(fig), rows, None
+
+
 def _spec_rows(best: Attempt, spec, verification: dict) -> list[list[str]]:
     rows = []
     for name, limit in spec.limits().items():
@@ -194,6 +222,9 @@ def build_report(run_dir: Path | str) -> dict:
     )
     if batch_problem is not None:
         images["envelope.png"] = _envelope(batch_problem, final_ctrl)
+    loop_png, loop_rows, loop_note = _linear(nominal_problem, final_ctrl)
+    if loop_png is not None:
+        images["loop.png"] = loop_png
     for name, data in images.items():
         (out / name).write_bytes(data)
 
@@ -240,6 +271,19 @@ def build_report(run_dir: Path | str) -> dict:
     ]
     if "envelope.png" in images:
         md += ["## Uncertainty batch", "", "![envelope](envelope.png)", ""]
+    md += ["## Linear analysis of the final loop", ""]
+    if loop_png is not None:
+        md += [
+            "Linearised with JAX derivatives at the state the nominal run ends in; loop "
+            "broken at the plant input, L = -K P (see `gencontrol_jax.analysis`).",
+            "",
+            "![loop](loop.png)",
+            "",
+            _md_table(["figure", "value"], loop_rows),
+            "",
+        ]
+    else:
+        md += [loop_note, ""]
     md += [
         "## Spec compliance (final controller)",
         "",
