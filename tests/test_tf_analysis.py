@@ -157,7 +157,7 @@ def test_margins_and_poles_agree_with_python_control(plant_name, template):
     if not a.stable:  # the default gain does not stabilise the unstable plant: raise it
         name = "kp" if hasattr(ctrl, "kp") else "k"
         for factor in (2.0, 4.0, 8.0):
-            c2 = eqx.tree_at(lambda c: getattr(c, name), ctrl, replace_fn=lambda v: v * factor)
+            c2 = eqx.tree_at(lambda c: getattr(c, name), ctrl, getattr(ctrl, name) * factor)
             a = analyse(plant, c2, sc)
             if a.stable:
                 ctrl = c2
@@ -168,7 +168,7 @@ def test_margins_and_poles_agree_with_python_control(plant_name, template):
     loop = _ct_loop(plant, sc.control_period, k)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        gm, pm, _, _, wcg, _ = ct.stability_margins(loop, returnall=False)
+        gm, pm, *_ = ct.stability_margins(loop, returnall=False)
     assert a.phase_margin == pytest.approx(pm, abs=0.5), (a.summary(), pm)
     if np.isfinite(gm) and gm > 0:
         assert a.gain_margin_db == pytest.approx(20 * np.log10(gm), abs=0.1)
