@@ -20,6 +20,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import jax
+
 import gencontrol_jax as gc  # noqa: F401  (host devices first)
 from gencontrol_jax.search.loop import DesignSettings, design
 from gencontrol_jax.tracking import CATEGORIES, generate_cases, tracking_case
@@ -77,6 +79,9 @@ def main(argv=None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         for i, case in enumerate(cases):
             row = run_case(case, settings, Path(tmp) / f"case{i:02d}")
+            # every plant compiles its own executables; drop them so a long run does not
+            # exhaust the process's memory maps (LLVM "Cannot allocate memory" at ~27 cases)
+            jax.clear_caches()
             rows.append(row)
             vals = row["values"]
             print(

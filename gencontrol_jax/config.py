@@ -11,6 +11,8 @@ import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+import numpy as np
+
 from .objective import UNITS, Objective, Spec, Weights
 from .plants import PLANTS, TransferFunctionPlant
 from .scenario import Scenario, step_scenario, uncertainty_batch
@@ -126,15 +128,15 @@ def build_config(raw: dict) -> DesignConfig:
                 disturbance=_schedule(s.get("input_disturbance", 0.0)),
             )
         else:
-            period = s.get("control_period", 1.0 / float(plant.switching_frequency))
-            defaults = {
-                "input_voltage": 50.0,
-                "load_resistance": [[0.0, 50.0], [0.25, 100.0], [0.5, 50.0]],
-            }
+            defaults = SCENARIO_DEFAULTS.get(type(plant).__name__, SCENARIO_DEFAULTS["boost"])
+            if "control_period" in defaults:
+                period = s.get("control_period", defaults["control_period"])
+            else:
+                period = s.get("control_period", 1.0 / float(plant.switching_frequency))
             scenario = Scenario.build(
-                t_end=float(s.get("t_end", 0.75)),
+                t_end=float(s.get("t_end", defaults["t_end"])),
                 control_period=float(period),
-                reference=_schedule(s.get("reference", 100.0)),
+                reference=_schedule(s.get("reference", defaults["reference"])),
                 exogenous={n: _schedule(s.get(n, defaults.get(n, 0.0))) for n in exo_names},
                 initial_state=s.get("initial_state"),
             )
@@ -190,13 +192,11 @@ def build_config(raw: dict) -> DesignConfig:
         raise ConfigError(f"objective.aggregate must be 'mean' or 'worst', got {agg!r}")
     try:
         spec = Spec(**spec_raw)
-        if tracking:
-            from .scenario import nominal_values
-
-            scale = (
-                float(scenario.reference.values[0])
-                * nominal_values(plant, scenario)["input_per_output"]
-            )
+        design_values = plant.design_values()
+        if "input_per_output" in design_values:  # TF plants, motors: scale-free weights
+            lo, hi = plant.input_bounds()
+            ref = float(np.max(np.abs(np.asarray(scenario.reference.values))))
+            scale = max(ref * design_values["input_per_output"], 0.05 * (hi - lo))
             weights = Weights.for_tracking(scenario, scale, **w_raw)
         else:
             weights = Weights(**w_raw)
@@ -220,6 +220,40 @@ def build_config(raw: dict) -> DesignConfig:
         _check_type(f"llm.{k}", v, LLM_KEYS[k])
     return DesignConfig(plant, scenario, batch, objective, design, llm, raw)
 
+
+# scenario defaults per plant class (the paper case for the converters)
+SCENARIO_DEFAULTS = {
+    "boost": {
+        "t_end": 0.75,
+        "reference": 100.0,
+        "input_voltage": 50.0,
+        "load_resistance": [[0.0, 50.0], [0.25, 100.0], [0.5, 50.0]],
+    },
+    "BoostCPLAveraged": {
+        "t_end": 0.75,
+        "reference": 100.0,
+        "input_voltage": 50.0,
+        "load_power": [[0.0, 100.0], [0.25, 200.0], [0.5, 100.0]],
+    },
+    "DCMotor": {
+        "control_period": 1e-4,
+        "t_end": 0.4,
+        "reference": 300.0,
+        "load_torque": [[0.0, 0.0], [0.2, 0.1]],
+    },
+    "BoostCPLSwitched": {
+        "t_end": 0.75,
+        "reference": 100.0,
+        "input_voltage": 50.0,
+        "load_power": [[0.0, 100.0], [0.25, 200.0], [0.5, 100.0]],
+    },
+    "PMSM": {
+        "control_period": 1e-4,
+        "t_end": 0.4,
+        "reference": 300.0,
+        "load_torque": [[0.0, 0.0], [0.2, 0.2]],
+    },
+}
 
 TF_KEYS = {"num": list, "den": list, "delay": float, "gain": float, "input_limits": list}
 

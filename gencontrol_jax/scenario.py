@@ -317,6 +317,9 @@ def nominal_values(plant: AbstractPlant, scenario: Scenario) -> dict[str, float]
     r0, w0 = scenario.signals(0)
     out["reference"] = float(r0)
     out.update({k: float(v) for k, v in w0.items()})
+    if "load_power" in out and "load_resistance" not in out:
+        # a constant-power load: the resistance that draws that power at the reference
+        out["load_resistance"] = out["reference"] ** 2 / out["load_power"]
     out["control_period"] = scenario.control_period
     return out
 

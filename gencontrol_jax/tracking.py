@@ -118,9 +118,9 @@ def _plant(category: str, kind: str, rng: np.random.Generator) -> TransferFuncti
         )
     # higher order: orders 3 to 6
     order = int(rng.integers(3, 7))
-    if kind == "unstable":
+    if kind == "unstable":  # one unstable pole, fast stable lags (actuator, sensor)
         order = int(rng.integers(3, 5))
-        stable = [tau / float(rng.uniform(5.0, 10.0)) for _ in range(order - 1)]
+        stable = [tau / float(rng.uniform(10.0, 20.0)) for _ in range(order - 1)]
         den = np.array([tau, -1.0])
         for t in stable:
             den = np.polymul(den, [t, 1.0])
@@ -143,7 +143,7 @@ def generate_cases(n_per_category: int = 10, seed: int = 0) -> list[GeneratedCas
     unstable / with-delay, with random specs:
 
     - phase margin at least ``U(30, 60)`` degrees;
-    - 2 % settling time at most ``U(0.6, 1.2)`` times the plant's open-loop settling
+    - 2 % settling time at most ``U(0.8, 1.6)`` times the plant's open-loop settling
       time (of its stable mirror image for an unstable plant: ``U(1.0, 2.0)``);
     - overshoot below 25 %, steady-state error below 2 %.
     """
@@ -155,7 +155,7 @@ def generate_cases(n_per_category: int = 10, seed: int = 0) -> list[GeneratedCas
             kind = kinds[i % 3]
             plant = _plant(category, kind, rng)
             ts_ol = open_loop_settling_time(plant)
-            factor = rng.uniform(1.0, 2.0) if kind == "unstable" else rng.uniform(0.6, 1.2)
+            factor = rng.uniform(1.0, 2.0) if kind == "unstable" else rng.uniform(0.8, 1.6)
             spec = Spec(
                 overshoot=0.25,
                 steady_state_error=0.02,

@@ -2,8 +2,10 @@
 
 from typing import ClassVar
 
+import jax
 import jax.numpy as jnp
 
+from gencontrol_jax.controllers import AbstractController, Bound
 from gencontrol_jax.plants import AbstractPlant
 from gencontrol_jax.plants._base import array_field
 
@@ -41,3 +43,18 @@ class SecondOrder(AbstractPlant):
 
     def describe(self):
         return "second-order test plant"
+
+
+class ConstantInput(AbstractController):
+    """Holds one input value: the open-loop response of any plant."""
+
+    u: jax.Array
+
+    def bounds(self):
+        return {"u": Bound(-1e3, 1e3)}
+
+    def init_state(self, meas, ref):
+        return jnp.zeros(())
+
+    def __call__(self, meas, ref, state, dt):
+        return self.u, state

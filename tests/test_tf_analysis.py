@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _toy_plants import ConstantInput
 
 import gencontrol_jax as gc
 from gencontrol_jax.analysis import analyse, linearise, loop_figures, operating_point
@@ -21,19 +22,6 @@ from gencontrol_jax.controllers import AbstractController, Bound, gain
 from gencontrol_jax.metrics import step_response_metrics
 from gencontrol_jax.plants import TransferFunctionPlant
 from gencontrol_jax.scenario import nominal_values, step_scenario
-
-
-class ConstantInput(AbstractController):
-    u: jax.Array
-
-    def bounds(self):
-        return {"u": Bound(-10.0, 10.0)}
-
-    def init_state(self, meas, ref):
-        return jnp.zeros(())
-
-    def __call__(self, meas, ref, state, dt):
-        return self.u, state
 
 
 def _open_loop(plant, u, dt, t_end):

@@ -14,6 +14,7 @@ from .base import check_gains as check_gains
 from .base import gain as gain
 from .cascaded_pi import CascadedPI as CascadedPI
 from .lead_lag import LeadLag as LeadLag
+from .motor_cascade import MotorCascade as MotorCascade
 from .open_loop import OpenLoop as OpenLoop
 from .pi import PI as PI
 from .pi_voltage import PIVoltage as PIVoltage
@@ -37,6 +38,7 @@ TEMPLATES: dict[str, type[AbstractController]] = {
     "pid": PID,
     "lead_lag": LeadLag,
     "pid_2dof": PID2DOF,
+    "motor_cascade": MotorCascade,
 }
 
 _HERE = Path(__file__).parent

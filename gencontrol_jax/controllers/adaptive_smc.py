@@ -37,7 +37,7 @@ class AdaptiveSMC(AbstractController):
     i_max: float = eqx.field(static=True, default=16.0)
     K_min: float = eqx.field(static=True, default=1e-3)
     K_max: float = eqx.field(static=True, default=0.5)
-    applies_to = ("BoostAveraged", "BoostSwitched")
+    applies_to = ("BoostAveraged", "BoostSwitched", "BoostCPLAveraged", "BoostCPLSwitched")
 
     def bounds(self):
         return {

@@ -31,7 +31,7 @@ class CascadedPI(AbstractController):
     i_max: float = eqx.field(static=True, default=16.0)
     duty_min: float = eqx.field(static=True, default=0.0)
     duty_max: float = eqx.field(static=True, default=0.95)
-    applies_to = ("BoostAveraged", "BoostSwitched")
+    applies_to = ("BoostAveraged", "BoostSwitched", "BoostCPLAveraged", "BoostCPLSwitched")
 
     def bounds(self):
         return {

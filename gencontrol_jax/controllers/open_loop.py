@@ -14,7 +14,7 @@ from gencontrol_jax.controllers.base import AbstractController, Bound, gain, nom
 
 class OpenLoop(AbstractController):
     duty: jnp.ndarray
-    applies_to = ("BoostAveraged", "BoostSwitched", "Buck")
+    applies_to = ("BoostAveraged", "BoostSwitched", "BoostCPLAveraged", "BoostCPLSwitched", "Buck")
 
     def bounds(self):
         return {"duty": Bound(0.0, 1.0, unit="duty")}

@@ -31,7 +31,7 @@ class PI(AbstractController):
     sign: float = eqx.field(static=True, default=1.0)
     u_min: float = eqx.field(static=True, default=-100.0)
     u_max: float = eqx.field(static=True, default=100.0)
-    applies_to = ("TransferFunctionPlant",)
+    applies_to = ("TransferFunctionPlant", "DCMotor", "PMSM")
 
     def bounds(self):
         return {

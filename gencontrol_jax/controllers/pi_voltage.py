@@ -25,7 +25,7 @@ class PIVoltage(AbstractController):
     ki: jnp.ndarray  # 1/(V s)
     duty_min: float = eqx.field(static=True, default=0.0)
     duty_max: float = eqx.field(static=True, default=0.95)
-    applies_to = ("BoostAveraged", "BoostSwitched", "Buck")
+    applies_to = ("BoostAveraged", "BoostSwitched", "BoostCPLAveraged", "BoostCPLSwitched", "Buck")
 
     def bounds(self):
         return {

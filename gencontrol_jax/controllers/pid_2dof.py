@@ -35,7 +35,7 @@ class PID2DOF(AbstractController):
     sign: float = eqx.field(static=True, default=1.0)
     u_min: float = eqx.field(static=True, default=-100.0)
     u_max: float = eqx.field(static=True, default=100.0)
-    applies_to = ("TransferFunctionPlant",)
+    applies_to = ("TransferFunctionPlant", "DCMotor", "PMSM")
 
     def bounds(self):
         return {

@@ -28,7 +28,7 @@ class SMCBoundaryLayer(AbstractController):
     phi: jnp.ndarray  # boundary-layer width, A
     r_nom: float = eqx.field(static=True, default=50.0)
     i_max: float = eqx.field(static=True, default=16.0)
-    applies_to = ("BoostAveraged", "BoostSwitched")
+    applies_to = ("BoostAveraged", "BoostSwitched", "BoostCPLAveraged", "BoostCPLSwitched")
 
     def bounds(self):
         return {

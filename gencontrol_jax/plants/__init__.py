@@ -5,13 +5,21 @@ from ._base import Exogenous as Exogenous
 from ._base import Measurement as Measurement
 from .boost import AbstractBoost as AbstractBoost
 from .boost import BoostAveraged as BoostAveraged
+from .boost import BoostCPLAveraged as BoostCPLAveraged
+from .boost import BoostCPLSwitched as BoostCPLSwitched
 from .boost import BoostSwitched as BoostSwitched
 from .buck import Buck as Buck
+from .motor import PMSM as PMSM
+from .motor import DCMotor as DCMotor
 from .tf import TransferFunctionPlant as TransferFunctionPlant
 
 PLANTS: dict[str, type[AbstractPlant]] = {
     "boost": BoostAveraged,
     "boost_switched": BoostSwitched,
+    "boost_cpl": BoostCPLAveraged,
+    "boost_cpl_switched": BoostCPLSwitched,
     "buck": Buck,
     "tf": TransferFunctionPlant,
+    "dc_motor": DCMotor,
+    "pmsm": PMSM,
 }

@@ -24,6 +24,7 @@ and Maksimovic ch. 11): the steady states are exact and the step stays stable. T
 inductor current never goes negative: the diode blocks reverse current.
 """
 
+import dataclasses
 from typing import ClassVar
 
 import equinox as eqx
@@ -224,6 +225,10 @@ class BoostAveraged(AbstractBoost):
     def segments(self, u, dt):
         return ((jnp.asarray(dt, dtype=jnp.result_type(float)), u),)
 
+    def switched(self) -> "AbstractBoost":
+        """The switched (PWM) model with the same parameters (for finalist checks)."""
+        return BoostSwitched(**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+
 
 class BoostSwitched(AbstractBoost):
     """Boost converter with its switch: PWM at ``switching_frequency``, exact edges.
@@ -251,3 +256,59 @@ class BoostSwitched(AbstractBoost):
     def segments(self, u, dt):
         one = jnp.ones_like(u)
         return ((u * dt, one), ((1.0 - u) * dt, 0.0 * one))
+
+
+class _ConstantPowerLoad:
+    """Mixin: the load is a constant-power sink ``P`` (W) instead of a resistance.
+
+    A tightly regulated downstream converter draws ``P`` whatever its input voltage:
+    its incremental resistance ``dv/di = -v^2 / P`` is negative, which destabilises a
+    plain voltage loop. Below the under-voltage lock-out ``v_uvlo`` (default half the
+    input voltage) it draws ``P (v / v_uvlo)^2`` (resistive), so start-up from the
+    rest state is well defined. The physics is the boost's with the load resistance
+    replaced by the equivalent ``R_eq(v) = max(v, v_uvlo)^2 / P`` at each instant.
+    """
+
+    exogenous_names: ClassVar[tuple[str, ...]] = ("input_voltage", "load_power")
+
+    def _resistive(self, x, w):
+        v = jnp.maximum(x[1], self.uvlo_fraction * w["input_voltage"])
+        r_eq = v * v / jnp.maximum(w["load_power"], _EPS)
+        return {"input_voltage": w["input_voltage"], "load_resistance": r_eq}
+
+    def derivative(self, x, v, w):
+        return super().derivative(x, v, self._resistive(x, w))
+
+    def measure(self, x, w):
+        return super().measure(x, self._resistive(x, w))
+
+    def check_operating_point(self, reference, w):
+        ref, p = concrete(reference), concrete(w["load_power"])
+        if ref is None or p is None:
+            return
+        if np.any(p <= 0):
+            raise ValueError(f"{type(self).__name__}: load_power must be > 0 W, got {np.min(p):g}")
+        r_eq = np.asarray(ref) ** 2 / p
+        super().check_operating_point(reference, {**w, "load_resistance": r_eq})
+
+    def design_values(self) -> dict[str, float]:
+        return {}
+
+    def describe(self) -> str:
+        return super().describe() + "; constant-power load"
+
+
+class BoostCPLAveraged(_ConstantPowerLoad, BoostAveraged):
+    """Averaged boost converter feeding a constant-power load (load given in W)."""
+
+    uvlo_fraction: float = eqx.field(static=True, default=0.5)
+
+    def switched(self) -> "BoostCPLSwitched":
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return BoostCPLSwitched(**fields)
+
+
+class BoostCPLSwitched(_ConstantPowerLoad, BoostSwitched):
+    """Switched (PWM) boost converter feeding a constant-power load (load given in W)."""
+
+    uvlo_fraction: float = eqx.field(static=True, default=0.5)

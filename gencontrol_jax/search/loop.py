@@ -7,7 +7,6 @@ is appended to the run's event log as it happens; the per-attempt PRNG key is
 as an uninterrupted one without repeating finished attempts.
 """
 
-import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -20,7 +19,6 @@ import numpy as np
 from ..controllers import TEMPLATES, template_source, templates_for
 from ..integrators import RK4, Diffrax
 from ..objective import Objective
-from ..plants import BoostAveraged, BoostSwitched
 from ..scenario import nominal_values
 from ..tuning import Problem, evaluate, tune
 from ..tuning.space import ParameterSpace
@@ -50,6 +48,7 @@ class DesignSettings:
     sandbox_memory_mb: int = 3000
     verify: bool = True
     baselines: tuple[str, ...] = ("cascaded_pi", "pi_voltage")  # templates tuned for comparison
+    retune_near_miss: bool = True  # a second, seeded swarm when the spec is narrowly missed
     seed: int = 0
 
     def __post_init__(self):
@@ -115,6 +114,20 @@ def context_of(nominal_problem: Problem, nominal: dict, objective: Objective) ->
         spec_text=spec_text,
         templates=templates_for(type(plant).__name__),
     )
+
+
+def _near_miss(ev, within: float = 0.25) -> bool:
+    """Stable, not passing, and every failing limit within ``within`` of its value."""
+    if ev.passed or not ev.spec.get("stable", {}).get("passed", False):
+        return False
+    for name, chk in ev.spec.items():
+        if name == "stable" or chk["passed"]:
+            continue
+        lim, v = chk["limit"], chk["value"]
+        gap = (lim - v) if chk.get("kind") == "min" else (v - lim)
+        if not np.isfinite(gap) or gap / abs(lim) > within:
+            return False
+    return True
 
 
 def _start_candidate(start: str) -> Candidate:
@@ -226,6 +239,28 @@ class _Runner:
             )
             ev_nom = evaluate(self.nominal_problem, res.controller)
             ev_batch = evaluate(self.batch_problem, res.controller) if self.batch_problem else None
+            extra_evals = 0
+            if self.settings.retune_near_miss and _near_miss(ev_batch or ev_nom):
+                # the structure nearly meets the spec: a second, longer swarm seeded with
+                # the first one's best (a new key), kept only if it is better
+                res2 = tune(
+                    template,
+                    self.tune_problem,
+                    key=jax.random.fold_in(key, 1),
+                    seeds=(res.controller,),
+                    population=self.settings.population,
+                    generations=2 * self.settings.generations,
+                    polish_steps=self.settings.polish_steps,
+                )
+                self.emit("retuned", id=aid, first=res.cost, second=res2.cost)
+                extra_evals = res2.evaluations  # both swarms count, whichever is kept
+                if res2.cost < res.cost:
+                    extra_evals = res.evaluations
+                    res = res2
+                    ev_nom = evaluate(self.nominal_problem, res.controller)
+                    ev_batch = (
+                        evaluate(self.batch_problem, res.controller) if self.batch_problem else None
+                    )
         except Exception as e:  # untrusted structure: record, go on
             msg = str(e).strip().splitlines()
             return Attempt(
@@ -246,7 +281,7 @@ class _Runner:
             "batch_J": ev_batch.cost if ev_batch else None,
             "terms": ev_batch.terms if ev_batch else ev_nom.terms,
             "tune_s": res.wall_time,
-            "evaluations": res.evaluations,
+            "evaluations": res.evaluations + extra_evals,
             "best_history": res.best_history.tolist(),
             "polish_gain": res.polish.gain if res.polish else None,
         }
@@ -440,9 +475,8 @@ class _Runner:
         out = {}
         problem = self.nominal_problem
         plants = problem.plants
-        if isinstance(plants, BoostAveraged):
-            fields = {f.name: getattr(plants, f.name) for f in dataclasses.fields(plants)}
-            switched = BoostSwitched(**fields)
+        if hasattr(plants, "switched"):  # an averaged converter: check its PWM model
+            switched = plants.switched()
             ev = evaluate(problem.replace(plants=switched, integrator=RK4(substeps=2)), controller)
             out["switched"] = {"J": ev.cost, "passed": ev.passed, "summary": ev.summary()}
         ev = evaluate(problem.replace(integrator=Diffrax(rtol=1e-6, atol=1e-6)), controller)

@@ -58,6 +58,7 @@ FAMILY = {
     "PID": "linear",
     "LeadLag": "linear",
     "PID2DOF": "linear",
+    "MotorCascade": "cascade",
 }
 SMC_LADDER = ["smc", "smc_boundary_layer", "adaptive_smc", "super_twisting"]
 LINEAR_LADDER = ["pi", "pid", "lead_lag"]
@@ -180,6 +181,24 @@ class RulePolicy(AbstractPolicy):
                     template_source(nxt),
                     f"spec {'met' if d.passed else 'not met'}; address {why}",
                 )
+        if (
+            family == "linear"
+            and "motor_cascade" in context.templates
+            and (not d.passed or d.has("saturated"))
+        ):
+            over = d.specs.get("peak_current", {})
+            yield (
+                "inner current loop",
+                template_source("motor_cascade"),
+                f"{best.class_name} on the armature voltage "
+                + (
+                    f"drives the current to {over['worst']:.3g} A (limit {over['limit']:g} A)"
+                    if over and not over["passed"]
+                    else "saturates the drive"
+                )
+                + "; a cascade with an inner current loop clips its current reference at the "
+                "drive's limit and cancels the armature pole",
+            )
         if family == "linear" and not d.passed and d.has("overshoot") and name != "pid_2dof":
             f = d.fact("overshoot")
             yield (

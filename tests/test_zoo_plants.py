@@ -1,0 +1,189 @@
+"""Physics of the zoo's physical plants against hand-computed steady states."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from _toy_plants import ConstantInput
+
+import gencontrol_jax as gc
+from gencontrol_jax.config import ConfigError, build_config, load_config
+from gencontrol_jax.controllers import gain
+from gencontrol_jax.plants import PMSM, BoostCPLAveraged, BoostCPLSwitched, DCMotor
+from gencontrol_jax.scenario import Scenario
+
+CONFIGS = Path(gc.__file__).parent / "configs"
+
+
+def _run(plant, u, t_end, dt, exo, reference):
+    # the reference only sets the metrics' scale (a far-off output counts as diverged)
+    sc = Scenario.build(t_end=t_end, control_period=dt, reference=reference, exogenous=exo)
+    res = gc.simulate(plant, ConstantInput(u=gain(u)), sc, record=True)
+    return res.trajectory, sc
+
+
+def _motor():
+    return DCMotor(
+        resistance=1.0,
+        inductance=2e-3,
+        torque_constant=0.05,
+        inertia=1e-4,
+        friction=1e-5,
+        voltage_limit=24.0,
+        current_limit=8.0,
+    )
+
+
+def _pmsm():
+    return PMSM(
+        resistance=0.5,
+        inductance_d=1.2e-3,
+        inductance_q=1.4e-3,
+        flux_linkage=0.02,
+        inertia=5e-5,
+        friction=1e-5,
+    )
+
+
+def test_dc_motor_steady_state_by_hand():
+    m = _motor()
+    u, tl = 12.0, 0.05
+    traj, _ = _run(m, u, 3.0, 1e-4, {"load_torque": tl}, reference=200.0)
+    # 0 = u - R i - K w, 0 = K i - B w - T  ->  w = (K u - R T) / (R B + K^2)
+    w_exact = (0.05 * u - 1.0 * tl) / (1.0 * 1e-5 + 0.05**2)
+    i_exact = (1e-5 * w_exact + tl) / 0.05
+    assert traj["state"][-1, 1] == pytest.approx(w_exact, rel=1e-4)
+    assert traj["state"][-1, 0] == pytest.approx(i_exact, rel=1e-3)
+    assert m.steady_state(w_exact, tl)[0] == pytest.approx(u, rel=1e-5)
+
+
+def test_dc_motor_limits_are_named():
+    with pytest.raises(ValueError, match="inertia must be > 0"):
+        DCMotor(resistance=1.0, inductance=1e-3, torque_constant=0.05, inertia=-1.0)
+    m = _motor()
+    sc = Scenario.build(
+        t_end=0.1, control_period=1e-4, reference=300.0, exogenous={"load_torque": 0.5}
+    )
+    with pytest.raises(ValueError, match="beyond the current limit 8 A"):
+        sc.check(m)
+
+
+def test_pmsm_current_loop_and_steady_speed_by_hand():
+    p = PMSM(
+        resistance=0.5,
+        inductance_d=1.2e-3,
+        inductance_q=1.4e-3,
+        flux_linkage=0.02,
+        inertia=5e-5,
+        friction=1e-3,  # mechanical time constant J / B = 50 ms
+    )
+    iq, tl = 2.0, 0.04  # 1.5 p psi i_q - T = B w at w = 200 rad/s (below base speed)
+    traj, _ = _run(p, iq, 1.0, 1e-5, {"load_torque": tl}, reference=200.0)
+    x = traj["state"]
+    t = traj["time"]
+    # pole-zero cancellation: i_q follows i_q* as a first-order lag at the bandwidth
+    k = round(1.0 / p.current_bandwidth / 1e-5)
+    assert x[k, 1] == pytest.approx(iq * (1 - np.exp(-t[k] * p.current_bandwidth)), rel=0.02)
+    # steady state: i_d = 0, i_q = i_q*, 1.5 p psi i_q - B w - T = 0
+    kt = 1.5 * 4 * 0.02
+    assert p.torque_constant() == pytest.approx(kt)
+    assert x[-1, 0] == pytest.approx(0.0, abs=1e-4)
+    assert x[-1, 1] == pytest.approx(iq, rel=1e-4)
+    assert x[-1, 2] == pytest.approx((kt * iq - tl) / 1e-3, rel=1e-3)
+    i_q, v_d, v_q = p.steady_state(200.0, tl)
+    assert i_q == pytest.approx(iq, rel=1e-5) and v_q == pytest.approx(0.5 * iq + 800 * 0.02)
+
+
+def test_pmsm_voltage_limit_caps_the_speed():
+    p = _pmsm()
+    sc = Scenario.build(
+        t_end=0.1, control_period=1e-4, reference=2000.0, exogenous={"load_torque": 0.0}
+    )
+    with pytest.raises(ValueError, match="field weakening is not modelled"):
+        sc.check(p)
+
+
+@pytest.mark.parametrize("cls", [BoostCPLAveraged, BoostCPLSwitched])
+def test_constant_power_load_steady_state_by_hand(cls):
+    # averaged balance with r_L: 0 = V_in - r i - (1 - D) v, 0 = (1 - D) i - P / v, so
+    # (1 - D) v^2 - V_in v + r P / (1 - D) = 0 (larger root: the stable branch). Without
+    # r_L the open-loop LC with a constant-power load oscillates (negative resistance);
+    # r_L = 0.1 ohm > L / (C R_eq) damps it.
+    d, vin, p_load, r = 0.5, 50.0, 200.0, 0.1
+    plant = cls(
+        inductance=1e-3, capacitance=1100e-6, switching_frequency=20e3, inductor_resistance=r
+    )
+    traj, _ = _run(
+        plant, d, 1.0, 5e-5, {"input_voltage": vin, "load_power": p_load}, reference=100.0
+    )
+    v_exact = (vin + np.sqrt(vin**2 - 4 * r * p_load)) / (2 * (1 - d))
+    i_exact = p_load / ((1 - d) * v_exact)
+    v = traj["output"][-2000:]
+    i = traj["state"][-2000:, 0]
+    assert np.ptp(v) < 0.5  # settled (ripple only)
+    assert np.mean(v) == pytest.approx(v_exact, rel=2e-3)
+    if cls is BoostCPLSwitched:  # sampled as the switch turns on: the ripple's valley
+        i_exact -= vin * d / (20e3 * 1e-3) / 2
+    assert np.mean(i) == pytest.approx(i_exact, rel=1e-2)
+    # the load's current falls as its voltage rises: R_eq = v^2 / P
+    w = {"input_voltage": vin, "load_power": p_load}
+    r_eq = plant._resistive(jnp.array([4.0, 100.0]), w)["load_resistance"]
+    assert float(r_eq) == pytest.approx(50.0)
+
+
+def test_constant_power_load_without_damping_is_unstable_open_loop():
+    plant = BoostCPLAveraged(inductance=1e-3, capacitance=1100e-6, switching_frequency=20e3)
+    traj, _ = _run(
+        plant, 0.5, 1.0, 5e-5, {"input_voltage": 50.0, "load_power": 200.0}, reference=100.0
+    )
+    # the oscillation does not decay (it grows into a limit cycle)
+    assert np.ptp(traj["output"][-2000:]) > 5.0
+
+
+def test_constant_power_load_errors_are_named():
+    plant = BoostCPLAveraged(inductance=1e-3, capacitance=1100e-6, switching_frequency=20e3)
+    sc = Scenario.build(
+        t_end=0.1,
+        control_period=5e-5,
+        reference=100.0,
+        exogenous={"input_voltage": 50.0, "load_power": -5.0},
+    )
+    with pytest.raises(ValueError, match="load_power must be > 0 W"):
+        sc.check(plant)
+    with pytest.raises(ConfigError, match="can only step up"):
+        build_config({"plant": {"type": "boost_cpl"}, "scenario": {"reference": 40.0}})
+
+
+@pytest.mark.parametrize("name", ["dc_motor", "pmsm", "boost_cpl"])
+def test_example_configs_load(name):
+    cfg = load_config(CONFIGS / f"{name}.toml")
+    assert cfg.batch is not None and cfg.design["start"] in gc.TEMPLATES
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("name", "final"),
+    [("dc_motor", "MotorCascade"), ("pmsm", "PI"), ("boost_cpl", "CascadedPI")],
+)
+def test_gencontrol_design_solves_the_example_config(tmp_path, name, final):
+    out = tmp_path / name
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gencontrol_jax.cli",
+            "design",
+            str(CONFIGS / f"{name}.toml"),
+            "--out",
+            str(out),
+            "--no-report",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert f"best: {final}" in proc.stdout and "spec met" in proc.stdout, proc.stdout[-1500:]
