@@ -95,6 +95,7 @@ def test_pmsm_current_loop_and_steady_speed_by_hand():
     assert x[-1, 2] == pytest.approx((kt * iq - tl) / 1e-3, rel=1e-3)
     i_q, v_d, v_q = p.steady_state(200.0, tl)
     assert i_q == pytest.approx(iq, rel=1e-5) and v_q == pytest.approx(0.5 * iq + 800 * 0.02)
+    assert v_d == pytest.approx(-800 * 1.4e-3 * iq)  # -w_e L_q i_q
 
 
 def test_pmsm_voltage_limit_caps_the_speed():
