@@ -105,7 +105,7 @@ def context_of(nominal_problem: Problem, nominal: dict, objective: Objective) ->
     return DesignContext(
         plant_description=plant.describe(),
         plant_class=type(plant).__name__,
-        measurements=tuple(k for k in meas if k != "y"),
+        measurements=tuple(k for k in meas if k != "y") or ("y",),
         input_name=plant.input_name,
         input_bounds=tuple(float(b) for b in plant.input_bounds()),
         control_period=scenario.control_period,
