@@ -235,6 +235,18 @@ SCENARIO_DEFAULTS = {
         "input_voltage": 50.0,
         "load_power": [[0.0, 100.0], [0.25, 200.0], [0.5, 100.0]],
     },
+    "BuckBoostAveraged": {
+        "t_end": 0.3,
+        "reference": -48.0,
+        "input_voltage": 24.0,
+        "load_resistance": [[0.0, 24.0], [0.1, 12.0], [0.2, 24.0]],
+    },
+    "BuckBoostSwitched": {
+        "t_end": 0.3,
+        "reference": -48.0,
+        "input_voltage": 24.0,
+        "load_resistance": [[0.0, 24.0], [0.1, 12.0], [0.2, 24.0]],
+    },
     "DCMotor": {
         "control_period": 1e-4,
         "t_end": 0.4,

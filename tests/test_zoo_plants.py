@@ -12,16 +12,23 @@ from _toy_plants import ConstantInput
 import gencontrol_jax as gc
 from gencontrol_jax.config import ConfigError, build_config, load_config
 from gencontrol_jax.controllers import gain
-from gencontrol_jax.plants import PMSM, BoostCPLAveraged, BoostCPLSwitched, DCMotor
+from gencontrol_jax.plants import (
+    PMSM,
+    BoostCPLAveraged,
+    BoostCPLSwitched,
+    BuckBoostAveraged,
+    BuckBoostSwitched,
+    DCMotor,
+)
 from gencontrol_jax.scenario import Scenario
 
 CONFIGS = Path(gc.__file__).parent / "configs"
 
 
-def _run(plant, u, t_end, dt, exo, reference):
+def _run(plant, u, t_end, dt, exo, reference, integrator=gc.RK4()):
     # the reference only sets the metrics' scale (a far-off output counts as diverged)
     sc = Scenario.build(t_end=t_end, control_period=dt, reference=reference, exogenous=exo)
-    res = gc.simulate(plant, ConstantInput(u=gain(u)), sc, record=True)
+    res = gc.simulate(plant, ConstantInput(u=gain(u)), sc, record=True, integrator=integrator)
     return res.trajectory, sc
 
 
@@ -158,7 +165,68 @@ def test_constant_power_load_errors_are_named():
         build_config({"plant": {"type": "boost_cpl"}, "scenario": {"reference": 40.0}})
 
 
-@pytest.mark.parametrize("name", ["dc_motor", "pmsm", "boost_cpl"])
+def _bb(cls, **kw):
+    return cls(inductance=220e-6, capacitance=470e-6, switching_frequency=50e3, **kw)
+
+
+@pytest.mark.parametrize("cls", [BuckBoostAveraged, BuckBoostSwitched])
+def test_buck_boost_ccm_steady_state_by_hand(cls):
+    # v = -D / (1 - D) V_in, i_L = |v| / (R (1 - D)); D = 2/3: -48 V, 6 A at 24 ohm
+    d, vin, r = 2 / 3, 24.0, 24.0
+    traj, _ = _run(_bb(cls), d, 0.2, 2e-5, {"input_voltage": vin, "load_resistance": r}, -48.0)
+    v, i = traj["output"][-2000:], traj["state"][-2000:, 0]
+    i_exact = 48.0 / (r * (1 - d))
+    if cls is BuckBoostSwitched:  # sampled as the switch turns on: the ripple's valley
+        i_exact -= vin * d / (50e3 * 220e-6) / 2
+    assert np.mean(v) == pytest.approx(-48.0, rel=2e-3)
+    assert np.mean(i) == pytest.approx(i_exact, rel=5e-3)
+
+
+@pytest.mark.parametrize("cls", [BuckBoostAveraged, BuckBoostSwitched])
+def test_buck_boost_dcm_steady_state_by_hand(cls):
+    # light load: DCM, |v| = V_in D sqrt(R T / (2 L)) (K = 2 L / (R T) = 0.044 < (1 - D)^2)
+    d, vin, r = 0.3, 24.0, 500.0
+    v_exact = -vin * d * np.sqrt(r / (2 * 220e-6 * 50e3))
+    # the switched model's current hits zero inside the off-interval: resolve it with substeps
+    rk = gc.RK4(substeps=20 if cls is BuckBoostSwitched else 1)
+    exo = {"input_voltage": vin, "load_resistance": r}
+    traj, _ = _run(_bb(cls), d, 0.5, 2e-5, exo, v_exact, integrator=rk)
+    assert np.mean(traj["output"][-2000:]) == pytest.approx(v_exact, rel=1e-2)
+    assert np.min(traj["state"][:, 0]) >= 0.0  # the diode blocks reverse current
+
+
+def test_buck_boost_right_half_plane_zero():
+    # from steady state at D = 0.6, a duty step to 0.65: |v| first falls, then rises
+    # (heavy load: the zero R (1 - D)^2 / (D L) = 7.3e3 rad/s is slow enough to see)
+    plant = _bb(BuckBoostAveraged)
+    vin, r, d0 = 24.0, 6.0, 0.6
+    v0 = -d0 / (1 - d0) * vin
+    x0 = [abs(v0) / (r * (1 - d0)), v0]
+    sc = Scenario.build(
+        t_end=0.05,
+        control_period=2e-5,
+        reference=v0,
+        exogenous={"input_voltage": vin, "load_resistance": r},
+        initial_state=x0,
+    )
+    res = gc.simulate(plant, ConstantInput(u=gain(0.65)), sc, record=True)
+    v = np.abs(np.asarray(res.trajectory["output"]))
+    assert np.min(v[1:10]) < v[0] - 0.01  # the wrong way first
+    assert v[-1] == pytest.approx(0.65 / 0.35 * vin, rel=5e-3)  # then the new ratio
+
+
+def test_buck_boost_refuses_a_positive_reference():
+    sc = Scenario.build(
+        t_end=0.01,
+        control_period=2e-5,
+        reference=12.0,
+        exogenous={"input_voltage": 24.0, "load_resistance": 24.0},
+    )
+    with pytest.raises(ValueError, match="must be negative"):
+        sc.check(_bb(BuckBoostAveraged))
+
+
+@pytest.mark.parametrize("name", ["dc_motor", "pmsm", "boost_cpl", "buck_boost"])
 def test_example_configs_load(name):
     cfg = load_config(CONFIGS / f"{name}.toml")
     assert cfg.batch is not None and cfg.design["start"] in gc.TEMPLATES
@@ -167,7 +235,12 @@ def test_example_configs_load(name):
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("name", "final"),
-    [("dc_motor", "MotorCascade"), ("pmsm", "PI"), ("boost_cpl", "CascadedPI")],
+    [
+        ("dc_motor", "MotorCascade"),
+        ("pmsm", "PI"),
+        ("boost_cpl", "CascadedPI"),
+        ("buck_boost", "CascadedPIBuckBoost"),
+    ],
 )
 def test_gencontrol_design_solves_the_example_config(tmp_path, name, final):
     out = tmp_path / name

@@ -13,10 +13,12 @@ from .base import Bound as Bound
 from .base import check_gains as check_gains
 from .base import gain as gain
 from .cascaded_pi import CascadedPI as CascadedPI
+from .cascaded_pi_buckboost import CascadedPIBuckBoost as CascadedPIBuckBoost
 from .lead_lag import LeadLag as LeadLag
 from .motor_cascade import MotorCascade as MotorCascade
 from .open_loop import OpenLoop as OpenLoop
 from .pi import PI as PI
+from .pi_buckboost import PIBuckBoost as PIBuckBoost
 from .pi_voltage import PIVoltage as PIVoltage
 from .pid import PID as PID
 from .pid_2dof import PID2DOF as PID2DOF
@@ -39,6 +41,8 @@ TEMPLATES: dict[str, type[AbstractController]] = {
     "lead_lag": LeadLag,
     "pid_2dof": PID2DOF,
     "motor_cascade": MotorCascade,
+    "pi_buckboost": PIBuckBoost,
+    "cascaded_pi_buckboost": CascadedPIBuckBoost,
 }
 
 _HERE = Path(__file__).parent

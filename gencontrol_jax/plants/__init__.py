@@ -9,6 +9,8 @@ from .boost import BoostCPLAveraged as BoostCPLAveraged
 from .boost import BoostCPLSwitched as BoostCPLSwitched
 from .boost import BoostSwitched as BoostSwitched
 from .buck import Buck as Buck
+from .buck_boost import BuckBoostAveraged as BuckBoostAveraged
+from .buck_boost import BuckBoostSwitched as BuckBoostSwitched
 from .motor import PMSM as PMSM
 from .motor import DCMotor as DCMotor
 from .tf import TransferFunctionPlant as TransferFunctionPlant
@@ -19,6 +21,8 @@ PLANTS: dict[str, type[AbstractPlant]] = {
     "boost_cpl": BoostCPLAveraged,
     "boost_cpl_switched": BoostCPLSwitched,
     "buck": Buck,
+    "buck_boost": BuckBoostAveraged,
+    "buck_boost_switched": BuckBoostSwitched,
     "tf": TransferFunctionPlant,
     "dc_motor": DCMotor,
     "pmsm": PMSM,

@@ -59,6 +59,8 @@ FAMILY = {
     "LeadLag": "linear",
     "PID2DOF": "linear",
     "MotorCascade": "cascade",
+    "PIBuckBoost": "pi",
+    "CascadedPIBuckBoost": "cascade",
 }
 SMC_LADDER = ["smc", "smc_boundary_layer", "adaptive_smc", "super_twisting"]
 LINEAR_LADDER = ["pi", "pid", "lead_lag"]
@@ -110,7 +112,9 @@ class RulePolicy(AbstractPolicy):
     def _fallback(self, history: History, context: DesignContext) -> list[Candidate]:
         tried = history.tried_sources()
         boost_like = all(m in context.measurements for m in ("v_out", "i_L", "v_in"))
-        order = ("cascaded_pi", "smc_boundary_layer") if boost_like else ("pid", "lead_lag")
+        order = ("cascaded_pi", "cascaded_pi_buckboost", "smc_boundary_layer", "pid", "lead_lag")
+        if not boost_like:
+            order = ("pid", "lead_lag", "motor_cascade")
         for name in (n for n in order if n in context.templates):
             src = template_source(name)
             if src not in tried:
@@ -131,6 +135,17 @@ class RulePolicy(AbstractPolicy):
         family = FAMILY.get(best.class_name, "other")
         name = _template_for(best.class_name)
         boost_like = all(m in context.measurements for m in ("v_out", "i_L", "v_in"))
+        boost_like = boost_like and "cascaded_pi" in context.templates
+        converter = "cascaded_pi_buckboost" in context.templates  # the inverting buck-boost
+        if converter and (d.has("unstable") or not d.passed) and name != "cascaded_pi_buckboost":
+            f = d.facts[0] if d.facts else None
+            yield (
+                "inner current loop",
+                template_source("cascaded_pi_buckboost"),
+                f"{best.class_name}: {f.detail if f else 'spec not met'}; the duty-to-voltage "
+                "path of a buck-boost has a right-half-plane zero: close a fast inner current "
+                "loop and set its reference from the voltage error",
+            )
         if d.has("unstable") and boost_like:
             yield (
                 "inner current loop",
