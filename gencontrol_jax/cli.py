@@ -64,6 +64,8 @@ def cmd_design(args) -> int:
         for key in ("max_tokens", "max_cost_usd"):
             if key in cfg.llm:
                 d[key] = cfg.llm[key]
+        if args.no_report:
+            d["baselines"] = ()  # the comparison is for the report only
         settings = DesignSettings(**d)
         batch = None if args.no_batch else cfg.batch
         policy = _policy(args, cfg.llm)
@@ -210,7 +212,11 @@ def main(argv=None) -> int:
     d.add_argument("--max-attempts", type=int, default=None)
     d.add_argument("--wall-time", type=float, default=None, help="seconds")
     d.add_argument("--no-batch", action="store_true", help="tune on the nominal case only")
-    d.add_argument("--no-report", action="store_true", help="skip the report at the end")
+    d.add_argument(
+        "--no-report",
+        action="store_true",
+        help="skip the report at the end (and the baseline templates tuned for its comparison)",
+    )
     d.set_defaults(func=cmd_design)
     r = sub.add_parser("report", help="(re)build the Markdown + HTML report of a run folder")
     r.add_argument("run_dir")

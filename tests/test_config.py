@@ -32,7 +32,7 @@ def test_every_option_has_a_default():
         ("plant", "capacitance", -1100e-6, "plant.capacitance must be > 0 F"),
         ("plant", "inductanse", 1e-3, "unknown key plant.inductanse"),
         ("spec", "overshoot", -0.05, "spec.overshoot must be > 0"),
-        ("spec", "rise_time", 0.01, "unknown key spec.rise_time"),
+        ("spec", "bandwidth_hz", 0.01, "unknown key spec.bandwidth_hz"),
         ("scenario", "reference", 40.0, "scenario.reference 40 V is not above the input voltage"),
         ("design", "population", 0, "design.population must be >= 1"),
         ("design", "generations", "many", "design.generations must be int"),

@@ -75,7 +75,13 @@ def test_run_folder_records_everything_and_reloads(paper_run):
     } <= kinds
     assert [e["seq"] for e in evs] == list(range(len(evs)))
     tuned = [e for e in evs if e["type"] == "tuned"]
-    assert all(len(e["best_history"]) == 20 for e in tuned)
+    # a near miss is retuned with a second, seeded swarm of twice the generations,
+    # kept only if better: its curve is then 40 generations long
+    retuned = {e["id"]: e for e in evs if e["type"] == "retuned"}
+    for e in tuned:
+        r = retuned.get(e["id"])
+        kept_second = r is not None and r["second"] < r["first"]
+        assert len(e["best_history"]) == (40 if kept_second else 20)
     loaded = load_best(res.run_dir)
     assert type(loaded).__name__ == res.best.class_name
     for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(res.controller)):

@@ -37,11 +37,13 @@ def test_report_is_self_contained(small_run):
         "## Spec compliance",
         "## Lineage",
         "## Final controller",
+        "## Linear analysis of the final loop",
     ):
         assert section in md
+    assert "| phase margin |" in md and "| gain margin |" in md
     page = paths["html"].read_text()
     images = re.findall(r'src="data:image/png;base64,([^"]+)"', page)
-    assert len(images) == 3
+    assert len(images) == 4  # convergence, waveforms, envelope, Bode + Nyquist
     assert all(base64.b64decode(i)[:8] == b"\x89PNG\r\n\x1a\n" for i in images)
     assert "<script" not in page and "http" not in page.split("<body>")[1][:2000]
 
