@@ -514,6 +514,7 @@ def plot_bode(analysis: LoopAnalysis, ax=None):
     ax[0].axhline(0.0, color="0.6", lw=0.8)
     ax[0].set_ylabel("|L| (dB)")
     phase = np.degrees(np.unwrap(np.angle(loop)))
+    phase = phase - 360.0 * np.ceil(phase[0] / 360.0)  # start in (-360, 0]: -180 is the line
     ax[1].semilogx(w, phase, color="C0")
     ax[1].axhline(-180.0, color="0.6", lw=0.8)
     for k in range(-3, 2):

@@ -32,6 +32,7 @@ class AbstractPlant(eqx.Module):
     exogenous_names: ClassVar[tuple[str, ...]]
     input_name: ClassVar[str]
     output_name: ClassVar[str]
+    current_label: ClassVar[str] = "current"  # what `current` is, for plots
 
     @abc.abstractmethod
     def derivative(self, x: jax.Array, v: jax.Array, w: Exogenous) -> jax.Array:

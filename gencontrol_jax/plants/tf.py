@@ -99,6 +99,7 @@ class TransferFunctionPlant(AbstractPlant):
     exogenous_names = ("input_disturbance",)
     input_name = "input"
     output_name = "output"
+    current_label = "held input (feedthrough plants; else 0)"
 
     def __init__(self, num, den, delay: float = 0.0, gain=1.0, input_limits=(-100.0, 100.0)):
         num_c, den_c = _coefficients("num", num), _coefficients("den", den)

@@ -64,6 +64,24 @@ def _convergence(attempts: list[Attempt]) -> bytes:
     return _png(fig)
 
 
+LABELS = {
+    "output_voltage": "output voltage (V)",
+    "speed": "speed (rad/s)",
+    "output": "output y",
+    "duty": "duty",
+    "armature_voltage": "armature voltage (V)",
+    "i_q_reference": "i_q* (A)",
+    "input": "input u",
+}
+
+
+def _labels(plant) -> tuple[str, str, str]:
+    """Axis labels (output, current, input) for a plant's waveforms."""
+    out = LABELS.get(plant.output_name, plant.output_name.replace("_", " "))
+    inp = LABELS.get(plant.input_name, plant.input_name.replace("_", " "))
+    return out, getattr(plant, "current_label", "current"), inp
+
+
 def _waveforms(problem, controllers: dict) -> bytes:
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for (label, ctrl), color in zip(controllers.items(), ("C3", "C0")):
@@ -73,9 +91,8 @@ def _waveforms(problem, controllers: dict) -> bytes:
         axes[1].plot(t, traj["current"][0], color=color, lw=1, label=label)
         axes[2].plot(t, traj["input"][0], color=color, lw=0.6, label=label)
     axes[0].plot(t, traj["reference"][0], "k--", lw=0.8, label="reference")
-    axes[0].set_ylabel("output voltage (V)")
-    axes[1].set_ylabel("inductor current (A)")
-    axes[2].set_ylabel("duty")
+    for ax, label in zip(axes, _labels(problem.plants)):
+        ax.set_ylabel(label)
     axes[2].set_xlabel("time (s)")
     for ax in axes:
         ax.grid(True, alpha=0.3)
@@ -99,7 +116,7 @@ def _envelope(problem, ctrl) -> bytes:
     ax.plot(t, y[0], color="C0", lw=1, label="nominal")
     ax.plot(t, traj["reference"][0], "k--", lw=0.8, label="reference")
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("output voltage (V)")
+    ax.set_ylabel(_labels(problem.plants)[0])
     ax.set_title("Final controller over the uncertainty batch")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
