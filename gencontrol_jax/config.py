@@ -11,11 +11,10 @@ import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-import numpy as np
-
 from .objective import UNITS, Objective, Spec, Weights
 from .plants import PLANTS, TransferFunctionPlant
-from .scenario import Scenario, step_scenario, uncertainty_batch
+from .scenario import Scenario, uncertainty_batch
+from .tracking import scale_free_weights, tracking_scenario
 
 PAPER_CASE = Path(__file__).parent / "configs" / "paper_case.toml"
 
@@ -110,20 +109,12 @@ def build_config(raw: dict) -> DesignConfig:
     spec_early = raw.get("spec", {})
     try:
         if tracking:
-            t_end = s.get("t_end")
-            if t_end is None and _num(spec_early.get("settling_time")):
-                t_end = 3.0 * spec_early["settling_time"]
-            period = s.get("control_period")
-            if period is None:
-                period = plant.suggested_period()
-                if t_end is not None and t_end / period > 2000:
-                    period = t_end / 2000
-                    if plant.delay > 0:
-                        period = plant.delay / max(1.0, float(int(plant.delay / period)))
-            scenario = step_scenario(
+            settling = spec_early.get("settling_time")
+            scenario = tracking_scenario(
                 plant,
-                t_end=t_end,
-                control_period=float(period),
+                settling_time=settling if _num(settling) else None,
+                t_end=s.get("t_end"),
+                control_period=s.get("control_period"),
                 reference=float(s.get("reference", 1.0)),
                 disturbance=_schedule(s.get("input_disturbance", 0.0)),
             )
@@ -192,12 +183,9 @@ def build_config(raw: dict) -> DesignConfig:
         raise ConfigError(f"objective.aggregate must be 'mean' or 'worst', got {agg!r}")
     try:
         spec = Spec(**spec_raw)
-        design_values = plant.design_values()
-        if "input_per_output" in design_values:  # TF plants, motors: scale-free weights
-            lo, hi = plant.input_bounds()
-            ref = float(np.max(np.abs(np.asarray(scenario.reference.values))))
-            scale = max(ref * design_values["input_per_output"], 0.05 * (hi - lo))
-            weights = Weights.for_tracking(scenario, scale, **w_raw)
+        if "input_per_output" in plant.design_values():  # TF plants, motors: scale-free
+            floor = 0.0 if tracking else 0.05  # a drive's no-load input is near zero
+            weights = scale_free_weights(plant, scenario, input_floor=floor, **w_raw)
         else:
             weights = Weights(**w_raw)
     except ValueError as e:

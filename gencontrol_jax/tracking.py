@@ -13,7 +13,7 @@ import numpy as np
 
 from .objective import Objective, Spec, Weights
 from .plants import TransferFunctionPlant
-from .scenario import nominal_values, step_scenario
+from .scenario import step_scenario
 
 
 def open_loop_settling_time(plant: TransferFunctionPlant, band: float = 0.02) -> float:
@@ -37,6 +37,51 @@ def open_loop_settling_time(plant: TransferFunctionPlant, band: float = 0.02) ->
     return float(ts + plant.delay)
 
 
+def tracking_scenario(
+    plant: TransferFunctionPlant,
+    *,
+    settling_time: float | None = None,
+    t_end: float | None = None,
+    control_period: float | None = None,
+    max_periods: int = 2000,
+    reference: float = 1.0,
+    disturbance=0.0,
+):
+    """A reference step on ``plant`` sized to the spec.
+
+    ``t_end`` defaults to three times ``settling_time`` (the spec's limit; without one,
+    :func:`step_scenario`'s default); the control period is the plant's suggested
+    period, lengthened if needed so the run has at most ``max_periods`` periods (and
+    kept a whole fraction of the delay).
+    """
+    if t_end is None and settling_time is not None:
+        t_end = 3.0 * settling_time
+    dt = control_period
+    if dt is None:
+        dt = plant.suggested_period()
+        if t_end is not None and t_end / dt > max_periods:
+            dt = t_end / max_periods
+            if plant.delay > 0:
+                dt = plant.delay / max(1, np.floor(plant.delay / dt))
+    return step_scenario(
+        plant, t_end=t_end, control_period=dt, reference=reference, disturbance=disturbance
+    )
+
+
+def scale_free_weights(plant, scenario, *, input_floor: float = 0.0, **overrides) -> Weights:
+    """:meth:`Weights.for_tracking` with the input scale taken from the plant.
+
+    The scale is the steady input ``|reference| * input_per_output`` (from the plant's
+    ``design_values``), at least ``input_floor`` times the input range: a drive's
+    no-load input can be nearly zero (a PMSM's friction current), which would make
+    every input change read as chattering.
+    """
+    ref = float(np.max(np.abs(np.asarray(scenario.reference.values))))
+    lo, hi = plant.input_bounds()
+    steady = ref * plant.design_values()["input_per_output"]
+    return Weights.for_tracking(scenario, max(steady, input_floor * (hi - lo)), **overrides)
+
+
 def tracking_case(
     plant: TransferFunctionPlant,
     spec: Spec,
@@ -46,26 +91,17 @@ def tracking_case(
     max_periods: int = 2000,
     reference: float = 1.0,
 ):
-    """``(scenario, objective)`` for a unit reference step on ``plant`` under ``spec``.
-
-    ``t_end`` defaults to three times the settling-time limit (or the scenario
-    default without one); the control period is the plant's suggested period,
-    lengthened if needed so the run has at most ``max_periods`` periods (and kept a
-    whole fraction of the delay). Weights: :meth:`Weights.for_tracking`.
-    """
-    if t_end is None and spec.settling_time is not None:
-        t_end = 3.0 * spec.settling_time
-    dt = control_period
-    if dt is None:
-        dt = plant.suggested_period()
-        if t_end is not None and t_end / dt > max_periods:
-            dt = t_end / max_periods
-            if plant.delay > 0:
-                dt = plant.delay / max(1, np.floor(plant.delay / dt))
-    scenario = step_scenario(plant, t_end=t_end, control_period=dt, reference=reference)
-    nominal = nominal_values(plant, scenario)
-    weights = Weights.for_tracking(scenario, reference * nominal["input_per_output"])
-    return scenario, Objective(spec=spec, weights=weights)
+    """``(scenario, objective)`` for a reference step on ``plant`` under ``spec``:
+    :func:`tracking_scenario` and :func:`scale_free_weights`."""
+    scenario = tracking_scenario(
+        plant,
+        settling_time=spec.settling_time,
+        t_end=t_end,
+        control_period=control_period,
+        max_periods=max_periods,
+        reference=reference,
+    )
+    return scenario, Objective(spec=spec, weights=scale_free_weights(plant, scenario))
 
 
 # --- the generated plant families ---------------------------------------------------------

@@ -109,21 +109,20 @@ PLANTS = {
 
 def _reference_controller(name, c, dt):
     """The template's discrete transfer function rebuilt from its docstring formulas."""
-    z = ct.tf([1.0, 0.0], [1.0], dt)
     integ = ct.tf([dt / 2, dt / 2], [1.0, -1.0], dt)  # Tustin 1/s
     sign = c.sign
     if name == "pi":
-        return sign * float(c.kp) * (1 + float(c.wi) * integ), None
+        return sign * float(c.kp) * (1 + float(c.wi) * integ)
     if name in ("pid", "pid_2dof"):
         n = c.n_filter
         deriv = ct.sample_system(ct.tf([n, 0.0], [1.0, n * float(c.wd)]), dt, "tustin")
         k_e = sign * float(c.kp) * (1 + float(c.wi) * integ)  # acts on e = r - y
         k_y = sign * float(c.kp) * deriv  # acts on -y
-        return k_e + k_y, None
+        return k_e + k_y
     if name == "lead_lag":
         a, wz = float(c.alpha), float(c.wz)
         lead = ct.sample_system(ct.tf([a, a * wz], [1.0, a * wz]), dt, "tustin")
-        return sign * float(c.k) * lead * (1 + float(c.wl) * integ), z
+        return sign * float(c.k) * lead * (1 + float(c.wl) * integ)
 
 
 def _ct_loop(plant, dt, k):
@@ -152,7 +151,7 @@ def test_margins_and_poles_agree_with_python_control(plant_name, template):
                 break
     # linearised at a settled operating point (not saturated), as a design is
     assert a.stable
-    k, _ = _reference_controller(template, ctrl, sc.control_period)
+    k = _reference_controller(template, ctrl, sc.control_period)
     loop = _ct_loop(plant, sc.control_period, k)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -178,3 +178,19 @@ def freeze_if_pushing(z_new, z, u_unclipped, direction, lo, hi):
     push = direction * (z_new - z)
     frozen = ((u_unclipped > hi) & (push > 0)) | ((u_unclipped < lo) & (push < 0))
     return jnp.where(frozen, z, z_new)
+
+
+def linear_design_scales(nominal: dict, owner: str) -> dict[str, float]:
+    """The static fields a plant-scaled linear template needs, from the nominal values.
+
+    ``k_scale = 1 / |G(j w0)|`` (gains are searched around it), ``w0`` (corner
+    frequencies are searched around it), the stabilising feedback ``sign`` and the
+    input limits ``u_min``, ``u_max`` (for anti-windup).
+    """
+    return {
+        "k_scale": 1.0 / nominal_value(nominal, "plant_gain_at_w0", owner),
+        "w0": nominal_value(nominal, "w0", owner),
+        "sign": nominal_value(nominal, "plant_sign", owner),
+        "u_min": nominal_value(nominal, "input_min", owner),
+        "u_max": nominal_value(nominal, "input_max", owner),
+    }

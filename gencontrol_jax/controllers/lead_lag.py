@@ -19,7 +19,7 @@ from gencontrol_jax.controllers.base import (
     Bound,
     freeze_if_pushing,
     gain,
-    nominal_value,
+    linear_design_scales,
     section_step,
     tustin_integral,
     tustin_section,
@@ -48,19 +48,13 @@ class LeadLag(AbstractController):
 
     @classmethod
     def default(cls, nominal):
-        n = "LeadLag"
-        k = 1.0 / nominal_value(nominal, "plant_gain_at_w0", n)
-        w0 = nominal_value(nominal, "w0", n)
+        s = linear_design_scales(nominal, "LeadLag")
         return cls(
-            k=gain(0.5 * k),
-            wz=gain(w0),
+            k=gain(0.5 * s["k_scale"]),
+            wz=gain(s["w0"]),
             alpha=gain(4.0),
-            wl=gain(0.2 * w0),
-            k_scale=k,
-            w0=w0,
-            sign=nominal_value(nominal, "plant_sign", n),
-            u_min=nominal_value(nominal, "input_min", n),
-            u_max=nominal_value(nominal, "input_max", n),
+            wl=gain(0.2 * s["w0"]),
+            **s,
         )
 
     def init_state(self, meas, ref):

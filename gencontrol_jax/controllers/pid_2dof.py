@@ -18,7 +18,7 @@ from gencontrol_jax.controllers.base import (
     Bound,
     freeze_if_pushing,
     gain,
-    nominal_value,
+    linear_design_scales,
     tustin_integral,
     tustin_section,
 )
@@ -47,19 +47,13 @@ class PID2DOF(AbstractController):
 
     @classmethod
     def default(cls, nominal):
-        n = "PID2DOF"
-        k = 1.0 / nominal_value(nominal, "plant_gain_at_w0", n)
-        w0 = nominal_value(nominal, "w0", n)
+        s = linear_design_scales(nominal, "PID2DOF")
         return cls(
-            kp=gain(0.5 * k),
-            wi=gain(0.2 * w0),
-            wd=gain(2.0 * w0),
+            kp=gain(0.5 * s["k_scale"]),
+            wi=gain(0.2 * s["w0"]),
+            wd=gain(2.0 * s["w0"]),
             b=gain(0.5),
-            k_scale=k,
-            w0=w0,
-            sign=nominal_value(nominal, "plant_sign", n),
-            u_min=nominal_value(nominal, "input_min", n),
-            u_max=nominal_value(nominal, "input_max", n),
+            **s,
         )
 
     def init_state(self, meas, ref):

@@ -292,9 +292,6 @@ class _ConstantPowerLoad:
         r_eq = np.asarray(ref) ** 2 / p
         super().check_operating_point(reference, {**w, "load_resistance": r_eq})
 
-    def design_values(self) -> dict[str, float]:
-        return {}
-
     def describe(self) -> str:
         return super().describe() + "; constant-power load"
 
