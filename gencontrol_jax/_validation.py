@@ -46,3 +46,33 @@ def check_nonnegative(owner: str, name: str, value: Any, unit: str = "") -> None
     arr = concrete(value)
     if arr is not None and not np.all(arr >= 0):
         raise ValueError(f"{owner}: {name} must be >= 0 {unit}, got {_fmt(arr)}".replace("  ", " "))
+
+
+CONVERTER_FIELDS = (
+    ("inductance", "H", check_positive),
+    ("capacitance", "F", check_positive),
+    ("switching_frequency", "Hz", check_positive),
+    ("inductor_resistance", "ohm", check_nonnegative),
+    ("capacitor_esr", "ohm", check_nonnegative),
+    ("switch_resistance", "ohm", check_nonnegative),
+    ("diode_drop", "V", check_nonnegative),
+)
+
+
+def check_converter(plant, *, duty_max_below_one: bool = False) -> None:
+    """The shared checks of a DC-DC converter's parameters (those it has) and duty limits.
+
+    ``duty_max_below_one``: the conversion ratio diverges at ``d = 1`` (buck-boost).
+    """
+    name = type(plant).__name__
+    for field, unit, check in CONVERTER_FIELDS:
+        if hasattr(plant, field):
+            check(name, field, getattr(plant, field), unit)
+    lo, hi = plant.duty_min, plant.duty_max
+    top_ok = hi < 1.0 if duty_max_below_one else hi <= 1.0
+    if not (0.0 <= lo < hi and top_ok):
+        bound = "< 1" if duty_max_below_one else "<= 1"
+        raise ValueError(
+            f"{name}: duty limits must satisfy 0 <= duty_min < duty_max {bound}, "
+            f"got duty_min={lo}, duty_max={hi}"
+        )

@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._validation import check_nonnegative, check_positive, concrete
+from .._validation import check_converter, concrete
 from ._base import AbstractPlant, Exogenous, Measurement, array_field
 
 _EPS = 1e-9
@@ -58,19 +58,7 @@ class AbstractBoost(AbstractPlant):
     current_label: ClassVar[str] = "inductor current (A)"
 
     def __check_init__(self):
-        name = type(self).__name__
-        check_positive(name, "inductance", self.inductance, "H")
-        check_positive(name, "capacitance", self.capacitance, "F")
-        check_positive(name, "switching_frequency", self.switching_frequency, "Hz")
-        check_nonnegative(name, "inductor_resistance", self.inductor_resistance, "ohm")
-        check_nonnegative(name, "capacitor_esr", self.capacitor_esr, "ohm")
-        check_nonnegative(name, "switch_resistance", self.switch_resistance, "ohm")
-        check_nonnegative(name, "diode_drop", self.diode_drop, "V")
-        if not 0.0 <= self.duty_min < self.duty_max <= 1.0:
-            raise ValueError(
-                f"{name}: duty limits must satisfy 0 <= duty_min < duty_max <= 1, "
-                f"got duty_min={self.duty_min}, duty_max={self.duty_max}"
-            )
+        check_converter(self)
 
     # --- shared physics -------------------------------------------------------------
     def _esr_factor(self, w: Exogenous) -> jax.Array:

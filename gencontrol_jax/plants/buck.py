@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._validation import check_nonnegative, check_positive, concrete
+from .._validation import check_converter, concrete
 from ._base import AbstractPlant, Exogenous, Measurement, array_field
 
 _EPS = 1e-9
@@ -49,18 +49,7 @@ class Buck(AbstractPlant):
     current_label: ClassVar[str] = "inductor current (A)"
 
     def __check_init__(self):
-        check_positive("Buck", "inductance", self.inductance, "H")
-        check_positive("Buck", "capacitance", self.capacitance, "F")
-        check_positive("Buck", "switching_frequency", self.switching_frequency, "Hz")
-        check_nonnegative("Buck", "inductor_resistance", self.inductor_resistance, "ohm")
-        check_nonnegative("Buck", "capacitor_esr", self.capacitor_esr, "ohm")
-        check_nonnegative("Buck", "switch_resistance", self.switch_resistance, "ohm")
-        check_nonnegative("Buck", "diode_drop", self.diode_drop, "V")
-        if not 0.0 <= self.duty_min < self.duty_max <= 1.0:
-            raise ValueError(
-                "Buck: duty limits must satisfy 0 <= duty_min < duty_max <= 1, "
-                f"got duty_min={self.duty_min}, duty_max={self.duty_max}"
-            )
+        check_converter(self)
 
     def _output_voltage(self, x, w):
         r = w["load_resistance"]

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._validation import check_nonnegative, check_positive, concrete
+from .._validation import check_converter, concrete
 from ._base import AbstractPlant, Exogenous, Measurement, array_field
 
 _EPS = 1e-9
@@ -46,18 +46,7 @@ class AbstractBuckBoost(AbstractPlant):
     current_label: ClassVar[str] = "inductor current (A)"
 
     def __check_init__(self):
-        n = type(self).__name__
-        check_positive(n, "inductance", self.inductance, "H")
-        check_positive(n, "capacitance", self.capacitance, "F")
-        check_positive(n, "switching_frequency", self.switching_frequency, "Hz")
-        check_nonnegative(n, "inductor_resistance", self.inductor_resistance, "ohm")
-        check_nonnegative(n, "switch_resistance", self.switch_resistance, "ohm")
-        check_nonnegative(n, "diode_drop", self.diode_drop, "V")
-        if not 0.0 <= self.duty_min < self.duty_max < 1.0:
-            raise ValueError(
-                f"{n}: duty limits must satisfy 0 <= duty_min < duty_max < 1, "
-                f"got duty_min={self.duty_min}, duty_max={self.duty_max}"
-            )
+        check_converter(self, duty_max_below_one=True)
 
     def measure(self, x: jax.Array, w: Exogenous) -> Measurement:
         """Keys: ``v_out`` (V, negative), ``i_L`` (A), ``v_in`` (V), ``y`` (= ``v_out``)."""
