@@ -41,7 +41,7 @@ def run_case(case, settings: DesignSettings, root: Path) -> dict:
         "category": case.category,
         "kind": case.kind,
         "plant": case.plant.describe(),
-        "spec": {k: v for k, v in case.spec.limits().items()},
+        "spec": {r.key: r.limit.host_value for r in case.spec.limits()},
         "open_loop_settling_s": case.open_loop_settling,
         "passed": bool(best is not None and best.diagnosis.passed),
         "structure": best.class_name if best else None,

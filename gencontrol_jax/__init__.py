@@ -18,10 +18,14 @@ from .controllers import get_template as get_template  # noqa: E402
 from .controllers import template_source as template_source  # noqa: E402
 from .integrators import RK4 as RK4  # noqa: E402
 from .integrators import Diffrax as Diffrax  # noqa: E402
+from .metrics import Band as Band  # noqa: E402
 from .metrics import Metrics as Metrics  # noqa: E402
 from .metrics import MetricsConfig as MetricsConfig  # noqa: E402
 from .metrics import metrics_from_trajectory as metrics_from_trajectory  # noqa: E402
+from .metrics import SegmentKind as SegmentKind  # noqa: E402
+from .objective import Limit as Limit  # noqa: E402
 from .objective import Objective as Objective  # noqa: E402
+from .objective import Quantity as Quantity  # noqa: E402
 from .objective import Spec as Spec  # noqa: E402
 from .objective import Weights as Weights  # noqa: E402
 from .plants import BoostAveraged as BoostAveraged  # noqa: E402
@@ -39,3 +43,6 @@ from .tracking import tracking_case as tracking_case  # noqa: E402
 from .tuning import Problem as Problem  # noqa: E402
 from .tuning import evaluate as evaluate  # noqa: E402
 from .tuning import tune as tune  # noqa: E402
+from .verdict import CheckKind as CheckKind  # noqa: E402
+from .verdict import Verdict as Verdict  # noqa: E402
+from .verdict import verify as verify  # noqa: E402

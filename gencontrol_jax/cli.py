@@ -96,8 +96,8 @@ def cmd_design(args) -> int:
         "lineage: " + " -> ".join(f"{a.class_name} (J {a.cost:.3f})" for a in result.lineage)
     )
     printer.say(
-        f"best: {best.class_name}, J = {best.cost:.4f}, spec "
-        f"{'met' if best.diagnosis.passed else 'NOT met'}; run folder {result.run_dir}"
+        f"best: {best.class_name}, J = {best.cost:.4f}, {best.diagnosis.verdict.text()}; "
+        f"run folder {result.run_dir}"
     )
     if not args.no_report:
         from .report import build_report

@@ -11,6 +11,7 @@ import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+from .metrics import Band
 from .objective import UNITS, Objective, Spec, Weights
 from .plants import PLANTS, TransferFunctionPlant
 from .scenario import Scenario, uncertainty_batch
@@ -157,16 +158,7 @@ def build_config(raw: dict) -> DesignConfig:
         except ValueError as e:
             raise ConfigError(_as_key(str(e), "uncertainty")) from None
 
-    spec_raw = dict(raw.get("spec", {}))
-    spec_fields = {f.name for f in fields(Spec)}
-    for k, v in spec_raw.items():
-        if k not in spec_fields:
-            raise ConfigError(f"unknown key spec.{k}; allowed: {sorted(spec_fields)}")
-        _check_type(f"spec.{k}", v, float)
-        if v <= 0 and k != "max_pole_real":
-            unit = UNITS.get(k)
-            what = f"in {unit}" if unit else "a fraction, 0.05 = 5 %"
-            raise ConfigError(f"spec.{k} must be > 0 ({what}), got {v}")
+    spec_raw = _spec_table(dict(raw.get("spec", {})), plant)
     w_raw = dict(raw.get("weights", {}))
     w_fields = {f.name for f in fields(Weights)}
     for k, v in w_raw.items():
@@ -183,13 +175,16 @@ def build_config(raw: dict) -> DesignConfig:
         raise ConfigError(f"objective.aggregate must be 'mean' or 'worst', got {agg!r}")
     try:
         spec = Spec(**spec_raw)
+    except ValueError as e:
+        raise ConfigError("spec." + str(e).removeprefix("Spec: ")) from None
+    try:
         if "input_per_output" in plant.design_values():  # TF plants, motors: scale-free
             floor = 0.0 if tracking else 0.05  # a drive's no-load input is near zero
             weights = scale_free_weights(plant, scenario, input_floor=floor, **w_raw)
         else:
             weights = Weights(**w_raw)
     except ValueError as e:
-        raise ConfigError(_as_key(str(e), "spec")) from None
+        raise ConfigError(_as_key(str(e), "weights")) from None
     objective = Objective(spec=spec, weights=weights, aggregate=agg)
 
     design = dict(raw.get("design", {}))
@@ -293,6 +288,45 @@ def _build_plant(kind: str, p: dict):
         raise ConfigError(f"plant: {e}") from None
     except ValueError as e:
         raise ConfigError(_as_key(str(e), "plant")) from None
+
+
+def _spec_table(spec_raw: dict, plant) -> dict:
+    """Check ``[spec]``: each quantity a number, a table ``{limit, band, segments}`` or a
+    list of tables; ``steady_window`` a fraction. Errors name the key."""
+    spec_fields = {f.name for f in fields(Spec)}
+    for k, v in spec_raw.items():
+        if k not in spec_fields:
+            raise ConfigError(f"unknown key spec.{k}; allowed: {sorted(spec_fields)}")
+        if k == "steady_window":
+            _check_type(f"spec.{k}", v, float)
+            continue
+        items = v if isinstance(v, list) else [v]
+        for i, item in enumerate(items):
+            where = f"spec.{k}" + (f"[{i}]" if isinstance(v, list) else "")
+            if isinstance(item, dict):
+                extra = set(item) - {"limit", "band", "segments"}
+                if extra or "limit" not in item:
+                    raise ConfigError(
+                        f"{where} takes keys limit, band, segments; got {sorted(item)}"
+                    )
+                value = item.get("limit")
+                band = item.get("band")
+                if isinstance(band, str) and plant.output_unit:
+                    try:
+                        Band.parse(band, plant.output_unit)
+                    except ValueError as e:
+                        raise ConfigError(
+                            f"{where}.band: {str(e).removeprefix('Band: ')}"
+                        ) from None
+                where_value = f"{where}.limit"
+            else:
+                value, where_value = item, where
+            _check_type(where_value, value, float)
+            if value <= 0 and k != "max_pole_real":
+                unit = UNITS.get(k)
+                what = f"in {unit}" if unit else "a fraction, 0.05 = 5 %"
+                raise ConfigError(f"{where_value} must be > 0 ({what}), got {value}")
+    return spec_raw
 
 
 def _schedule(v):

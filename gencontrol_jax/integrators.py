@@ -23,6 +23,11 @@ class AbstractIntegrator(eqx.Module):
     def integrate(self, f: VectorField, x: jax.Array, h: jax.Array) -> jax.Array:
         """State after integrating ``f`` from ``x`` for duration ``h``."""
 
+    def integrate_checked(self, f: VectorField, x: jax.Array, h: jax.Array):
+        """``(state, ok)``: :meth:`integrate` and whether the solve succeeded (a
+        fixed-step method always does)."""
+        return self.integrate(f, x, h), jnp.asarray(True)
+
 
 class RK4(AbstractIntegrator):
     """Classical 4th-order Runge-Kutta with ``substeps`` equal steps per segment.
@@ -80,6 +85,12 @@ class Diffrax(AbstractIntegrator):
     max_steps: int = eqx.field(static=True, default=4096)
 
     def integrate(self, f, x, h):
+        return self.integrate_checked(f, x, h)[0]
+
+    def integrate_checked(self, f, x, h):
+        """The solve and whether diffrax reports success (``throw=False``: a solve that
+        ran out of ``max_steps`` or hit a non-finite value is counted by the simulator
+        as a solver failure, not raised from inside the scan)."""
         term = dfx.ODETerm(lambda s, y, args: h * f(y))
         if self.rtol is None:
             controller = dfx.ConstantStepSize()
@@ -96,4 +107,4 @@ class Diffrax(AbstractIntegrator):
             max_steps=self.max_steps,
             throw=False,
         )
-        return sol.ys[-1]
+        return sol.ys[-1], sol.result == dfx.RESULTS.successful

@@ -32,24 +32,28 @@ def describe(e: dict) -> str | None:
         if a["ok"]:
             d = a["diagnosis"]
             facts = ", ".join(f["name"] for f in d["facts"]) or "none"
-            return (
-                f"  {a['class_name']}: spec {'MET' if d['passed'] else 'not met'}; "
-                f"findings: {facts}"
+            verdict = (d.get("verdict") or {}).get("text") or (
+                "spec met" if d["passed"] else "spec not met"
             )
+            return f"  {a['class_name']}: {verdict}; findings: {facts}"
         if a["failure"].startswith("reply"):
             return f"  rejected: {a['failure']}"
         return None
     if kind == "round_done" and e["best_cost"] is not None:
         return f"round {e['round']} done: best J = {e['best_cost']:.4f} (attempt {e['best_id']})"
     if kind == "verification":
-        return "; ".join(
-            f"verified on {k.replace('_', ' ')}: J = {v['J']:.4f}, spec "
-            f"{'met' if v['passed'] else 'NOT met'}"
-            for k, v in e.items()
-            if isinstance(v, dict) and "J" in v
+        checks = e.get("checks", [])
+        return f"  finalist checks of attempt {e.get('id')} ({e.get('seconds', 0):.1f} s): " + (
+            "; ".join(
+                ("pass " if c["passed"] else "FAIL ")
+                + c["kind"].replace("_", " ")
+                + (f" (J {c['cost']:.4g})" if c.get("cost") is not None else "")
+                for c in checks
+            )
         )
     if kind == "finished":
-        return f"finished: {e['stop_reason']}"
+        verdict = (e.get("verdict") or {}).get("text", "")
+        return f"finished: {e['stop_reason']}" + (f"; best design: {verdict}" if verdict else "")
     if kind == "policy_error":
         return f"policy error: {e['error']}"
     if kind == "resumed":

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .metrics import SegmentKind
 from .plants import AbstractPlant, BoostAveraged
 
 ScheduleLike = float | Sequence[tuple[float, float]]
@@ -131,8 +132,21 @@ class Scenario(eqx.Module):
     @property
     def reference_steps(self) -> tuple[bool, ...]:
         """For each segment: does the reference (or start-up) change at its start?"""
+        return tuple(k.reference_change for k in self.segment_kinds)
+
+    @property
+    def segment_kinds(self) -> tuple[SegmentKind, ...]:
+        """The kind of each metric segment: the start-up, then a reference step where
+        the reference schedule changes, a disturbance where only other signals do."""
         ref = set(self.reference.steps)
-        return tuple(s == 0 or s in ref for s in self.segment_starts)
+        return tuple(
+            SegmentKind.STARTUP
+            if s == 0
+            else SegmentKind.REFERENCE_STEP
+            if s in ref
+            else SegmentKind.DISTURBANCE
+            for s in self.segment_starts
+        )
 
     def signals(self, k) -> tuple[jax.Array, dict[str, jax.Array]]:
         """Reference and exogenous signals during control period ``k``."""

@@ -10,8 +10,6 @@ the period's segments with the integrator. Metrics accumulate
 online in the scan carry; the trajectory is stored only when ``record=True``.
 """
 
-import itertools
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -19,15 +17,7 @@ import numpy as np
 
 from .controllers import AbstractController
 from .integrators import RK4, AbstractIntegrator
-from .metrics import (
-    Metrics,
-    MetricsConfig,
-    RunAccumulator,
-    SegmentAccumulator,
-    SegmentTable,
-    finalize,
-    relative_error,
-)
+from .metrics import Metrics, MetricsConfig, MetricState, SegmentTable, relative_error
 from .plants import AbstractPlant
 from .scenario import Scenario
 
@@ -42,10 +32,17 @@ class SimResult(eqx.Module):
 
 def advance(plant: AbstractPlant, integrator: AbstractIntegrator, x, u, w, dt):
     """Advance the plant state by one control period with held input ``u``."""
+    return advance_checked(plant, integrator, x, u, w, dt)[0]
+
+
+def advance_checked(plant: AbstractPlant, integrator: AbstractIntegrator, x, u, w, dt):
+    """:func:`advance`, also returning whether every integrator call succeeded."""
+    ok = jnp.asarray(True)
     for h, v in plant.segments(u, dt):
-        x = integrator.integrate(lambda s, v=v: plant.derivative(s, v, w), x, h)
+        x, ok_seg = integrator.integrate_checked(lambda s, v=v: plant.derivative(s, v, w), x, h)
         x = plant.project(x)
-    return plant.latch(x, u)
+        ok = ok & ok_seg
+    return plant.latch(x, u), ok
 
 
 def delay_split(plant: AbstractPlant, dt: float, computation_delay: bool) -> tuple[int, float]:
@@ -80,9 +77,9 @@ def rollout(
 ) -> SimResult:
     """The un-jitted simulation (``vmap`` it; :func:`simulate` is the jitted driver).
 
-    One ``lax.scan`` per metric segment (segments are static and contiguous), so the
-    per-segment metrics are plain scalars in the carry with no segment bookkeeping
-    on the hot path.
+    One ``lax.scan`` over every control period; the segment each period belongs to
+    comes in with the scanned inputs, and the metrics of the segment in progress are
+    scalars in the carry (:class:`~gencontrol_jax.metrics.MetricState`).
     """
     dt = scenario.control_period
     table = SegmentTable.from_scenario(scenario, config)
@@ -95,8 +92,8 @@ def rollout(
     def body(carry, step):
         # The state travels as separate components (see RK4): stacking them here and
         # splitting below is folded away by XLA, leaving particle-contiguous arrays.
-        (x_parts, cstate, past, run), seg_acc = carry
-        k, tau, in_window = step
+        x_parts, cstate, past, acc = carry
+        k, _, tau, _, _, _ = step
         x = jnp.stack(x_parts)
         r, w = scenario.signals(k)
         meas = plant.measure(x, w)
@@ -107,66 +104,65 @@ def rollout(
         # past = (u[k-1], ..., u[k-n_past]); the plant sees u[k-m] (and u[k-m-1] first)
         hist = (u_new, *past)
         u = hist[m]
-        rel, absrel, finite = relative_error(meas["y"], r, config)
-        seg_acc = seg_acc.update(rel, absrel, tau, in_window, dt, config, meas["y"])
+        y = meas["y"]
+        rel, absrel, finite = relative_error(y, r, config)
+        acc = acc.update(step, y, r, rel, absrel, dt, config)
         current = plant.current(x)
-        run = run.update(k, absrel, finite, tau, u, u_cmd, current, (lo, hi), dt, config)
+        run = acc.run.update(k, absrel, finite, tau, u, u_cmd, current, (lo, hi), dt, config)
         if frac:
-            x_mid = advance(plant, integrator, x, hist[m + 1], w, frac * dt)
-            x_next = advance(plant, integrator, x_mid, u, w, (1.0 - frac) * dt)
+            x_mid, ok1 = advance_checked(plant, integrator, x, hist[m + 1], w, frac * dt)
+            x_next, ok2 = advance_checked(plant, integrator, x_mid, u, w, (1.0 - frac) * dt)
+            solver_ok = ok1 & ok2
         else:
-            x_next = advance(plant, integrator, x, u, w, dt)
-        x_next = jnp.where(run.diverged | ~jnp.all(jnp.isfinite(x_next)), x, x_next)
+            x_next, solver_ok = advance_checked(plant, integrator, x, u, w, dt)
+        state_finite = jnp.all(jnp.isfinite(x_next))
+        run = run.after_step(state_finite, solver_ok)
+        x_next = jnp.where(run.diverged, x, x_next)
+        acc = eqx.tree_at(lambda a: a.run, acc, run)
         out = None
         if record:
             out = {
                 "state": x,
-                "output": meas["y"],
+                "output": y,
                 "reference": r,
                 "input": u,
                 "command": u_cmd,
                 "current": current,
                 "exogenous": w,
+                "next_state_finite": state_finite,  # before the divergence freeze
             }
-        return ((tuple(x_next[i] for i in range(n_x)), cstate, hist[:n_keep], run), seg_acc), out
+        return (tuple(x_next[i] for i in range(n_x)), cstate, hist[:n_keep], acc), out
 
     m, frac = delay_split(plant, dt, delay)
     n_past = m + (1 if frac else 0)
     n_keep = max(n_past, 1)  # the last command is kept too (the operating point's input)
     # before t = 0 the plant saw its rest input (0, or the nearest limit)
     u_rest = jnp.clip(jnp.zeros((), f), lo, hi)
+    meas0 = plant.measure(x0, w0)
     carry = (
         tuple(x0[i] for i in range(n_x)),
-        controller.init_state(plant.measure(x0, w0), r0),
+        controller.init_state(meas0, r0),
         tuple(u_rest for _ in range(n_keep)),
-        RunAccumulator.init(),
+        MetricState.init(table, meas0["y"], r0, config),
     )
-    segments, trajs = [], []
-    bounds = [*scenario.segment_starts, scenario.n_periods]
-    for s, (start, stop) in enumerate(itertools.pairwise(bounds)):
-        idx = slice(start, stop)
-        xs = (
-            jnp.asarray(table.k[idx], jnp.int32),
-            jnp.asarray(table.tau[idx], f),
-            jnp.asarray(table.in_window[idx]),
-        )
-        r_s, w_s = scenario.signals(start)
-        y_s = plant.measure(jnp.stack(carry[0]), w_s)["y"]
-        seg0 = SegmentAccumulator.init(bool(table.reference_steps[s]), y_s, r_s, config)
-        (carry, seg_acc), traj = jax.lax.scan(body, (carry, seg0), xs)
-        segments.append(seg_acc)
-        trajs.append(traj)
+    xs = (
+        jnp.asarray(table.k, jnp.int32),
+        jnp.asarray(table.seg, jnp.int32),
+        jnp.asarray(table.tau, f),
+        jnp.asarray(table.in_window),
+        jnp.asarray(table.first),
+        jnp.asarray(table.is_reference_change[table.seg]),
+    )
+    carry, traj = jax.lax.scan(body, carry, xs)
     x_end = jnp.stack(carry[0])
-    metrics = finalize(segments, carry[3], table, dt)
-    traj = None
+    metrics = carry[3].finalize(table, config, dt)
     if record:
-        traj = jax.tree.map(lambda *a: jnp.concatenate(a), *trajs)
         traj["time"] = jnp.asarray(table.k * dt, f)
         traj["input_bounds"] = (lo, hi)
     return SimResult(
         metrics=metrics,
         final_state=x_end,
-        trajectory=traj,
+        trajectory=traj if record else None,
         final_controller_state=carry[1],
         final_input=carry[2][0],
     )

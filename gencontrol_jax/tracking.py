@@ -95,7 +95,7 @@ def tracking_case(
     :func:`tracking_scenario` and :func:`scale_free_weights`."""
     scenario = tracking_scenario(
         plant,
-        settling_time=spec.settling_time,
+        settling_time=spec.value("settling_time"),
         t_end=t_end,
         control_period=control_period,
         max_periods=max_periods,
@@ -118,9 +118,10 @@ class GeneratedCase:
     open_loop_settling: float
 
     def describe(self) -> str:
+        pm, ts = self.spec.value("phase_margin"), self.spec.value("settling_time")
         return (
             f"{self.category}/{self.kind}: {self.plant.describe()}; spec PM > "
-            f"{self.spec.phase_margin:.0f} deg, Ts < {self.spec.settling_time:.3g} s"
+            f"{pm:.0f} deg, Ts < {ts:.3g} s"
         )
 
 

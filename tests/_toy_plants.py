@@ -58,3 +58,44 @@ class ConstantInput(AbstractController):
 
     def __call__(self, meas, ref, state, dt):
         return self.u, state
+
+
+class ScriptedPlant(AbstractPlant):
+    """An output that follows a given waveform: state ``[t, z]`` with ``t' = 1``,
+    ``y = interp(t, times, values)``; ``z' = 0``, or NaN from ``nan_after`` on (a state
+    that blows up while the measured output stays finite). One exogenous signal
+    ``load`` that does nothing (its steps cut disturbance segments)."""
+
+    times: jax.Array
+    values: jax.Array
+    nan_after: float = 1e9
+    state_names: ClassVar = ("t", "z")
+    exogenous_names: ClassVar = ("load",)
+    input_name: ClassVar = "u"
+    output_name: ClassVar = "y"
+    output_unit: ClassVar = "V"
+
+    def derivative(self, x, v, w):
+        dz = jnp.where(x[0] >= self.nan_after, jnp.nan, 0.0)
+        return jnp.stack([jnp.ones_like(x[0]), dz])
+
+    def segments(self, u, dt):
+        return ((jnp.asarray(dt, float), u),)
+
+    def measure(self, x, w):
+        return {"y": jnp.interp(x[0], self.times, self.values)}
+
+    def current(self, x):
+        return x[0]
+
+    def input_bounds(self):
+        return (-10.0, 10.0)
+
+    def check_operating_point(self, reference, w):
+        pass
+
+    def rest_state(self, w):
+        return jnp.zeros(2)
+
+    def describe(self):
+        return "scripted output"

@@ -16,14 +16,14 @@ def test_paper_case_config_matches_the_builtin_case(paper):
     assert cfg.scenario.segment_starts == scenario.segment_starts
     assert float(cfg.plant.capacitance) == pytest.approx(float(plant.capacitance))
     assert cfg.batch[0].inductance.shape == (9,)
-    assert cfg.objective.spec.overshoot == 0.05
+    assert cfg.objective.spec.value("overshoot") == pytest.approx(0.05)
     assert cfg.design["start"] == "smc"
 
 
 def test_every_option_has_a_default():
     cfg = build_config({})
     assert cfg.batch is None and cfg.scenario.t_end == pytest.approx(0.75)
-    assert cfg.objective.spec.steady_state_error == 0.02
+    assert cfg.objective.spec.value("steady_state_error") == pytest.approx(0.02)
 
 
 @pytest.mark.parametrize(
@@ -33,6 +33,12 @@ def test_every_option_has_a_default():
         ("plant", "inductanse", 1e-3, "unknown key plant.inductanse"),
         ("spec", "overshoot", -0.05, "spec.overshoot must be > 0"),
         ("spec", "bandwidth_hz", 0.01, "unknown key spec.bandwidth_hz"),
+        ("spec", "settling_time", {"limit": -1.0}, r"spec.settling_time.limit must be > 0"),
+        ("spec", "settling_time", {"limit": 0.1, "band": "2 A"}, "is in A, but the output is in V"),
+        ("spec", "settling_time", {"limit": 0.1, "segments": "load"}, "segments must name"),
+        ("spec", "settling_time", {"limt": 0.1}, "takes keys limit, band, segments"),
+        ("spec", "recovery_time", [{"limit": 0.1}, "x"], r"spec.recovery_time\[1\] must be"),
+        ("spec", "steady_window", "tail", "spec.steady_window must be a number"),
         ("scenario", "reference", 40.0, "scenario.reference 40 V is not above the input voltage"),
         ("design", "population", 0, "design.population must be >= 1"),
         ("design", "generations", "many", "design.generations must be int"),
@@ -46,6 +52,38 @@ def test_bad_values_name_the_key(table, key, value, message):
     raw.setdefault(table, {})[key] = value
     with pytest.raises(ConfigError, match=message):
         build_config(raw)
+
+
+def test_spec_tables_per_segment_and_band():
+    """A spec as engineers write it: start-up within 150 ms to 2 %, back within 1 % in
+    50 ms after a load step, the steady-state error over the last 20 % of a segment."""
+    raw = tomllib.loads(PAPER_CASE.read_text())
+    raw["spec"] = tomllib.loads(
+        """
+        overshoot = 0.05
+        peak_deviation = 0.03
+        steady_state_error = 0.01
+        steady_window = 0.2
+        settling_time = {limit = 0.15, band = "2 %", segments = "startup"}
+        recovery_time = {limit = 0.05, band = "1 %"}
+        effort_activity = [{limit = 50.0}]
+        """
+    )
+    spec = build_config(raw).objective.spec
+    keys = [r.key for r in spec.limits()]
+    assert keys == [
+        "overshoot",
+        "peak_deviation",
+        "steady_state_error",
+        "settling_time[startup]",
+        "recovery_time[1 %]",
+        "effort_activity",
+    ]
+    assert spec.steady_window == 0.2
+    assert spec.describe("recovery_time[1 %]") == "recovery time (1 % band) < 0.05 s"
+    cfg = spec.metrics_config()
+    assert [b.describe() for b in cfg.settling_bands] == ["2 %", "1 %"]
+    assert cfg.steady_window == 0.2
 
 
 def test_unknown_table():

@@ -25,7 +25,7 @@ def test_tf_config_builds_a_tracking_problem():
     dt = cfg.scenario.control_period
     assert abs(0.2 / dt - round(0.2 / dt)) < 1e-9  # the delay is whole periods
     assert cfg.scenario.t_end == pytest.approx(12.0, rel=1e-3)  # 3 x settling-time limit
-    assert cfg.objective.spec.phase_margin == 45.0 and cfg.objective.spec.needs_linear
+    assert cfg.objective.spec.value("phase_margin") == 45.0 and cfg.objective.spec.needs_linear
     assert cfg.batch[0].gain.shape == (3,)  # nominal + two gain corners
     assert cfg.design["start"] == "pi"
 
@@ -51,7 +51,7 @@ def test_frequency_spec_keys_are_validated():
     with pytest.raises(ConfigError, match=r"spec.phase_margin must be > 0 \(in deg\)"):
         build_config({**base, "spec": {"phase_margin": -10.0}})
     cfg = build_config({**base, "spec": {"max_pole_real": -0.01}})
-    assert cfg.objective.spec.max_pole_real == -0.01
+    assert cfg.objective.spec.value("max_pole_real") == pytest.approx(-0.01)
 
 
 def test_design_refuses_a_start_template_for_another_plant(tmp_path):
@@ -92,7 +92,7 @@ def test_generated_cases_cover_every_category_and_kind():
     kinds = {(c.category, c.kind) for c in cases}
     assert len(kinds) == 9
     for c in cases:
-        assert 30 <= c.spec.phase_margin <= 60 and c.spec.settling_time > 0
+        assert 30 <= c.spec.value("phase_margin") <= 60 and c.spec.value("settling_time") > 0
         unstable = np.any(c.plant.poles().real > 0)
         assert unstable == (c.kind == "unstable")
         assert (c.plant.delay > 0) == (c.kind == "delay") or c.category == "first_order"

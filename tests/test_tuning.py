@@ -113,6 +113,28 @@ def test_swarm_cost_compiles_once_per_structure(nominal_problem, nominal):
     assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
 
 
+def test_new_weights_and_limits_do_not_retrace(nominal_problem, nominal):
+    """Weights and limit values are arrays in the pytree: a changed weight or limit
+    reuses the compiled swarm cost (and changes J as it should)."""
+    ctrl = gc.get_template("super_twisting").default(nominal)
+    kw = dict(key=jax.random.key(0), population=8, generations=2, chunk=2)
+    first = tune(ctrl, nominal_problem, **kw)
+    traces = pso_mod.TRACE_COUNTS["swarm_cost"]
+    obj = nominal_problem.objective
+    heavier = gc.Objective(
+        spec=gc.Spec(overshoot=0.03, steady_state_error=0.01, peak_deviation=0.04),
+        weights=gc.Weights(itae=5.0, chattering=0.1, penalty=20.0),
+        aggregate=obj.aggregate,
+    )
+    second = tune(ctrl, nominal_problem.replace(objective=heavier), **kw)
+    assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
+    assert second.cost != pytest.approx(first.cost, rel=1e-3)
+    # a new limit *structure* (another quantity limited) is a new program
+    structured = gc.Objective(spec=gc.Spec(undershoot=0.02))
+    tune(ctrl, nominal_problem.replace(objective=structured), **kw)
+    assert pso_mod.TRACE_COUNTS["swarm_cost"] > traces
+
+
 def test_polish_only_kept_when_it_helps(nominal_problem, nominal):
     ctrl = gc.get_template("cascaded_pi").default(nominal)
     res = tune(

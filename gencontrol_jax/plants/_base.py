@@ -32,6 +32,7 @@ class AbstractPlant(eqx.Module):
     exogenous_names: ClassVar[tuple[str, ...]]
     input_name: ClassVar[str]
     output_name: ClassVar[str]
+    output_unit: ClassVar[str] = ""  # the unit of y, for absolute settling bands
     current_label: ClassVar[str] = "current"  # what `current` is, for plots
 
     @abc.abstractmethod

@@ -46,6 +46,7 @@ class Buck(AbstractPlant):
     exogenous_names: ClassVar[tuple[str, ...]] = ("input_voltage", "load_resistance")
     input_name: ClassVar[str] = "duty"
     output_name: ClassVar[str] = "output_voltage"
+    output_unit: ClassVar[str] = "V"
     current_label: ClassVar[str] = "inductor current (A)"
 
     def __check_init__(self):

@@ -57,6 +57,7 @@ class DCMotor(AbstractPlant):
     exogenous_names = ("load_torque",)
     input_name = "armature_voltage"
     output_name = "speed"
+    output_unit = "rad/s"
     current_label = "armature current (A)"
 
     def __check_init__(self):
@@ -169,6 +170,7 @@ class PMSM(AbstractPlant):
     exogenous_names = ("load_torque",)
     input_name = "i_q_reference"
     output_name = "speed"
+    output_unit = "rad/s"
     current_label = "|i_dq| (A)"
 
     def __check_init__(self):

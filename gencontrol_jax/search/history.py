@@ -50,6 +50,11 @@ class Attempt:
         return cls(**d)
 
 
+def rank(a: Attempt) -> tuple[bool, float]:
+    """Sort key of a design: every check passed first, then the lower J."""
+    return (not (a.diagnosis is not None and a.diagnosis.passed), a.cost)
+
+
 @dataclass
 class History:
     attempts: list[Attempt] = field(default_factory=list)
@@ -60,8 +65,10 @@ class History:
 
     @property
     def best(self) -> Attempt | None:
+        """The best design: the lowest J among those that passed every check they went
+        through, else the lowest J."""
         ok = self.successful
-        return min(ok, key=lambda a: a.cost) if ok else None
+        return min(ok, key=rank) if ok else None
 
     @property
     def last(self) -> Attempt | None:

@@ -10,20 +10,20 @@ as an uninterrupted one without repeating finished attempts.
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import jax
 import numpy as np
 
 from ..controllers import TEMPLATES, template_source, templates_for
-from ..integrators import RK4, Diffrax
 from ..objective import Objective
 from ..scenario import nominal_values
 from ..tuning import Problem, evaluate, tune
 from ..tuning.space import ParameterSpace
+from ..verdict import CheckKind, planned_checks, verify
 from .diagnosis import diagnose
-from .history import Attempt, Candidate, History
+from .history import Attempt, Candidate, History, rank
 from .llm import LLMPolicy
 from .policies import AbstractPolicy, DesignContext, RulePolicy
 from .sandbox import load_controller_class, smoke_test
@@ -46,7 +46,9 @@ class DesignSettings:
     max_cost_usd: float | None = None
     sandbox_timeout: float = 120.0
     sandbox_memory_mb: int = 3000
-    verify: bool = True
+    verify: bool = True  # finalist checks: switched model, reference solver, agreement
+    precision: str = "float32"  # "float64": finalists are also re-run in float64
+    agreement_tolerance: float = 0.05  # fixed-step vs reference-solver J, relative
     baselines: tuple[str, ...] = ("cascaded_pi", "pi_voltage")  # templates tuned for comparison
     retune_near_miss: bool = True  # a second, seeded swarm when the spec is narrowly missed
     seed: int = 0
@@ -62,6 +64,15 @@ class DesignSettings:
             )
         if self.extra_rounds < 0 or self.patience < 1:
             raise ValueError("DesignSettings: extra_rounds must be >= 0 and patience >= 1")
+        if self.precision not in ("float32", "float64"):
+            raise ValueError(
+                f"DesignSettings: precision must be 'float32' or 'float64', got {self.precision!r}"
+            )
+        if not 0 < self.agreement_tolerance < 1:
+            raise ValueError(
+                "DesignSettings: agreement_tolerance must be a fraction in (0, 1), "
+                f"got {self.agreement_tolerance}"
+            )
 
 
 @dataclass
@@ -98,7 +109,7 @@ def context_of(nominal_problem: Problem, nominal: dict, objective: Objective) ->
         for name, s in scenario.exogenous.items()
     )
     spec = objective.spec
-    spec_text = "; ".join(spec.describe(k) for k in spec.limits()) + (
+    spec_text = "; ".join(spec.describe(r.key) for r in spec.limits()) + (
         "; robust over the uncertainty batch; J = weighted sum of overshoot, undershoot, "
         "steady-state error, settling time, ITAE and chattering (lower is better)"
     )
@@ -162,6 +173,11 @@ class _Runner:
         self.context = context_of(
             self.nominal_problem, self.nominal, self.nominal_problem.objective
         )
+        self.finalist_checks = (
+            planned_checks(self.nominal_problem, precision=self.settings.precision)
+            if self.settings.verify
+            else ()
+        )
         self.history = History()
         self.cache = {}  # (round, source) -> Attempt, from an interrupted previous session
         self.rounds_done = 0
@@ -181,6 +197,10 @@ class _Runner:
                 self.history.attempts.append(a)
             else:
                 self.cache[(a.round, a.candidate.source)] = a
+        for e in self.store.events("attempt_verified"):  # checks run after the rounds
+            a = Attempt.from_dict(e["attempt"])
+            if a.id < len(self.history.attempts):
+                self.history.attempts[a.id] = a
         self.rounds_done = len(done)
         self.elapsed_before = max([d.get("elapsed", 0.0) for d in done.values()] or [0.0])
         if self.rounds_done:
@@ -272,14 +292,24 @@ class _Runner:
             )
         space = ParameterSpace.of(template)
         diag = diagnose(
-            ev_nom, ev_batch, gains_unit=res.unit_point, gain_names=_expanded_names(space, template)
+            ev_nom,
+            ev_batch,
+            gains_unit=res.unit_point,
+            gain_names=_expanded_names(space, template),
+            finalist_checks=self.finalist_checks,
         )
+        if self._finalist(diag):
+            # it passed the search's own checks and would be the best design: the
+            # finalist checks decide whether it keeps that verdict
+            checks = self.run_checks(aid, res.controller, ev_nom)
+            diag = diag.with_checks(checks)
         summary = {
             "nominal": ev_nom.summary(),
             "nominal_J": ev_nom.cost,
             "batch": ev_batch.summary() if ev_batch else None,
             "batch_J": ev_batch.cost if ev_batch else None,
             "terms": ev_batch.terms if ev_batch else ev_nom.terms,
+            "nominal_terms": ev_nom.terms,
             "tune_s": res.wall_time,
             "evaluations": res.evaluations + extra_evals,
             "best_history": res.best_history.tolist(),
@@ -305,6 +335,35 @@ class _Runner:
             diagnosis=diag,
             summary=summary,
         )
+
+    def _finalist(self, diag) -> bool:
+        """Averaged checks passed, finalist checks pending, and better than the best
+        verified design so far."""
+        v = diag.verdict
+        if not v.pending or not v.checks or not all(c.passed for c in v.checks):
+            return False
+        best = self.history.best
+        return best is None or not best.diagnosis.passed or diag.cost < best.diagnosis.cost
+
+    def run_checks(self, aid: int | None, controller, ev_nom=None) -> list:
+        """The finalist checks of one controller, logged as a ``verification`` event."""
+        t0 = time.monotonic()
+        checks = verify(
+            self.nominal_problem,
+            controller,
+            batch_problem=self.batch_problem,
+            fast_nominal=ev_nom,
+            precision=self.settings.precision,
+            agreement_tolerance=self.settings.agreement_tolerance,
+        )
+        self.emit(
+            "verification",
+            id=aid,
+            checks=[c.to_dict() for c in checks],
+            passed=all(c.passed for c in checks),
+            seconds=time.monotonic() - t0,
+        )
+        return checks
 
     def inherited(self, template, cand: Candidate) -> tuple:
         """The template with the gains its parent was tuned to, where the names match."""
@@ -337,25 +396,17 @@ class _Runner:
         s = self.settings
         t0 = time.monotonic()
         stop = ""
-        best_cost, stale, passed_rounds = math.inf, 0, 0
+        best_key, stale, passed_rounds = (True, math.inf), 0, 0
         for a in self.history.successful:
-            best_cost = min(best_cost, a.cost)
+            best_key = min(best_key, rank(a))
         # recompute the counters of the replayed rounds
         for r in range(self.rounds_done):
             round_best = min(
-                [a.cost for a in self.history.successful if a.round == r] or [math.inf]
+                [rank(a) for a in self.history.successful if a.round == r] or [(True, math.inf)]
             )
-            stale = (
-                0
-                if round_best
-                <= min([a.cost for a in self.history.successful if a.round <= r] or [math.inf])
-                else stale + 1
-            )
-            best = min(
-                [a for a in self.history.successful if a.round <= r],
-                default=None,
-                key=lambda a: a.cost,
-            )
+            so_far = [rank(a) for a in self.history.successful if a.round <= r]
+            stale = 0 if round_best <= min(so_far or [(True, math.inf)]) else stale + 1
+            best = min([a for a in self.history.successful if a.round <= r], default=None, key=rank)
             passed_rounds = passed_rounds + 1 if best and best.diagnosis.passed else 0
         round_ = self.rounds_done
         while True:
@@ -395,8 +446,8 @@ class _Runner:
                 a = self.attempt(cand, round_)
                 self.history.attempts.append(a)
                 self.emit("attempt", attempt=a.to_dict())
-                if a.ok and a.cost < best_cost:
-                    best_cost, improved = a.cost, True
+                if a.ok and rank(a) < best_key:
+                    best_key, improved = rank(a), True
                     self.store.save_best(
                         a.candidate.source,
                         self.controller_of(a),
@@ -422,13 +473,21 @@ class _Runner:
             round_ += 1
         best = self.history.best
         controller = self.controller_of(best) if best else None
-        verification = self.verify(controller) if (best and s.verify) else {}
+        if best is not None and best.diagnosis.verdict.pending:
+            # the best design never reached the finalist checks (it failed the averaged
+            # ones): run them anyway, so the report shows how it does on each model
+            checks = self.run_checks(best.id, controller)
+            best = replace(best, diagnosis=best.diagnosis.with_checks(checks))
+            self.history.attempts[best.id] = best
+            self.emit("attempt_verified", attempt=best.to_dict())
+        verification = self.verification_of(best)
         self.tune_baselines()
         self.emit(
             "finished",
             stop_reason=stop,
             best_id=best.id if best else None,
             best_cost=best.cost if best else None,
+            verdict=best.diagnosis.verdict.to_dict() if best else None,
             verification=verification,
             usage=self.policy.usage(),
             lineage=[
@@ -470,22 +529,21 @@ class _Runner:
                 batch=ev_b.summary() if ev_b else None,
             )
 
-    def verify(self, controller) -> dict:
-        """Finalist checks: the switched (PWM) model and a tight diffrax reference solve."""
+    @staticmethod
+    def verification_of(best) -> dict:
+        """The finalist checks of ``best`` as ``{kind: {"J", "passed", "summary", ...}}``."""
+        if best is None:
+            return {}
         out = {}
-        problem = self.nominal_problem
-        plants = problem.plants
-        if hasattr(plants, "switched"):  # an averaged converter: check its PWM model
-            switched = plants.switched()
-            ev = evaluate(problem.replace(plants=switched, integrator=RK4(substeps=2)), controller)
-            out["switched"] = {"J": ev.cost, "passed": ev.passed, "summary": ev.summary()}
-        ev = evaluate(problem.replace(integrator=Diffrax(rtol=1e-6, atol=1e-6)), controller)
-        out["reference_solver"] = {
-            "J": ev.cost,
-            "passed": ev.passed,
-            "summary": ev.summary(),
-        }
-        self.emit("verification", **out)
+        for c in best.diagnosis.verdict.checks:
+            if c.kind in (CheckKind.NOMINAL, CheckKind.BATCH):
+                continue
+            out[c.kind.value] = {
+                "J": c.cost,
+                "passed": c.passed,
+                "summary": c.summary,
+                "text": c.describe(),
+            }
         return out
 
 

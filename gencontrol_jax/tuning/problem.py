@@ -39,19 +39,24 @@ class Problem(eqx.Module):
         objective=None,
         integrator: AbstractIntegrator = RK4(),
         delay: bool = False,
-        metrics: MetricsConfig = MetricsConfig(),
+        metrics: MetricsConfig | None = None,
     ) -> "Problem":
-        """Accepts a single (plant, scenario) or a batch from ``uncertainty_batch``."""
+        """Accepts a single (plant, scenario) or a batch from ``uncertainty_batch``.
+
+        ``metrics`` defaults to what the objective's spec needs (its bands and
+        steady-state window, :meth:`Spec.metrics_config`).
+        """
         if batch_size_of(scenario) == 0:
             scenario.check(plant)
             plant, scenario = stack([plant]), stack([scenario])
+        objective = objective if objective is not None else Objective()
         return cls(
             plants=plant,
             scenarios=scenario,
-            objective=objective if objective is not None else Objective(),
+            objective=objective,
             integrator=integrator,
             delay=delay,
-            metrics=metrics,
+            metrics=objective.spec.metrics_config(metrics),
         )
 
     @property
@@ -70,20 +75,6 @@ class Problem(eqx.Module):
         fields = {f: getattr(self, f) for f in self.__dataclass_fields__}
         fields.update(changes)
         return Problem(**fields)
-
-    def _run(self, controller: AbstractController, record: bool = False):
-        def one(plant, scenario):
-            return rollout(
-                plant,
-                controller,
-                scenario,
-                integrator=self.integrator,
-                delay=self.delay,
-                record=record,
-                config=self.metrics,
-            )
-
-        return jax.vmap(one)(self.plants, self.scenarios)
 
     def figures(self, plant, controller, scenario, res):
         """Linear figures of one member's loop at the state its run ended in (or ``None``
@@ -106,22 +97,25 @@ class Problem(eqx.Module):
         )
         return loop_figures(lin)
 
-    def _scored(self, plant, controller, scenario):
+    def _scored(self, plant, controller, scenario, record: bool = False):
         res = rollout(
             plant,
             controller,
             scenario,
             integrator=self.integrator,
             delay=self.delay,
+            record=record,
             config=self.metrics,
         )
         fig = self.figures(plant, controller, scenario, res)
-        j = self.objective.cost(res.metrics, self.table.durations, scenario.n_periods, fig)
-        return j, res.metrics, fig
+        return self.objective.cost(res.metrics, fig), res.metrics, fig, res.trajectory
 
-    def costs(self, controller: AbstractController):
-        """Per-member J (shape ``(batch,)``), metrics and linear figures (or ``None``)."""
-        return jax.vmap(lambda p, s: self._scored(p, controller, s))(self.plants, self.scenarios)
+    def costs(self, controller: AbstractController, record: bool = False):
+        """Per-member J (shape ``(batch,)``), metrics, linear figures (or ``None``) and
+        the trajectories (``None`` unless ``record``), from one simulation per member."""
+        return jax.vmap(lambda p, s: self._scored(p, controller, s, record))(
+            self.plants, self.scenarios
+        )
 
     def member_swarm_costs(self, controllers: AbstractController) -> jax.Array:
         """J of a swarm (controllers with a leading particle axis) on every member.
@@ -141,7 +135,12 @@ class Problem(eqx.Module):
 
 @dataclass(frozen=True)
 class Evaluation:
-    """Host-side result of scoring one controller on a problem."""
+    """Host-side result of scoring one controller on a problem.
+
+    ``terms``: J's named terms, aggregated over the batch as J is (the mean over
+    members, or the worst member's terms), so they sum to ``cost``;
+    ``member_terms`` the same per member.
+    """
 
     cost: float
     member_costs: np.ndarray
@@ -150,20 +149,68 @@ class Evaluation:
     passed: bool
     nominal_passed: bool
     terms: dict
-    n_periods: int
-    segment_durations: tuple[float, ...]
+    member_terms: dict
+    objective: Objective
     trajectory: dict | None = None
     figures: object = None  # LoopFigures with a batch axis, when the spec needs them
+
+    @property
+    def n_periods(self) -> int:
+        return self.metrics.n_periods
+
+    @property
+    def segment_durations(self) -> tuple[float, ...]:
+        return self.metrics.durations
+
+    @property
+    def failures(self) -> list[dict]:
+        """The failed checks (``spec`` entries that did not pass), with their keys."""
+        return [{"key": k, **c} for k, c in self.spec.items() if not c["passed"]]
 
     def summary(self) -> dict:
         """Worst-case metrics plus every spec quantity (linear figures included when
         computed), as host floats: what reports and the run log show."""
         from ..objective import spec_values
 
-        out = self.metrics.summary()
-        out.update(spec_values(self.metrics, self.figures))
+        out = spec_values(self.metrics, self.figures, self.objective.spec)
         out.update({f"linear_{k}": v for k, v in (self.linear_summary() or {}).items()})
         return out
+
+    def term_table(self) -> list[dict]:
+        """J explained: one row per term with the measured value's normalised size,
+        its weight and its contribution (the aggregate over the batch)."""
+        member = self._aggregate_member()
+        m = jax.tree.map(lambda a: a[member], self.metrics) if member is not None else None
+        from ..objective import SHAPE_TERMS, term_scale_text
+
+        w = self.objective.weights.host()
+        refs = {}
+        if m is not None:
+            for r in self.objective.spec.applicable(m):
+                refs[r.key] = r
+                refs.setdefault(r.quantity.value, r)
+        rows = []
+        for key, contribution in self.terms.items():
+            weight_name = next((wn for t, wn, _ in SHAPE_TERMS if key.startswith(t)), key)
+            weight = w.get(weight_name, float("nan"))
+            ref = refs.get(key)
+            rows.append(
+                {
+                    "term": key,
+                    "weight": weight,
+                    "limit": ref.limit.host_value if ref is not None else None,
+                    "normalised": contribution / weight if weight else 0.0,
+                    "scale": term_scale_text(key, ref, w),
+                    "contribution": contribution,
+                    "share": contribution / self.cost if self.cost else 0.0,
+                }
+            )
+        return rows
+
+    def _aggregate_member(self) -> int | None:
+        if self.objective.aggregate == "worst":
+            return int(np.argmax(self.member_costs))
+        return 0
 
     def linear_summary(self) -> dict | None:
         """Worst-case linear figures over the batch (host floats), if computed."""
@@ -182,33 +229,37 @@ class Evaluation:
 
 @eqx.filter_jit
 def _evaluate(problem: Problem, controller, record: bool):
-    j, m, fig = problem.costs(controller)
-    table = problem.table
-    terms = jax.vmap(
-        lambda mm, ff: problem.objective.terms(mm, table.durations, problem.scenarios.n_periods, ff)
-    )(m, fig)
-    traj = problem._run(controller, record=True).trajectory if record else None
+    j, m, fig, traj = problem.costs(controller, record)
+    terms = jax.vmap(problem.objective.terms)(m, fig)
     return problem.objective.combine(j), j, m, terms, traj, fig
 
 
 def evaluate(problem: Problem, controller: AbstractController, *, record: bool = False):
-    """Score ``controller``: J, per-member J, metrics, spec check (worst case and nominal)."""
+    """Score ``controller``: J, per-member J, metrics, spec check (worst case and nominal),
+    and with ``record`` the trajectories (from the same simulations)."""
     j, js, m, terms, traj, fig = _evaluate(problem, controller, record)
     m_host = jax.tree.map(np.asarray, m)
     fig = jax.tree.map(np.asarray, fig) if fig is not None else None
     spec = problem.objective.spec
     nominal = jax.tree.map(lambda a: a[0], m_host)
     fig_nominal = jax.tree.map(lambda a: a[0], fig) if fig is not None else None
+    js = np.asarray(js)
+    member_terms = {k: np.asarray(v) for k, v in terms.items()}
+    if problem.objective.aggregate == "worst":
+        worst = int(np.argmax(js))
+        agg = {k: float(v[worst]) for k, v in member_terms.items()}
+    else:
+        agg = {k: float(np.mean(v)) for k, v in member_terms.items()}
     return Evaluation(
         cost=float(j),
-        member_costs=np.asarray(js),
+        member_costs=js,
         metrics=m_host,
         spec=spec.check(m_host, fig),
         passed=spec.passed(m_host, fig),
         nominal_passed=spec.passed(nominal, fig_nominal),
-        terms={k: float(np.mean(v)) for k, v in terms.items()},
-        n_periods=problem.scenarios.n_periods,
-        segment_durations=tuple(float(d) for d in problem.table.durations),
+        terms=agg,
+        member_terms=member_terms,
+        objective=problem.objective,
         trajectory=jax.tree.map(np.asarray, traj) if record else None,
         figures=fig,
     )
