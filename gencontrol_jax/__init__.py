@@ -21,8 +21,8 @@ from .integrators import Diffrax as Diffrax  # noqa: E402
 from .metrics import Band as Band  # noqa: E402
 from .metrics import Metrics as Metrics  # noqa: E402
 from .metrics import MetricsConfig as MetricsConfig  # noqa: E402
-from .metrics import metrics_from_trajectory as metrics_from_trajectory  # noqa: E402
 from .metrics import SegmentKind as SegmentKind  # noqa: E402
+from .metrics import metrics_from_trajectory as metrics_from_trajectory  # noqa: E402
 from .objective import Limit as Limit  # noqa: E402
 from .objective import Objective as Objective  # noqa: E402
 from .objective import Quantity as Quantity  # noqa: E402

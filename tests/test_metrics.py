@@ -104,8 +104,8 @@ def test_hand_computed_figures(scripted, source):
 
 
 def test_hand_computed_itae_and_summary(scripted):
-    sc, _, res = scripted
-    t, y = scripted_waveform()
+    _, _, res = scripted
+    _, y = scripted_waveform()
     r = np.where(np.arange(300) < 200, 100.0, 110.0)
     tau = (np.arange(300) % 100) * DT
     itae = np.sum(tau * np.abs(y - r) / r * DT)

@@ -21,7 +21,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ..search.history import Attempt
+from ..search.history import Attempt, rank
 from ..search.sandbox import load_controller_class
 from ..search.store import RunStore
 from ..tuning import evaluate
@@ -151,29 +151,57 @@ def _linear(problem, controller):
     return _png(fig), rows, None
 
 
-def _spec_rows(best: Attempt, spec, verification: dict) -> list[list[str]]:
+def _spec_rows(best: Attempt, spec) -> tuple[list[str], list[list[str]]]:
+    """One row per limit, one column per check of the verdict (value and pass/FAIL)."""
+    from ..verdict import format_value
+
+    checks = [c for c in best.diagnosis.verdict.checks if c.summary is not None]
+    head = ["limit", *(c.kind.text.removeprefix("the ") for c in checks)]
     rows = []
-    for name, limit in spec.limits().items():
-        key = name
-        minimum = spec.kind(name) == "min"
-        cells = [name.replace("_", " "), f"{'>' if minimum else '<'} {limit:.3g}"]
-        for src in (
-            best.summary.get("nominal"),
-            best.summary.get("batch"),
-            (verification.get("switched") or {}).get("summary"),
-            (verification.get("reference_solver") or {}).get("summary"),
-        ):
-            if not src:
-                cells.append("-")
-                continue
-            v = src.get(key)
+    for ref in spec.limits():
+        cells = [spec.describe(ref.key)]
+        for c in checks:
+            v = c.summary.get(ref.key)
             if v is None:
-                cells.append("-")
+                cells.append("n/a")
                 continue
-            ok = v > limit if minimum else v < limit
-            cells.append(f"{v:.4g} {'pass' if ok else 'FAIL'}")
+            lim = ref.limit.host_value
+            ok = v < lim if ref.info.upper else v > lim
+            text = format_value(v, ref.info.unit, ref.info.fraction)
+            cells.append(f"{text} {'pass' if ok else 'FAIL'}")
         rows.append(cells)
-    return rows
+    stable = ["closed loop stable"]
+    for c in checks:
+        diverged = c.summary.get("diverged", False)
+        stable.append("FAIL (diverged)" if diverged else "pass")
+    rows.append(stable)
+    return head, rows
+
+
+def _check_rows(best: Attempt) -> list[list[str]]:
+    return [
+        [
+            c.kind.text.removeprefix("the "),
+            "pass" if c.passed else "FAIL",
+            f"{c.cost:.4g}" if c.cost is not None else "-",
+            c.describe(),
+        ]
+        for c in best.diagnosis.verdict.checks
+    ]
+
+
+def _term_rows(best: Attempt) -> list[list[str]]:
+    rows = sorted(best.diagnosis.terms, key=lambda r: -abs(r["contribution"]))
+    return [
+        [
+            r["term"],
+            f"{r['weight']:g}",
+            f"{r['normalised']:.4g} {r.get('scale', '')}".strip(),
+            f"{r['contribution']:.4g}",
+            f"{100 * r['share']:.1f} %",
+        ]
+        for r in rows
+    ]
 
 
 def _comparison_rows(best: Attempt, baselines: list[dict]) -> list[list[str]]:
@@ -181,7 +209,7 @@ def _comparison_rows(best: Attempt, baselines: list[dict]) -> list[list[str]]:
         [
             f"designed: {best.class_name}",
             f"{best.cost:.4g}",
-            "met" if best.diagnosis.passed else "not met",
+            "met (all checks)" if best.diagnosis.passed else "not met",
             _pair(best.summary, "overshoot"),
             _pair(best.summary, "steady_state_error"),
         ]
@@ -191,7 +219,7 @@ def _comparison_rows(best: Attempt, baselines: list[dict]) -> list[list[str]]:
             [
                 f"template: {b['template']}",
                 f"{b['cost']:.4g}",
-                "met" if b["passed"] else "not met",
+                "met on the averaged model (not verified)" if b["passed"] else "not met",
                 _pair(b, "overshoot"),
                 _pair(b, "steady_state_error"),
             ]
@@ -217,15 +245,18 @@ def build_report(run_dir: Path | str) -> dict:
     config = store.config
     events = store.events()
     attempts = [Attempt.from_dict(e["attempt"]) for e in events if e["type"] == "attempt"]
+    for e in events:  # finalist checks run after the rounds
+        if e["type"] == "attempt_verified" and e["attempt"]["id"] < len(attempts):
+            attempts[e["attempt"]["id"]] = Attempt.from_dict(e["attempt"])
     if not any(a.ok for a in attempts):
         raise ValueError(f"{run_dir}: no tuned attempt to report on yet")
     problems = store.problem()
     nominal_problem, batch_problem = problems["nominal"], problems["batch"]
     nominal = config["nominal"]
-    best = min((a for a in attempts if a.ok), key=lambda a: a.cost)
+    best = min((a for a in attempts if a.ok), key=rank)
     first = next(a for a in attempts if a.ok)
     finished = next((e for e in reversed(events) if e["type"] == "finished"), None)
-    verification = next((e for e in reversed(events) if e["type"] == "verification"), {})
+    verification = (finished or {}).get("verification", {})
     out = Path(run_dir) / "report"
     out.mkdir(exist_ok=True)
     images = {"convergence.png": _convergence(attempts)}
@@ -274,8 +305,8 @@ def build_report(run_dir: Path | str) -> dict:
         "",
         "LLM usage: " + ", ".join(f"{k} {v}" for k, v in usage.items()),
         "",
-        f"**Final controller: {best.class_name}, J = {best.cost:.4g}, spec "
-        f"{'met' if best.diagnosis.passed else 'NOT met'}.**",
+        f"**Final controller: {best.class_name}, J = {best.cost:.4g}; "
+        f"{best.diagnosis.verdict.text()}.**",
         "",
         "## Convergence",
         "",
@@ -301,12 +332,25 @@ def build_report(run_dir: Path | str) -> dict:
         ]
     else:
         md += [loop_note, ""]
+    spec_head, spec_rows = _spec_rows(best, spec)
     md += [
-        "## Spec compliance (final controller)",
+        "## Verdict (final controller)",
+        "",
+        "The spec is met only if every check below passed.",
+        "",
+        _md_table(["check", "result", "J", "detail"], _check_rows(best)),
+        "",
+        "## Spec compliance (final controller, worst case of each check)",
+        "",
+        _md_table(spec_head, spec_rows),
+        "",
+        "## J by term (final controller)",
+        "",
+        "Each shape term is weight x value / limit (1.0 at the bound), or over its "
+        "reference scale where the spec sets no limit; the terms sum to J.",
         "",
         _md_table(
-            ["metric", "limit", "nominal", "batch (worst)", "switched model", "reference solver"],
-            _spec_rows(best, spec, verification),
+            ["term", "weight", "value (normalised)", "contribution", "share of J"], _term_rows(best)
         ),
         "",
         "## Against the tuned templates",
@@ -342,7 +386,15 @@ def build_report(run_dir: Path | str) -> dict:
                     a.candidate.origin,
                     a.class_name or "?",
                     f"{a.cost:.4g}" if a.ok else "-",
-                    ("met" if a.diagnosis.passed else "not met") if a.ok else "-",
+                    (
+                        "met"
+                        if a.diagnosis.passed
+                        else "unverified"
+                        if a.diagnosis.verdict.pending and not a.diagnosis.verdict.failed
+                        else "not met"
+                    )
+                    if a.ok
+                    else "-",
                     "tuned" if a.ok else a.failure,
                 ]
                 for a in attempts

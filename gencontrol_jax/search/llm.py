@@ -20,19 +20,25 @@ from pathlib import Path
 from string import Template
 
 from ..controllers import template_source
+from .diagnosis import Finding
 from .history import Candidate, History
 from .policies import AbstractPolicy, DesignContext
 
 PROMPTS = Path(os.environ.get("GENCONTROL_PROMPTS", Path(__file__).parents[2] / "prompts"))
-GUIDANCE = {  # diagnosis fact -> guidance snippet in prompts/guidance/
-    "steady_state_error": "steady_state_error",
-    "chattering": "chattering",
-    "overshoot": "overshoot",
-    "undershoot": "overshoot",
-    "slow_settling": "slow_response",
-    "saturated": "slow_response",
-    "mismatch_sensitive": "mismatch",
-    "unstable": "unstable",
+GUIDANCE = {  # diagnosis finding -> guidance snippet in prompts/guidance/
+    Finding.STEADY_STATE_ERROR: "steady_state_error",
+    Finding.CHATTERING: "chattering",
+    Finding.OVERSHOOT: "overshoot",
+    Finding.UNDERSHOOT: "overshoot",
+    Finding.DISTURBANCE_PEAK: "overshoot",
+    Finding.SLOW_SETTLING: "slow_response",
+    Finding.SLOW_RECOVERY: "slow_response",
+    Finding.SATURATED: "slow_response",
+    Finding.MISMATCH_SENSITIVE: "mismatch",
+    Finding.UNSTABLE: "unstable",
+    Finding.FAILS_SWITCHED_MODEL: "verification",
+    Finding.FAILS_REFERENCE_SOLVER: "verification",
+    Finding.SOLVER_MISMATCH: "verification",
 }
 _FENCE = re.compile(r"```(?:python|py)?[ \t]*\n(.*?)```", re.DOTALL)
 

@@ -12,7 +12,7 @@ import re
 from dataclasses import dataclass
 
 from ..controllers import TEMPLATES, template_source
-from .diagnosis import Diagnosis
+from .diagnosis import Diagnosis, Finding
 from .history import Attempt, Candidate, History
 
 
@@ -137,7 +137,7 @@ class RulePolicy(AbstractPolicy):
         boost_like = all(m in context.measurements for m in ("v_out", "i_L", "v_in"))
         boost_like = boost_like and "cascaded_pi" in context.templates
         converter = "cascaded_pi_buckboost" in context.templates  # the inverting buck-boost
-        if converter and (d.has("unstable") or not d.passed) and name != "cascaded_pi_buckboost":
+        if converter and (d.has(Finding.UNSTABLE) or not d.passed) and name != "cascaded_pi_buckboost":
             f = d.facts[0] if d.facts else None
             yield (
                 "inner current loop",
@@ -146,23 +146,23 @@ class RulePolicy(AbstractPolicy):
                 "path of a buck-boost has a right-half-plane zero: close a fast inner current "
                 "loop and set its reference from the voltage error",
             )
-        if d.has("unstable") and boost_like:
+        if d.has(Finding.UNSTABLE) and boost_like:
             yield (
                 "inner current loop",
                 template_source("cascaded_pi"),
-                f"{best.class_name} diverged ({d.fact('unstable').detail}); an inner "
+                f"{best.class_name} diverged ({d.fact(Finding.UNSTABLE).detail}); an inner "
                 "current loop with a PI voltage loop avoids the boost's right-half-plane zero",
             )
-        if d.has("chattering") and best.class_name in ("SMC",):
-            f = d.fact("chattering")
+        if d.has(Finding.CHATTERING) and best.class_name in ("SMC",):
+            f = d.fact(Finding.CHATTERING)
             yield (
                 "boundary layer",
                 template_source("smc_boundary_layer"),
                 f"chattering: {f.detail}; a boundary layer sat(s/phi) replaces sign(s) so the "
                 "law is linear inside |s| < phi",
             )
-        if (d.has("steady_state_error") or d.has("mismatch_sensitive")) and boost_like:
-            f = d.fact("steady_state_error") or d.fact("mismatch_sensitive")
+        if (d.has(Finding.STEADY_STATE_ERROR) or d.has(Finding.MISMATCH_SENSITIVE)) and boost_like:
+            f = d.fact(Finding.STEADY_STATE_ERROR) or d.fact(Finding.MISMATCH_SENSITIVE)
             if family == "smc" and best.class_name != "AdaptiveSMC":
                 yield (
                     "adaptive law",
@@ -199,7 +199,7 @@ class RulePolicy(AbstractPolicy):
         if (
             family == "linear"
             and "motor_cascade" in context.templates
-            and (not d.passed or d.has("saturated"))
+            and (not d.passed or d.has(Finding.SATURATED))
         ):
             over = d.specs.get("peak_current", {})
             yield (
@@ -214,8 +214,8 @@ class RulePolicy(AbstractPolicy):
                 + "; a cascade with an inner current loop clips its current reference at the "
                 "drive's limit and cancels the armature pole",
             )
-        if family == "linear" and not d.passed and d.has("overshoot") and name != "pid_2dof":
-            f = d.fact("overshoot")
+        if family == "linear" and not d.passed and d.has(Finding.OVERSHOOT) and name != "pid_2dof":
+            f = d.fact(Finding.OVERSHOOT)
             yield (
                 "setpoint weighting",
                 template_source("pid_2dof"),
@@ -233,7 +233,7 @@ class RulePolicy(AbstractPolicy):
                         f"{best.class_name} misses {', '.join(failing) or 'the spec'} "
                         f"(J {d.cost:.3g}); {LINEAR_WHY[nxt]}",
                     )
-        if d.has("gain_at_bound") and name is not None:
+        if d.has(Finding.GAIN_AT_BOUND) and name is not None:
             widened, names = _widen_bounds(best.candidate.source, best)
             if names:
                 yield (
