@@ -137,7 +137,11 @@ class RulePolicy(AbstractPolicy):
         boost_like = all(m in context.measurements for m in ("v_out", "i_L", "v_in"))
         boost_like = boost_like and "cascaded_pi" in context.templates
         converter = "cascaded_pi_buckboost" in context.templates  # the inverting buck-boost
-        if converter and (d.has(Finding.UNSTABLE) or not d.passed) and name != "cascaded_pi_buckboost":
+        if (
+            converter
+            and (d.has(Finding.UNSTABLE) or not d.passed)
+            and name != "cascaded_pi_buckboost"
+        ):
             f = d.facts[0] if d.facts else None
             yield (
                 "inner current loop",
