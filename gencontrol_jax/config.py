@@ -139,6 +139,13 @@ def build_config(raw: dict) -> DesignConfig:
     u = dict(raw.get("uncertainty", {}))
     rel = {k: v for k, v in u.items() if k not in UNCERTAINTY_KEYS}
     for k, v in rel.items():
+        if isinstance(v, list):
+            if len(v) != 2 or not all(map(_num, v)) or not v[0] < v[1]:
+                raise ConfigError(
+                    f"uncertainty.{k} must be a relative half-range (0.2) or an absolute "
+                    f"range [low, high] with low < high, got {v!r}"
+                )
+            continue
         _check_type(f"uncertainty.{k}", v, float)
         if not 0 <= v < 1:
             raise ConfigError(f"uncertainty.{k} must be a relative half-range in [0, 1), got {v}")

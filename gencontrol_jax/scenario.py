@@ -7,6 +7,8 @@ draws) is the same type with a leading axis on every array and can be ``vmap``-e
 Schedules are piecewise constant and change only at control-period boundaries.
 """
 
+import dataclasses
+import enum
 import itertools
 from collections.abc import Mapping, Sequence
 
@@ -68,6 +70,17 @@ def _schedule(name: str, spec: ScheduleLike, dt: float, n: int) -> Schedule:
     return Schedule(steps=tuple(steps), values=jnp.asarray(vals, dtype=jnp.result_type(float)))
 
 
+class InitialCondition(enum.StrEnum):
+    """Where a run starts: the plant's rest state under the signals at t = 0 (a boost
+    charged to V_in through its diode), its steady state at the first reference and
+    signals (computed by :meth:`AbstractPlant.equilibrium` for each batch member), or a
+    given state."""
+
+    REST = "rest"
+    STEADY_STATE = "steady_state"
+    GIVEN = "given"
+
+
 class Scenario(eqx.Module):
     """One closed-loop test: timing, reference, exogenous signals, initial state.
 
@@ -78,8 +91,10 @@ class Scenario(eqx.Module):
       per period and its output is held (ZOH).
     - ``reference``: the setpoint, a number or ``[(t, value), ...]``.
     - ``exogenous``: one schedule per name in the plant's ``exogenous_names``.
-    - ``initial_state``: plant state at t = 0, or ``None`` for the plant's rest state
-      under the signals at t = 0 (for a boost: charged to ``V_in`` through the diode).
+    - ``initial_state``: plant state at t = 0; ``None`` or ``"rest"`` for the plant's
+      rest state under the signals at t = 0 (for a boost: charged to ``V_in`` through
+      the diode); ``"steady_state"`` for the plant's steady state at the first reference
+      and signals (each batch member its own, see :class:`InitialCondition`).
     """
 
     control_period: float = eqx.field(static=True)
@@ -87,6 +102,7 @@ class Scenario(eqx.Module):
     reference: Schedule
     exogenous: dict[str, Schedule]
     initial_state: jax.Array | None
+    initial: InitialCondition = eqx.field(static=True, default=InitialCondition.REST)
 
     @classmethod
     def build(
@@ -108,14 +124,41 @@ class Scenario(eqx.Module):
         n = round(t_end / control_period)
         ref = _schedule("reference", reference, control_period, n)
         exo = {k: _schedule(k, v, control_period, n) for k, v in exogenous.items()}
-        x0 = None if initial_state is None else jnp.asarray(initial_state, dtype=float)
+        if initial_state is None or isinstance(initial_state, str):
+            try:
+                initial = InitialCondition(initial_state or "rest")
+            except ValueError:
+                raise ValueError(
+                    "Scenario: initial_state must be 'rest', 'steady_state' or a state "
+                    f"vector, got {initial_state!r}"
+                ) from None
+            if initial is InitialCondition.GIVEN:
+                raise ValueError("Scenario: initial_state 'given' needs the state vector")
+            x0 = None
+        else:
+            initial = InitialCondition.GIVEN
+            x0 = jnp.asarray(initial_state, dtype=jnp.result_type(float))
+            if x0.ndim != 1 or not bool(jnp.all(jnp.isfinite(x0))):
+                raise ValueError(
+                    f"Scenario: initial_state must be a finite state vector, got {initial_state}"
+                )
         return cls(
             control_period=float(control_period),
             n_periods=int(n),
             reference=ref,
             exogenous=exo,
             initial_state=x0,
+            initial=initial,
         )
+
+    def resolved(self, plant: AbstractPlant) -> "Scenario":
+        """With a steady-state start, the scenario with ``plant``'s own steady state as
+        its initial state (computed now, once); otherwise unchanged."""
+        if self.initial is not InitialCondition.STEADY_STATE:
+            return self
+        r0, w0 = self.signals(0)
+        x0, _ = plant.equilibrium(r0, w0, self.control_period)
+        return dataclasses.replace(self, initial_state=jnp.asarray(x0))
 
     @property
     def t_end(self) -> float:
@@ -251,10 +294,16 @@ def _scaled(plant: AbstractPlant, scenario: Scenario, factors: Mapping[str, floa
     return plant, scenario
 
 
+def _nominal_of(plant: AbstractPlant, scenario: Scenario, name: str) -> float:
+    if name in scenario.exogenous:
+        return float(np.asarray(scenario.exogenous[name].values)[..., 0])
+    return float(np.asarray(getattr(plant, name)))
+
+
 def uncertainty_batch(
     plant: AbstractPlant,
     scenario: Scenario,
-    relative: Mapping[str, float],
+    ranges: Mapping[str, float | Sequence[float]],
     *,
     mode: str = "corners",
     n_draws: int = 16,
@@ -263,47 +312,79 @@ def uncertainty_batch(
 ):
     """A batch of (plant, scenario) pairs under parameter uncertainty.
 
-    ``relative`` maps a plant parameter (``"inductance"``) or an exogenous schedule
-    (``"input_voltage"``, ``"load_resistance"``) to a relative half-range ``r``: the
-    value is scaled by a factor in ``[1 - r, 1 + r]``. ``mode="corners"`` takes all
-    ``2^k`` extreme combinations; ``mode="monte_carlo"`` draws ``n_draws`` uniform
-    factors with ``key`` (seeded, reproducible). The nominal case comes first when
-    ``include_nominal``. Returns the stacked ``(plants, scenarios)``.
+    ``ranges`` maps a plant parameter (``"inductance"``) or an exogenous schedule
+    (``"input_voltage"``, ``"load_resistance"``) to its range: a number ``r`` is a
+    relative half-range (the value is scaled by a factor in ``[1 - r, 1 + r]``), a pair
+    ``(low, high)`` an absolute range in the parameter's unit (it need not be centred
+    on the nominal value: V_in 9-16 V around 12 V). A schedule is scaled as a whole,
+    by ``value / (its value at t = 0)``. ``mode="corners"`` takes all ``2^k`` extreme
+    combinations; ``mode="monte_carlo"`` draws ``n_draws`` uniform values in the
+    ranges with ``key`` (seeded, reproducible). The nominal case comes first when
+    ``include_nominal``. A scenario that starts at the steady state
+    (``initial_state="steady_state"``) starts each member at *its own* steady state.
+    Returns the stacked ``(plants, scenarios)``.
 
     Example (the paper's batch: L and C +-30 %, V_in 40-60 V)::
 
         plants, scenarios = uncertainty_batch(
-            plant, scenario, {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2})
+            plant, scenario, {"inductance": 0.3, "capacitance": 0.3, "input_voltage": (40, 60)})
     """
-    names = list(relative)
+    names = list(ranges)
+    bounds = {}  # name -> (low factor, high factor)
     for n in names:
-        r = relative[n]
         if n not in scenario.exogenous and not isinstance(getattr(plant, n, None), jax.Array):
             raise ValueError(
                 f"uncertainty_batch: '{n}' is neither a parameter of {type(plant).__name__} "
                 f"nor an exogenous schedule {sorted(scenario.exogenous)}"
             )
-        if not 0 <= r < 1:
+        r = ranges[n]
+        if isinstance(r, int | float | np.floating) and not isinstance(r, bool):
+            if not 0 <= r < 1:
+                raise ValueError(
+                    f"uncertainty_batch: relative range of '{n}' must be in [0, 1), got {r}"
+                )
+            bounds[n] = (1.0 - float(r), 1.0 + float(r))
+            continue
+        try:
+            lo, hi = (float(v) for v in r)
+        except (TypeError, ValueError):
             raise ValueError(
-                f"uncertainty_batch: relative range of '{n}' must be in [0, 1), got {r}"
+                f"uncertainty_batch: range of '{n}' must be a relative half-range (0.2) or "
+                f"[low, high], got {r!r}"
+            ) from None
+        v0 = _nominal_of(plant, scenario, n)
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise ValueError(f"uncertainty_batch: range of '{n}' needs low < high, got {r!r}")
+        if v0 == 0:
+            raise ValueError(
+                f"uncertainty_batch: '{n}' is 0 at nominal; give it an absolute range only "
+                "where the nominal value is nonzero"
             )
+        bounds[n] = tuple(sorted((lo / v0, hi / v0)))
     if mode == "corners":
-        combos = list(itertools.product(*[(-1.0, 1.0)] * len(names)))
-        factors = [{n: 1 + s * relative[n] for n, s in zip(names, c)} for c in combos]
+        combos = list(itertools.product(*[(0, 1)] * len(names)))
+        factors = [{n: bounds[n][c] for n, c in zip(names, combo)} for combo in combos]
     elif mode == "monte_carlo":
         if key is None:
             raise ValueError("uncertainty_batch: mode='monte_carlo' needs a PRNG key")
-        u = np.asarray(jax.random.uniform(key, (n_draws, len(names)), minval=-1.0, maxval=1.0))
-        factors = [{n: 1 + ui * relative[n] for n, ui in zip(names, row)} for row in u]
+        u = np.asarray(jax.random.uniform(key, (n_draws, len(names))))
+        factors = [
+            {n: bounds[n][0] + ui * (bounds[n][1] - bounds[n][0]) for n, ui in zip(names, row)}
+            for row in u
+        ]
     else:
         raise ValueError(
             f"uncertainty_batch: mode must be 'corners' or 'monte_carlo', got {mode!r}"
         )
     if include_nominal:
         factors = [dict.fromkeys(names, 1.0), *factors]
-    pairs = [_scaled(plant, scenario, f) for f in factors]
-    for p, s in pairs:
+    pairs = []
+    for f in factors:
+        p, s = _scaled(plant, scenario, f)
         s.check(p)
+        if s.initial is InitialCondition.STEADY_STATE:
+            s = dataclasses.replace(s, initial_state=None).resolved(p)
+        pairs.append((p, s))
     return stack([p for p, _ in pairs]), stack([s for _, s in pairs])
 
 
@@ -333,7 +414,9 @@ def nominal_values(plant: AbstractPlant, scenario: Scenario) -> dict[str, float]
     out.update({k: float(v) for k, v in w0.items()})
     if "load_power" in out and "load_resistance" not in out:
         # a constant-power load: the resistance that draws that power at the reference
-        out["load_resistance"] = out["reference"] ** 2 / out["load_power"]
+        # (with the parallel resistance where there is one)
+        g = out["load_power"] / out["reference"] ** 2 + 1.0 / out.get("parallel_resistance", np.inf)
+        out["load_resistance"] = 1.0 / g
     out["control_period"] = scenario.control_period
     return out
 
@@ -358,4 +441,5 @@ def truncated(scenario: Scenario, n_periods: int) -> Scenario:
         reference=cut(scenario.reference),
         exogenous={k: cut(v) for k, v in scenario.exogenous.items()},
         initial_state=scenario.initial_state,
+        initial=scenario.initial,
     )

@@ -19,7 +19,7 @@ from .controllers import AbstractController
 from .integrators import RK4, AbstractIntegrator
 from .metrics import Metrics, MetricsConfig, MetricState, SegmentTable, relative_error
 from .plants import AbstractPlant
-from .scenario import Scenario
+from .scenario import InitialCondition, Scenario
 
 
 class SimResult(eqx.Module):
@@ -39,7 +39,7 @@ def advance_checked(plant: AbstractPlant, integrator: AbstractIntegrator, x, u, 
     """:func:`advance`, also returning whether every integrator call succeeded."""
     ok = jnp.asarray(True)
     for h, v in plant.segments(u, dt):
-        x, ok_seg = integrator.integrate_checked(lambda s, v=v: plant.derivative(s, v, w), x, h)
+        x, ok_seg = plant.integrate_segment(integrator, x, v, h, w)
         x = plant.project(x)
         ok = ok & ok_seg
     return plant.latch(x, u), ok
@@ -59,9 +59,12 @@ def delay_split(plant: AbstractPlant, dt: float, computation_delay: bool) -> tup
 
 
 def initial_state(plant: AbstractPlant, scenario: Scenario) -> jax.Array:
+    """The plant state at t = 0 (see :class:`~gencontrol_jax.scenario.InitialCondition`)."""
     if scenario.initial_state is not None:
         return scenario.initial_state
-    _, w0 = scenario.signals(0)
+    r0, w0 = scenario.signals(0)
+    if scenario.initial is InitialCondition.STEADY_STATE:
+        return plant.equilibrium(r0, w0, scenario.control_period)[0]
     return plant.rest_state(w0)
 
 

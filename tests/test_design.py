@@ -56,7 +56,11 @@ def test_rule_policy_evolves_smc_to_adaptive(paper_run):
     bl = next(a for a in lineage if a.class_name == "SMCBoundaryLayer")
     assert "chattering" in bl.candidate.rationale
     assert res.history.attempts[0].diagnosis.has("chattering")
-    assert res.verification["switched"]["passed"]
+    # the verdict is every check: the switched (PWM) model, the reference solver and
+    # their agreement with the fast integrator passed too
+    assert res.verification["switched_model"]["passed"]
+    assert res.verification["reference_solver"]["passed"]
+    assert best.diagnosis.verdict.verified and best.diagnosis.verdict.passed
 
 
 def test_run_folder_records_everything_and_reloads(paper_run):

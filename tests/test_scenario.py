@@ -110,3 +110,82 @@ def test_uncertainty_corners_and_monte_carlo(paper, nominal):
         np.asarray(scs.exogenous["input_voltage"].values[:, 0]),
         rtol=1e-6,
     )
+
+
+def test_absolute_uncertainty_ranges(paper):
+    """V_in 40-70 V around 50 V (not centred) and L +-30 %: corners at the range ends."""
+    plant, sc = paper
+    plants, scs = gc.uncertainty_batch(plant, sc, {"inductance": 0.3, "input_voltage": (40, 70)})
+    vin = np.asarray(scs.exogenous["input_voltage"].values[:, 0])
+    np.testing.assert_allclose(vin, [50, 40, 70, 40, 70], rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(plants.inductance), [1e-3, 0.7e-3, 0.7e-3, 1.3e-3, 1.3e-3]
+    )
+    # a schedule is scaled as a whole: the load steps keep their ratio
+    _, scs = gc.uncertainty_batch(plant, sc, {"load_resistance": (25.0, 100.0)})
+    np.testing.assert_allclose(np.asarray(scs.exogenous["load_resistance"].values[1]), [25, 50, 25])
+    mc = gc.uncertainty_batch(
+        plant,
+        sc,
+        {"input_voltage": (40, 70)},
+        mode="monte_carlo",
+        n_draws=50,
+        key=jax.random.key(1),
+    )
+    draws = np.asarray(mc[1].exogenous["input_voltage"].values[1:, 0])
+    assert draws.min() >= 40 - 1e-4 and draws.max() <= 70 + 1e-4 and draws.std() > 5
+    with pytest.raises(ValueError, match="low < high"):
+        gc.uncertainty_batch(plant, sc, {"input_voltage": (60, 40)})
+    with pytest.raises(ValueError, match="relative half-range"):
+        gc.uncertainty_batch(plant, sc, {"input_voltage": "wide"})
+
+
+def test_each_member_starts_at_its_own_steady_state(paper):
+    """initial_state = "steady_state": each member starts where its own plant rests at the
+    reference (i_L = P / V_in with the member's V_in), so off-nominal members start on
+    their equilibrium, not on the nominal one."""
+    plant, _ = paper
+    sc = gc.Scenario.build(
+        t_end=0.05,
+        control_period=5e-5,
+        reference=100.0,
+        exogenous={"input_voltage": 50.0, "load_resistance": 50.0},
+        initial_state="steady_state",
+    )
+    plants, scs = gc.uncertainty_batch(plant, sc, {"input_voltage": (40, 62.5)})
+    x0 = np.asarray(scs.initial_state)
+    # ideal boost: v = 100 V, i_L = v^2 / (R V_in)
+    np.testing.assert_allclose(x0[:, 1], 100.0, rtol=1e-5)
+    np.testing.assert_allclose(x0[:, 0], [4.0, 5.0, 3.2], rtol=1e-4)
+    # a controller holding the ideal duty 1 - V_in / v stays put from there
+    from gencontrol_jax.controllers import OpenLoop, gain
+
+    for i, vin in enumerate((50.0, 40.0, 62.5)):
+        member = jax.tree.map(lambda a, i=i: a[i], (plants, scs))
+        res = gc.simulate(member[0], OpenLoop(duty=gain(1 - vin / 100)), member[1], record=True)
+        np.testing.assert_allclose(res.trajectory["output"], 100.0, rtol=1e-4)
+    with pytest.raises(ValueError, match="initial_state must be"):
+        gc.Scenario.build(
+            t_end=0.05,
+            control_period=5e-5,
+            reference=100.0,
+            exogenous={"input_voltage": 50.0, "load_resistance": 50.0},
+            initial_state="cold",
+        )
+
+
+def test_equilibrium_of_every_shipped_plant():
+    """The generic steady-state solver against each plant's hand formula."""
+    import glob
+
+    from gencontrol_jax.config import load_config
+
+    for path in sorted(glob.glob(str(gc.config.PAPER_CASE.parent / "*.toml"))):
+        cfg = load_config(path)
+        p, s = cfg.plant, cfg.scenario
+        r0, w0 = s.signals(0)
+        x, u = p.equilibrium(r0, w0, s.control_period)
+        resid = np.asarray(p.averaged_derivative(x, u, w0, s.control_period))
+        scale = np.maximum(np.abs(np.asarray(x)), 1.0) / s.control_period
+        assert np.all(np.abs(resid) < 1e-4 * scale), (path, resid)
+        assert float(p.output(x, w0)) == pytest.approx(float(r0), rel=1e-5), path

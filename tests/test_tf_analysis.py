@@ -289,3 +289,24 @@ def test_spec_rejects_bad_frequency_limits():
         gc.Spec(phase_margin=-5.0)
     with pytest.raises(ValueError, match="settling_time_min"):
         gc.Spec(settling_time=1.0, settling_time_min=2.0)
+
+
+def test_adaptation_state_pole_is_set_aside_not_called_unstable(paper, nominal):
+    """The adaptive SMC's switching-gain state multiplies sat(s / phi), which is 0 at the
+    operating point: its eigenvalue z = 1 is its own (the loop does not feed it back).
+    The linear analysis names it and judges the stability of the rest."""
+    from gencontrol_jax.analysis import analyse, linearise, operating_point
+    from gencontrol_jax.analysis.linear import _raw_matrix
+
+    plant, scenario = paper
+    ctrl = gc.get_template("adaptive_smc").default(nominal)
+    a = analyse(plant, ctrl, scenario)
+    assert a.stable
+    assert a.set_aside and all(s.startswith("controller state") for s in a.set_aside)
+    assert "integral or adaptation" in a.stability_text
+    # the raw closed-loop matrix does have the marginal eigenvalue the report used to flag
+    op = operating_point(plant, ctrl, scenario)
+    lin = linearise(plant, ctrl, op, scenario.control_period)
+    raw = np.asarray(_raw_matrix(jax.tree.map(lambda v: np.asarray(v, np.float64), lin)))
+    assert np.max(np.abs(np.linalg.eigvals(raw))) == pytest.approx(1.0, abs=1e-6)
+    assert float(gc.analysis.loop_figures(lin).spectral_radius) < 1.0

@@ -142,6 +142,57 @@ def test_constant_power_load_steady_state_by_hand(cls):
     assert float(r_eq) == pytest.approx(50.0)
 
 
+def test_constant_power_load_with_a_parallel_resistance():
+    """100 W constant power beside a 200 ohm resistance at 100 V: 1.5 A out, so an ideal
+    boost from 50 V draws i_L = 150 W / 50 V = 3 A; R_eq = 1 / (P / v^2 + 1 / R_p)."""
+    plant = BoostCPLAveraged(
+        inductance=1e-3, capacitance=1100e-6, switching_frequency=20e3, parallel_resistance=200.0
+    )
+    w = {"input_voltage": jnp.asarray(50.0), "load_power": jnp.asarray(100.0)}
+    r_eq = plant._resistive(jnp.array([3.0, 100.0]), w)["load_resistance"]
+    assert float(r_eq) == pytest.approx(1 / (100 / 100**2 + 1 / 200))
+    x, d = plant.equilibrium(100.0, w, 5e-5)
+    assert float(x[0]) == pytest.approx(3.0, rel=1e-4)
+    assert float(d) == pytest.approx(0.5, rel=1e-4)
+    table = dict(inductance=1e-3, capacitance=1100e-6, switching_frequency=20e3)
+    cfg = build_config({"plant": {"type": "boost_cpl", "parallel_resistance": 200.0, **table}})
+    assert float(cfg.plant.parallel_resistance) == 200.0
+    assert gc.nominal_values(cfg.plant, cfg.scenario)["load_resistance"] == pytest.approx(
+        1 / (100 / 100**2 + 1 / 200)
+    )
+
+
+def test_dcm_averaged_model_against_the_switched_model():
+    """Light load (DCM) open loop at D = 0.3: the reduced-order averaged DCM model and the
+    switched model (diode turn-off located inside the off-interval) reach the
+    hand-computed conversion ratio M = (1 + sqrt(1 + 4 D^2 / K)) / 2, K = 2 L / (R T):
+    83.63 V at 500 ohm and 104.06 V after a step to 1000 ohm, and agree sample by
+    sample through the load step."""
+    avg = gc.BoostAveraged(inductance=1e-3, capacitance=100e-6, switching_frequency=20e3)
+    sc = Scenario.build(
+        t_end=0.6,
+        control_period=5e-5,
+        reference=100.0,
+        exogenous={"input_voltage": 50.0, "load_resistance": [(0.0, 500.0), (0.3, 1000.0)]},
+    )
+    ctrl = ConstantInput(u=gain(0.3))
+    ya = np.asarray(gc.simulate(avg, ctrl, sc, record=True).trajectory["output"])
+    ys = np.asarray(
+        gc.simulate(
+            avg.switched(), ctrl, sc, record=True, integrator=gc.RK4(substeps=2)
+        ).trajectory["output"]
+    )
+    for r, k in ((500.0, 5999), (1000.0, 11999)):
+        m = (1 + np.sqrt(1 + 4 * 0.09 * r * 50e-6 / 2e-3)) / 2
+        assert ya[k] == pytest.approx(50 * m, rel=1e-3), r
+        assert ys[k] == pytest.approx(50 * m, rel=1e-3), r
+    assert 50 * (1 + np.sqrt(1 + 4 * 0.09 * 500 * 50e-6 / 2e-3)) / 2 == pytest.approx(
+        83.63, abs=0.01
+    )
+    # through the start-up tail and the load step: the two models agree to 0.1 %
+    assert np.max(np.abs(ya[1000:] - ys[1000:]) / ya[1000:]) < 1e-3
+
+
 def test_constant_power_load_without_damping_is_unstable_open_loop():
     plant = BoostCPLAveraged(inductance=1e-3, capacitance=1100e-6, switching_frequency=20e3)
     traj, _ = _run(

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._linalg import solve_small
 from ..controllers import AbstractController
 from ..integrators import RK4, AbstractIntegrator
 from ..plants import AbstractPlant
@@ -77,44 +78,35 @@ class LinearLoop(eqx.Module):
 
     def closed_loop_matrix(self, xp=jnp):
         """Closed-loop state matrix over ``[x, u[k-1..k-p], s]`` (``p`` buffered inputs)."""
+        a = _raw_matrix(self, xp)
+        # A state whose row or column is a unit vector has an eigenvalue 1 of its own
+        # (the matrix is block-triangular in it), which would read as a marginal pole:
+        # - row = e_j (s+ = s): it only holds a constant (an initial value, a flag);
+        # - column = e_j: an integral or adaptation state that is driven but that the
+        #   loop does not feed back at this operating point (an adaptive switching
+        #   gain multiplying sat(s / phi) at s = 0).
+        # Neither is part of the loop's dynamics, so they are moved to z = 0 and the
+        # stability of the rest is what the figures report (:meth:`decoupled_states`).
+        eye = xp.eye(a.shape[0])
+        decoupled = self._decoupled(a, xp)
+        return xp.where(decoupled[:, None] & (eye > 0), 0.0, a)
+
+    def _decoupled(self, a, xp):
+        eye = xp.eye(a.shape[0])
+        off = xp.abs(a - eye)
+        tol = 1e-7 * (1.0 + xp.max(xp.abs(a)))
+        return xp.all(off < 1e-7, axis=1) | xp.all(off < tol, axis=0)
+
+    def decoupled_states(self) -> list[int]:
+        """Indices (in ``[x, u-buffer, controller state]``) of the states with a pole at
+        z = 1 of their own that :meth:`closed_loop_matrix` sets aside (host, numpy)."""
         n, ns = self.phi.shape[0], self.a_s.shape[0]
         p = self.m + (1 if self.fractional else 0)
-        size = n + p + ns
-        # the fresh command u[k] = c_s s + d_s cm x
-        u_row = xp.concatenate([self.d_s @ self.cm, xp.zeros(p), self.c_s])
-        rows = []
-        # plant rows: the applied pieces are u[k-m] (and u[k-m-1]) from (u[k], buffer)
-        plant = xp.concatenate([self.phi, xp.zeros((n, p + ns))], axis=1)
-
-        def piece(j, g):  # contribution of u[k-j] with input vector g
-            if j == 0:
-                return g[:, None] * u_row[None, :]
-            col = xp.zeros((n, size))
-            sel = xp.zeros(size)
-            sel = _set(xp, sel, n + j - 1, 1.0)
-            return col + g[:, None] * sel[None, :]
-
-        plant = plant + piece(self.m, self.g_now)
-        if self.fractional:
-            plant = plant + piece(self.m + 1, self.g_prev)
-        rows.append(plant)
-        if p:
-            shift = [u_row[None, :]]
-            for j in range(1, p):
-                e = _set(xp, xp.zeros(size), n + j - 1, 1.0)
-                shift.append(e[None, :])
-            rows.append(xp.concatenate(shift, axis=0))
-        if ns:
-            ctrl = xp.concatenate([self.b_s @ self.cm, xp.zeros((ns, p)), self.a_s], axis=1)
-            rows.append(ctrl)
-        a = xp.concatenate(rows, axis=0)
-        # a state that only holds a constant (row = unit vector, s+ = s: an initial
-        # value, a flag) is neither driven nor part of the loop; its eigenvalue 1 would
-        # read as a marginal pole, so it is moved to z = 0 (block-triangular: the other
-        # eigenvalues are unchanged)
-        eye = xp.eye(size)
-        const = xp.all(xp.abs(a - eye) < 1e-7, axis=1)
-        return xp.where(const[:, None] & (eye > 0), 0.0, a)
+        if not (n + p + ns):
+            return []
+        raw = jax.tree.map(lambda v: np.asarray(v, np.float64), self)
+        a = _raw_matrix(raw)
+        return [int(i) for i in np.flatnonzero(self._decoupled(a, np))]
 
     def response(self, w, xp=jnp):
         """``(L, T_ry)`` at frequencies ``w`` (rad/s): loop gain and reference-to-output."""
@@ -141,31 +133,39 @@ class LinearLoop(eqx.Module):
         return loop, t_ry
 
 
-def solve_small(a, b):
-    """``a^-1 b`` for stacks of small systems, by Gauss-Jordan elimination with partial
-    pivoting written in plain ``jnp`` ops (``a``: ``(..., n, n)``, ``b``: ``(..., n, k)``).
+def _raw_matrix(self, xp=np):
+    """The closed-loop matrix of a :class:`LinearLoop` as linearised (no state set aside)."""
+    n, ns = self.phi.shape[0], self.a_s.shape[0]
+    p = self.m + (1 if self.fractional else 0)
+    size = n + p + ns
+    # the fresh command u[k] = c_s s + d_s cm x
+    u_row = xp.concatenate([self.d_s @ self.cm, xp.zeros(p), self.c_s])
+    rows = []
+    # plant rows: the applied pieces are u[k-m] (and u[k-m-1]) from (u[k], buffer)
+    plant = xp.concatenate([self.phi, xp.zeros((n, p + ns))], axis=1)
 
-    The hot path uses it instead of ``jnp.linalg.solve``: with the swarm sharded over
-    several CPU devices, the LAPACK custom call inside ``shard_map`` deadlocked
-    (measured on this project's 2-device CPU set-up); for ``n <= 12`` it is as fast.
-    """
-    n = a.shape[-1]
-    m = jnp.concatenate([a, b.astype(a.dtype)], axis=-1)
-    rows = jnp.arange(n)
-    for j in range(n):
-        p = jnp.argmax(jnp.abs(m[..., j:, j]), axis=-1) + j
-        row_p = jnp.take_along_axis(m, p[..., None, None], axis=-2)[..., 0, :]
-        row_j = m[..., j, :]
-        is_j = (rows == j)[:, None]
-        is_p = (rows == p[..., None])[..., None]
-        m = jnp.where(is_j, row_p[..., None, :], jnp.where(is_p, row_j[..., None, :], m))
-        pivot = m[..., j, j]
-        pivot = jnp.where(pivot == 0, jnp.asarray(1e-30, m.dtype), pivot)
-        row = m[..., j, :] / pivot[..., None]
-        factor = jnp.where(rows == j, 0.0, m[..., :, j])
-        m = m - factor[..., :, None] * row[..., None, :]
-        m = jnp.where(is_j, row[..., None, :], m)
-    return m[..., n:]
+    def piece(j, g):  # contribution of u[k-j] with input vector g
+        if j == 0:
+            return g[:, None] * u_row[None, :]
+        col = xp.zeros((n, size))
+        sel = xp.zeros(size)
+        sel = _set(xp, sel, n + j - 1, 1.0)
+        return col + g[:, None] * sel[None, :]
+
+    plant = plant + piece(self.m, self.g_now)
+    if self.fractional:
+        plant = plant + piece(self.m + 1, self.g_prev)
+    rows.append(plant)
+    if p:
+        shift = [u_row[None, :]]
+        for j in range(1, p):
+            e = _set(xp, xp.zeros(size), n + j - 1, 1.0)
+            shift.append(e[None, :])
+        rows.append(xp.concatenate(shift, axis=0))
+    if ns:
+        ctrl = xp.concatenate([self.b_s @ self.cm, xp.zeros((ns, p)), self.a_s], axis=1)
+        rows.append(ctrl)
+    return xp.concatenate(rows, axis=0)
 
 
 def _solve(xp, a, b):
@@ -404,6 +404,20 @@ class LoopAnalysis:
     closed_loop: np.ndarray = field(repr=False)
     operating_point: dict = field(default_factory=dict)
     measurement_names: tuple[str, ...] = ()
+    set_aside: tuple[str, ...] = ()  # states with a pole at z = 1 outside the loop
+
+    @property
+    def stability_text(self) -> str:
+        """``"yes"`` / ``"NO"``, with the poles set aside named."""
+        text = "yes" if self.stable else "NO"
+        if self.set_aside:
+            text += (
+                f" (apart from {len(self.set_aside)} pole(s) at z = 1 of "
+                + ", ".join(self.set_aside)
+                + ": integral or adaptation states the loop does not feed back at this "
+                "operating point, or held constants)"
+            )
+        return text
 
     @property
     def max_pole_real(self) -> float:
@@ -474,7 +488,20 @@ def analyse(
     i_pm = int(np.argmin(np.abs(pm))) if pm.size else None
     i_gm = int(np.argmin(np.abs(gm))) if gm.size else None
     a_cl = np.asarray(lin64.closed_loop_matrix(xp=np))
+    aside = lin64.decoupled_states()
+    keep = np.setdiff1d(np.arange(a_cl.shape[0]), aside)
+    a_cl = a_cl[np.ix_(keep, keep)]
     poles_z = np.linalg.eigvals(a_cl) if a_cl.size else np.zeros(0, complex)
+    n_x, n_s = lin64.phi.shape[0], lin64.a_s.shape[0]
+    n_u = a_cl.shape[0] + len(aside) - n_x - n_s
+    names = [
+        f"plant state {i}"
+        if i < n_x
+        else f"input buffer {i - n_x}"
+        if i < n_x + n_u
+        else f"controller state {i - n_x - n_u}"
+        for i in aside
+    ]
     zero = np.abs(poles_z) == 0  # delay-buffer and dead-beat poles: s = -inf
     poles_s = np.full(poles_z.shape, -np.inf + 0j)
     poles_s[~zero] = np.log(poles_z[~zero].astype(complex)) / lin.dt
@@ -500,6 +527,7 @@ def analyse(
             "reference": float(op.reference),
         },
         measurement_names=lin.measurement_names,
+        set_aside=tuple(names),
     )
 
 

@@ -6,6 +6,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Measurement = dict[str, jax.Array]
 Exogenous = dict[str, jax.Array]
@@ -67,6 +68,12 @@ class AbstractPlant(eqx.Module):
     def describe(self) -> str:
         """A short human-readable description with parameter values (for reports/prompts)."""
 
+    def integrate_segment(self, integrator, x: jax.Array, v, h, w: Exogenous):
+        """``(state, ok)`` after one segment of duration ``h`` at segment input ``v``
+        (the integrator on :meth:`derivative`; a plant with an event inside a segment,
+        such as a diode turning off, overrides it)."""
+        return integrator.integrate_checked(lambda s: self.derivative(s, v, w), x, h)
+
     def project(self, x: jax.Array) -> jax.Array:
         """Map a state back onto its physical domain after a step (identity by default)."""
         return x
@@ -91,9 +98,81 @@ class AbstractPlant(eqx.Module):
         """Extra scalars a controller template may scale its gains with (optional)."""
         return {}
 
+    def averaged_derivative(self, x: jax.Array, u: jax.Array, w: Exogenous, dt) -> jax.Array:
+        """The period-averaged vector field at held input ``u``: the segments'
+        derivatives weighted by their share of the period (state-space averaging; the
+        derivative itself for a one-segment model)."""
+        total = 0.0
+        for h, v in self.segments(u, dt):
+            total = total + (h / dt) * self.derivative(x, v, w)
+        return total
+
+    def equilibrium(self, reference, w: Exogenous, dt, *, iterations: int = 60):
+        """``(x, u)``: the state and held input at which the output rests at
+        ``reference`` under signals ``w`` (jittable, so it vmaps over a batch).
+
+        Solves ``averaged_derivative(x, u) = 0`` and ``y(x) = reference`` for ``x`` and
+        ``u`` by Levenberg-Marquardt from the rest state and mid-range input; a switched
+        model gets the equilibrium of its period average (its sampled state differs
+        from it by the ripple). Plants override it with a closed form where one exists.
+        """
+        from .._linalg import solve_small
+
+        f = jnp.result_type(float)
+        x0 = jnp.asarray(self.rest_state(w), f)
+        lo, hi = self.input_bounds()
+        u0 = jnp.asarray(0.5 * (lo + hi) if np.isfinite(lo + hi) else 0.0, f)
+        ref = jnp.asarray(reference, f)
+        n = x0.shape[-1]
+
+        def residual(z):
+            x, u = z[:n], z[n]
+            dx = self.averaged_derivative(self.project(x), u, w, dt)
+            return jnp.concatenate([dx, jnp.reshape(self.output(x, w) - ref, (1,))])
+
+        def step(z, _):
+            r = residual(z)
+            jac = jax.jacfwd(residual)(z)
+            jac = jnp.where(jnp.isfinite(jac), jac, 0.0)  # e.g. |v| at v = 0
+            jtj = jac.T @ jac
+            damp = 1e-9 * jnp.diag(jnp.diag(jtj)) + 1e-30 * jnp.eye(n + 1, dtype=f)
+            dz = solve_small(jtj + damp, (jac.T @ r)[:, None])[:, 0]
+            z_new = z - dz
+            return jnp.where(jnp.all(jnp.isfinite(z_new)), z_new, z), None
+
+        z, _ = jax.lax.scan(step, jnp.concatenate([x0, u0[None]]), None, length=iterations)
+        return self.latch(self.project(z[:n]), z[n]), z[n]
+
     def output(self, x: jax.Array, w: Exogenous) -> jax.Array:
         """The controlled output ``y`` (defaults to ``measure(x, w)["y"]``)."""
         return self.measure(x, w)["y"]
+
+
+class DiodeTurnOff:
+    """Mixin for switched converters whose inductor current (state 0) flows through a
+    diode while the switch is open (segment input ``v = 0``): when the current reaches
+    zero inside the off-interval the diode turns off and the current stays at zero
+    (discontinuous conduction). A fixed step across that kink is only first-order
+    accurate (a 2-substep RK4 overestimated a DCM boost's output by 3 % at 500 ohm and
+    the load step after it by 15 %), so the off-interval is split at the zero crossing
+    (estimated from the current's slope at the start of the interval): the integrator
+    runs to the crossing, the current is set to zero, and it runs again for the rest.
+    """
+
+    def integrate_segment(self, integrator, x, v, h, w):
+        def f(s):
+            return self.derivative(s, v, w)
+
+        full, ok = integrator.integrate_checked(f, x, h)
+        i0, slope = x[0], f(x)[0]
+        crosses = (v < 0.5) & (i0 > 0.0) & (slope < 0.0) & (full[0] <= 0.0)
+        t_zero = jnp.clip(i0 / jnp.maximum(-slope, 1e-30), 0.0, h)
+        t_zero = jnp.where(crosses, t_zero, 0.0)
+        x_zero, ok1 = integrator.integrate_checked(f, x, t_zero)
+        x_zero = x_zero.at[0].set(0.0)
+        x_idle, ok2 = integrator.integrate_checked(f, x_zero, h - t_zero)
+        x_idle = x_idle.at[0].set(0.0)
+        return jnp.where(crosses, x_idle, full), jnp.where(crosses, ok1 & ok2, ok)
 
 
 def array_field(**kwargs):

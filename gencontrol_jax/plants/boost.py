@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validation import check_converter, concrete
-from ._base import AbstractPlant, Exogenous, Measurement, array_field
+from ._base import AbstractPlant, DiodeTurnOff, Exogenous, Measurement, array_field
 
 _EPS = 1e-9
 
@@ -220,7 +220,7 @@ class BoostAveraged(AbstractBoost):
         return BoostSwitched(**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
 
 
-class BoostSwitched(AbstractBoost):
+class BoostSwitched(DiodeTurnOff, AbstractBoost):
     """Boost converter with its switch: PWM at ``switching_frequency``, exact edges.
 
     Each control period (one switching period, trailing-edge PWM synchronised to
@@ -234,7 +234,7 @@ class BoostSwitched(AbstractBoost):
         q = v  # switch state: 1 closed, 0 open
         i_l, v_c = x[0], x[1]
         v_in = w["input_voltage"]
-        i_diode = (1.0 - q) * i_l
+        i_diode = (1.0 - q) * jnp.maximum(i_l, 0.0)  # RK4 stages may step past zero
         v_o = self._output_voltage(v_c, i_diode, w)
         v_on = v_in - i_l * (self.inductor_resistance + self.switch_resistance)
         v_off = v_in - i_l * self.inductor_resistance - self.diode_drop - v_o
@@ -255,15 +255,21 @@ class _ConstantPowerLoad:
     its incremental resistance ``dv/di = -v^2 / P`` is negative, which destabilises a
     plain voltage loop. Below the under-voltage lock-out ``v_uvlo`` (default half the
     input voltage) it draws ``P (v / v_uvlo)^2`` (resistive), so start-up from the
-    rest state is well defined. The physics is the boost's with the load resistance
-    replaced by the equivalent ``R_eq(v) = max(v, v_uvlo)^2 / P`` at each instant.
+    rest state is well defined. An optional resistance ``parallel_resistance`` (ohm,
+    default none) draws ``v^2 / R_p`` beside it (a bleeder, a resistive auxiliary
+    load). The physics is the boost's with the load resistance replaced by the
+    equivalent ``R_eq(v) = 1 / (P / max(v, v_uvlo)^2 + 1 / R_p)`` at each instant.
     """
 
     exogenous_names: ClassVar[tuple[str, ...]] = ("input_voltage", "load_power")
 
+    def _equivalent_resistance(self, v, p):
+        g = jnp.maximum(p, _EPS) / (v * v) + 1.0 / self.parallel_resistance
+        return 1.0 / g
+
     def _resistive(self, x, w):
         v = jnp.maximum(x[1], self.uvlo_fraction * w["input_voltage"])
-        r_eq = v * v / jnp.maximum(w["load_power"], _EPS)
+        r_eq = self._equivalent_resistance(v, w["load_power"])
         return {"input_voltage": w["input_voltage"], "load_resistance": r_eq}
 
     def derivative(self, x, v, w):
@@ -278,7 +284,10 @@ class _ConstantPowerLoad:
             return
         if np.any(p <= 0):
             raise ValueError(f"{type(self).__name__}: load_power must be > 0 W, got {np.min(p):g}")
-        r_eq = np.asarray(ref) ** 2 / p
+        r_p = float(np.min(concrete(self.parallel_resistance)))
+        if not r_p > 0:
+            raise ValueError(f"{type(self).__name__}: parallel_resistance must be > 0 ohm")
+        r_eq = 1.0 / (p / np.asarray(ref) ** 2 + 1.0 / r_p)
         super().check_operating_point(reference, {**w, "load_resistance": r_eq})
 
     def describe(self) -> str:
@@ -289,6 +298,7 @@ class BoostCPLAveraged(_ConstantPowerLoad, BoostAveraged):
     """Averaged boost converter feeding a constant-power load (load given in W)."""
 
     uvlo_fraction: float = eqx.field(static=True, default=0.5)
+    parallel_resistance: jax.Array = array_field(default=np.inf)
 
     def switched(self) -> "BoostCPLSwitched":
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -299,3 +309,4 @@ class BoostCPLSwitched(_ConstantPowerLoad, BoostSwitched):
     """Switched (PWM) boost converter feeding a constant-power load (load given in W)."""
 
     uvlo_fraction: float = eqx.field(static=True, default=0.5)
+    parallel_resistance: jax.Array = array_field(default=np.inf)

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validation import check_converter, concrete
-from ._base import AbstractPlant, Exogenous, Measurement, array_field
+from ._base import AbstractPlant, DiodeTurnOff, Exogenous, Measurement, array_field
 
 _EPS = 1e-9
 
@@ -130,7 +130,7 @@ class BuckBoostAveraged(AbstractBuckBoost):
         return BuckBoostSwitched(**fields)
 
 
-class BuckBoostSwitched(AbstractBuckBoost):
+class BuckBoostSwitched(DiodeTurnOff, AbstractBuckBoost):
     """Inverting buck-boost with its switch: on for ``d T``, off for ``(1 - d) T``."""
 
     def derivative(self, x, v, w):

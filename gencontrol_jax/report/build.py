@@ -145,7 +145,7 @@ def _linear(problem, controller):
         ["sensitivity peak Ms", f"{a.sensitivity_peak:.3f}"],
         ["closed-loop bandwidth (-3 dB)", f"{a.bandwidth:.4g} rad/s"],
         ["slowest pole (continuous equivalent)", f"Re s = {a.max_pole_real:.4g} 1/s"],
-        ["linearised loop stable", "yes" if a.stable else "NO"],
+        ["linearised loop stable", a.stability_text],
         ["measurements in the loop", ", ".join(a.measurement_names)],
     ]
     return _png(fig), rows, None

@@ -48,7 +48,7 @@ class Problem(eqx.Module):
         """
         if batch_size_of(scenario) == 0:
             scenario.check(plant)
-            plant, scenario = stack([plant]), stack([scenario])
+            plant, scenario = stack([plant]), stack([scenario.resolved(plant)])
         objective = objective if objective is not None else Objective()
         return cls(
             plants=plant,
