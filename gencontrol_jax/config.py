@@ -41,6 +41,9 @@ DESIGN_KEYS = {
     "wall_time": float,
     "polish_steps": int,
     "sandbox_timeout": float,
+    "verify": bool,
+    "precision": str,
+    "agreement_tolerance": float,
 }
 LLM_KEYS = {
     "model": str,

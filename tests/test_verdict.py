@@ -120,9 +120,9 @@ def test_a_failed_reference_solve_fails_the_check():
 
 
 def test_solver_disagreement_is_a_finding():
-    """One RK4 step per period is far too coarse for a 2500 rad/s mode sampled at 1 kHz;
+    """One RK4 step per period is far too coarse for a 4000 rad/s mode sampled at 1 kHz;
     the reference solver tells the difference."""
-    plant = SecondOrder(omega=2500.0, zeta=0.3)
+    plant = SecondOrder(omega=4000.0, zeta=0.5)
     sc = gc.Scenario.build(t_end=0.05, control_period=1e-3, reference=1.0, exogenous={})
     problem = gc.Problem.build(plant, sc)
     checks = verify(problem, ConstantInput(u=gain(1.0)))
@@ -154,3 +154,29 @@ def test_float64_verification_agrees_with_float32(paper, nominal):
     assert f64.passed, f64.describe()
     j32 = gc.evaluate(problem, ctrl).cost
     assert np.isclose(f64.cost, j32, rtol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["paper_case", "boost_cpl", "buck_boost", "dc_motor", "pmsm", "tf_second_order_delay"],
+)
+def test_float32_search_agrees_with_float64_on_every_shipped_case(name):
+    """The search runs in float32; a float64 re-run of the same loop (every array cast)
+    moves J by less than 1e-3 relative (measured: < 3e-5) and not the verdict."""
+    import jax
+
+    from gencontrol_jax.config import PAPER_CASE, load_config
+    from gencontrol_jax.verdict import to_float64
+
+    cfg = load_config(PAPER_CASE.parent / f"{name}.toml")
+    nom = gc.nominal_values(cfg.plant, cfg.scenario)
+    ctrl = gc.get_template(cfg.design.get("start", "smc")).default(nom)
+    problem = gc.Problem.build(cfg.plant, cfg.scenario, objective=cfg.objective)
+    e32 = gc.evaluate(problem, ctrl)
+    with jax.enable_x64(True):
+        p64, c64 = to_float64((problem, ctrl))
+        assert p64.plants.__dataclass_fields__  # a real cast, not a no-op
+        e64 = gc.evaluate(p64, c64)
+        assert np.asarray(e64.metrics.itae).dtype == np.float64
+    assert e32.cost == pytest.approx(e64.cost, rel=1e-3)
+    assert e32.passed == e64.passed

@@ -110,8 +110,10 @@ def context_of(nominal_problem: Problem, nominal: dict, objective: Objective) ->
     )
     spec = objective.spec
     spec_text = "; ".join(spec.describe(r.key) for r in spec.limits()) + (
-        "; robust over the uncertainty batch; J = weighted sum of overshoot, undershoot, "
-        "steady-state error, settling time, ITAE and chattering (lower is better)"
+        "; robust over the uncertainty batch; verified on every finalist check (switched "
+        "model, reference solver); J = sum of weighted terms, each limited quantity as "
+        "value / limit (1.0 at its bound), plus settling, ITAE, chattering and a penalty "
+        "on every violated limit (lower is better)"
     )
     return DesignContext(
         plant_description=plant.describe(),
