@@ -546,9 +546,7 @@ def metrics_from_trajectory(trajectory: dict, scenario, config: MetricsConfig = 
         saturation_time=float(np.sum((u_cmd < lo) | (u_cmd > hi)) * dt),
         peak_current=float(np.max(np.abs(cur))),
         diverged=bool(
-            np.any(~finite)
-            or np.any(np.abs(e) > config.divergence)
-            or not np.all(state_ok)
+            np.any(~finite) or np.any(np.abs(e) > config.divergence) or not np.all(state_ok)
         ),
         solver_failures=0,
         segment_kinds=table.kinds,

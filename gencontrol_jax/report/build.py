@@ -22,16 +22,18 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ..search.history import Attempt, rank
-from ..search.sandbox import load_controller_class
 from ..search.store import RunStore
-from ..tuning import evaluate
-from ..tuning.space import ParameterSpace
+from ..search.worker import WorkerPool
 
 
-def _controller(attempt: Attempt, nominal: dict):
-    cls = load_controller_class(attempt.candidate.source)
-    template = cls.default(nominal)
-    return ParameterSpace.of(template).decode(np.asarray(attempt.unit_point, float), template)
+def _spec(attempt: Attempt) -> dict:
+    """How a worker rebuilds an attempt's controller: its source and tuned point."""
+    return {"source": attempt.candidate.source, "unit_point": list(attempt.unit_point)}
+
+
+def _array(b64: str) -> np.ndarray:
+    """A numpy array a worker sent (``.npy`` bytes, never a pickle)."""
+    return np.load(io.BytesIO(base64.b64decode(b64)), allow_pickle=False)
 
 
 def _png(fig) -> bytes:
@@ -82,16 +84,15 @@ def _labels(plant) -> tuple[str, str, str]:
     return out, getattr(plant, "current_label", "current"), inp
 
 
-def _waveforms(problem, controllers: dict) -> bytes:
+def _waveforms(plant, waveforms: dict) -> bytes:
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    for (label, ctrl), color in zip(controllers.items(), ("C3", "C0")):
-        traj = evaluate(problem, ctrl, record=True).trajectory
-        t = traj["time"][0]
-        axes[0].plot(t, traj["output"][0], color=color, lw=1, label=label)
-        axes[1].plot(t, traj["current"][0], color=color, lw=1, label=label)
-        axes[2].plot(t, traj["input"][0], color=color, lw=0.6, label=label)
-    axes[0].plot(t, traj["reference"][0], "k--", lw=0.8, label="reference")
-    for ax, label in zip(axes, _labels(problem.plants)):
+    for (label, w), color in zip(waveforms.items(), ("C3", "C0")):
+        t = _array(w["time"])
+        axes[0].plot(t, _array(w["output"]), color=color, lw=1, label=label)
+        axes[1].plot(t, _array(w["current"]), color=color, lw=1, label=label)
+        axes[2].plot(t, _array(w["input"]), color=color, lw=0.6, label=label)
+    axes[0].plot(t, _array(w["reference"]), "k--", lw=0.8, label="reference")
+    for ax, label in zip(axes, _labels(plant)):
         ax.set_ylabel(label)
     axes[2].set_xlabel("time (s)")
     for ax in axes:
@@ -101,9 +102,8 @@ def _waveforms(problem, controllers: dict) -> bytes:
     return _png(fig)
 
 
-def _envelope(problem, ctrl) -> bytes:
-    traj = evaluate(problem, ctrl, record=True).trajectory
-    t, y = traj["time"][0], traj["output"]
+def _envelope(plant, env: dict, reference) -> bytes:
+    t, y = _array(env["time"]), _array(env["output"])
     fig, ax = plt.subplots(figsize=(8, 3.4))
     ax.fill_between(
         t,
@@ -114,24 +114,43 @@ def _envelope(problem, ctrl) -> bytes:
         label=f"envelope over {y.shape[0]} batch members",
     )
     ax.plot(t, y[0], color="C0", lw=1, label="nominal")
-    ax.plot(t, traj["reference"][0], "k--", lw=0.8, label="reference")
+    ax.plot(t, reference, "k--", lw=0.8, label="reference")
     ax.set_xlabel("time (s)")
-    ax.set_ylabel(_labels(problem.plants)[0])
+    ax.set_ylabel(_labels(plant)[0])
     ax.set_title("Final controller over the uncertainty batch")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     return _png(fig)
 
 
-def _linear(problem, controller):
-    """Bode + Nyquist PNG and the figures of the final loop, or a one-line reason."""
-    from ..analysis import analyse, plot_bode, plot_nyquist
+def _linear(data: dict | None):
+    """Bode + Nyquist PNG and the figures of the final loop (computed in a worker), or a
+    one-line reason."""
+    from ..analysis import plot_bode, plot_nyquist
+    from ..analysis.linear import LoopAnalysis
 
-    plant, scenario = problem.member(0)
-    try:
-        a = analyse(plant, controller, scenario, integrator=problem.integrator, delay=problem.delay)
-    except Exception as e:  # a structure the linearisation cannot handle
-        return None, None, f"linear analysis unavailable: {type(e).__name__}: {e}"
+    if not data or "error" in data:
+        return None, None, (data or {}).get("error", "linear analysis unavailable")
+    loop = _array(data["loop_gain"])
+    closed = _array(data["closed_loop"])
+    poles = np.array([complex(re, im) for re, im in data["poles_z"]])
+    a = LoopAnalysis(
+        dt=data["dt"],
+        poles_z=poles,
+        poles_s=np.log(poles.astype(complex) + 0j) / data["dt"] if poles.size else poles,
+        stable=bool(data["stable"]),
+        phase_margin=data["phase_margin"],
+        gain_margin_db=data["gain_margin_db"],
+        gain_crossover=data["gain_crossover"],
+        phase_crossover=data["phase_crossover"],
+        sensitivity_peak=data["sensitivity_peak"],
+        bandwidth=data["bandwidth"],
+        frequencies=_array(data["frequencies"]),
+        loop_gain=loop[0] + 1j * loop[1],
+        closed_loop=closed[0] + 1j * closed[1],
+        measurement_names=tuple(data["measurement_names"]),
+        set_aside=tuple(data["set_aside"]),
+    )
     fig = plt.figure(figsize=(11, 4.2))
     ax_mag = fig.add_subplot(2, 2, 1)
     ax_ph = fig.add_subplot(2, 2, 3, sharex=ax_mag)
@@ -144,7 +163,7 @@ def _linear(problem, controller):
         ["gain margin", f"{a.gain_margin_db:.2f} dB at {a.phase_crossover:.4g} rad/s"],
         ["sensitivity peak Ms", f"{a.sensitivity_peak:.3f}"],
         ["closed-loop bandwidth (-3 dB)", f"{a.bandwidth:.4g} rad/s"],
-        ["slowest pole (continuous equivalent)", f"Re s = {a.max_pole_real:.4g} 1/s"],
+        ["slowest pole (continuous equivalent)", f"Re s = {data['max_pole_real']:.4g} 1/s"],
         ["linearised loop stable", a.stability_text],
         ["measurements in the loop", ", ".join(a.measurement_names)],
     ]
@@ -251,7 +270,7 @@ def build_report(run_dir: Path | str) -> dict:
     if not any(a.ok for a in attempts):
         raise ValueError(f"{run_dir}: no tuned attempt to report on yet")
     problems = store.problem()
-    nominal_problem, batch_problem = problems["nominal"], problems["batch"]
+    nominal_problem = problems["nominal"]
     nominal = config["nominal"]
     best = min((a for a in attempts if a.ok), key=rank)
     first = next(a for a in attempts if a.ok)
@@ -260,21 +279,35 @@ def build_report(run_dir: Path | str) -> dict:
     out = Path(run_dir) / "report"
     out.mkdir(exist_ok=True)
     images = {"convergence.png": _convergence(attempts)}
-    final_ctrl = _controller(best, nominal)
-    images["waveforms.png"] = _waveforms(
-        nominal_problem,
-        {
-            f"initial: {first.class_name}": _controller(first, nominal),
-            f"final: {best.class_name}": final_ctrl,
-        },
+    # the candidates' code runs in a worker; this process only plots the numbers
+    pool = WorkerPool(
+        {"problems": problems, "nominal": nominal}, cache_dir=Path(run_dir) / "xla_cache"
     )
-    if batch_problem is not None:
-        images["envelope.png"] = _envelope(batch_problem, final_ctrl)
-    loop_png, loop_rows, loop_note = _linear(nominal_problem, final_ctrl)
+    try:
+        data = pool.run(
+            {
+                "task": "report",
+                "controllers": [
+                    (f"initial: {first.class_name}", _spec(first)),
+                    (f"final: {best.class_name}", _spec(best)),
+                ],
+            }
+        )
+    finally:
+        pool.close()
+    if not data.get("ok"):
+        raise ValueError(f"{run_dir}: the report's simulations failed: {data.get('reason')}")
+    plant = nominal_problem.plants
+    images["waveforms.png"] = _waveforms(plant, data["waveforms"])
+    if data["envelope"] is not None:
+        ref = _array(next(iter(data["waveforms"].values()))["reference"])
+        images["envelope.png"] = _envelope(plant, data["envelope"], ref)
+    loop_png, loop_rows, loop_note = _linear(data["linear"])
     if loop_png is not None:
         images["loop.png"] = loop_png
-    for name, data in images.items():
-        (out / name).write_bytes(data)
+    for name, image in images.items():
+        (out / name).write_bytes(image)
+    isolation = next((e for e in reversed(events) if e["type"] == "workers"), None)
 
     by_id = {a.id: a for a in attempts}
     lineage, a = [], best
@@ -304,6 +337,10 @@ def build_report(run_dir: Path | str) -> dict:
         f"({sum(a.ok for a in attempts)} tuned, {sum(not a.ok for a in attempts)} rejected).",
         "",
         "LLM usage: " + ", ".join(f"{k} {v}" for k, v in usage.items()),
+        "",
+        "Candidate isolation: "
+        + (isolation["text"] if isolation else "not recorded (a run from an older version)")
+        + ".",
         "",
         f"**Final controller: {best.class_name}, J = {best.cost:.4g}; "
         f"{best.diagnosis.verdict.text()}.**",

@@ -13,21 +13,22 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from ..controllers import TEMPLATES, template_source, templates_for
 from ..objective import Objective
 from ..scenario import nominal_values
-from ..tuning import Problem, evaluate, tune
-from ..tuning.space import ParameterSpace
-from ..verdict import CheckKind, planned_checks, verify
-from .diagnosis import diagnose
+from ..tuning import Problem
+from ..verdict import Check, CheckKind, planned_checks
+from .attempt import AttemptJob
+from .diagnosis import Diagnosis
+from .errors import sanitize
 from .history import Attempt, Candidate, History, rank
 from .llm import LLMPolicy
 from .policies import AbstractPolicy, DesignContext, RulePolicy
-from .sandbox import load_controller_class, smoke_test
-from .store import RunStore
+from .restricted import check_source
+from .store import RunStore, load_best
+from .worker import Limits, WorkerFailure, WorkerPool
 
 
 @dataclass(frozen=True)
@@ -44,8 +45,8 @@ class DesignSettings:
     wall_time: float | None = None  # seconds
     max_tokens: int | None = None
     max_cost_usd: float | None = None
-    sandbox_timeout: float = 120.0
-    sandbox_memory_mb: int = 3000
+    sandbox_timeout: float = 900.0  # s: wall-time limit of one candidate's worker
+    sandbox_memory_mb: int = 3000  # resident-memory limit of one candidate's worker
     verify: bool = True  # finalist checks: switched model, reference solver, agreement
     precision: str = "float32"  # "float64": finalists are also re-run in float64
     agreement_tolerance: float = 0.05  # fixed-step vs reference-solver J, relative
@@ -129,34 +130,12 @@ def context_of(nominal_problem: Problem, nominal: dict, objective: Objective) ->
     )
 
 
-def _near_miss(ev, within: float = 0.25) -> bool:
-    """Stable, not passing, and every failing limit within ``within`` of its value."""
-    if ev.passed or not ev.spec.get("stable", {}).get("passed", False):
-        return False
-    for name, chk in ev.spec.items():
-        if name == "stable" or chk["passed"]:
-            continue
-        lim, v = chk["limit"], chk["value"]
-        gap = (lim - v) if chk.get("kind") == "min" else (v - lim)
-        if not np.isfinite(gap) or gap / abs(lim) > within:
-            return False
-    return True
-
-
 def _start_candidate(start: str) -> Candidate:
     if start in TEMPLATES:
         return Candidate(
             template_source(start), f"start from the {start} template", "start", None, "start"
         )
     return Candidate(start, "start from the user's controller", "start", None, "start")
-
-
-def _expanded_names(space: ParameterSpace, controller) -> tuple[str, ...]:
-    out = []
-    for n in space.names:
-        size = int(np.size(getattr(controller, n)))
-        out += [n] if size == 1 else [f"{n}[{i}]" for i in range(size)]
-    return tuple(out)
 
 
 class _Runner:
@@ -174,6 +153,14 @@ class _Runner:
             policy.on_call = lambda rec: self.emit("llm_call", **rec)
         self.context = context_of(
             self.nominal_problem, self.nominal, self.nominal_problem.objective
+        )
+        self.leaves: dict[int, str] = {}  # attempt id -> serialised gains (base64)
+        self.pool = WorkerPool(
+            {"problems": probs, "nominal": self.nominal},
+            limits=Limits(
+                wall_time=self.settings.sandbox_timeout, memory_mb=self.settings.sandbox_memory_mb
+            ),
+            cache_dir=store.root / "xla_cache",
         )
         self.finalist_checks = (
             planned_checks(self.nominal_problem, precision=self.settings.precision)
@@ -217,185 +204,84 @@ class _Runner:
         self.emit("proposal", id=aid, round=round_, candidate=cand.to_dict())
         if cand.reply_error:
             return Attempt(aid, round_, cand, failure=f"reply: {cand.reply_error}")
-        plant, scenario = self.nominal_problem.member(0)
-        check = smoke_test(
-            cand.source,
-            plant,
-            scenario,
-            self.nominal,
-            timeout=self.settings.sandbox_timeout,
-            memory_mb=self.settings.sandbox_memory_mb,
-        )
-        self.emit(
-            "check", id=aid, ok=check.ok, stage=check.stage, reason=check.reason, info=check.info
-        )
-        if not check.ok:
-            return Attempt(
-                aid,
-                round_,
-                cand,
-                class_name=check.class_name,
-                failure=f"check ({check.stage}): {check.reason}",
+        static = check_source(cand.source)
+        if not static.ok:
+            self.emit(
+                "check", id=aid, ok=False, stage=static.stage, reason=static.reason, info=None
             )
-        try:
-            cls = load_controller_class(cand.source)
-            template = cls.default(self.nominal)
-            key = jax.random.fold_in(jax.random.key(self.settings.seed), aid)
-            res = tune(
-                template,
-                self.tune_problem,
-                key=key,
-                seeds=self.inherited(template, cand),
-                population=self.settings.population,
-                generations=self.settings.generations,
-                polish_steps=self.settings.polish_steps,
-                progress=lambda g, j: self.progress(
-                    {
-                        "type": "generation",
-                        "id": aid,
-                        "generation": g,
-                        "best": j,
-                        "of": self.settings.generations,
-                    }
-                ),
-            )
-            ev_nom = evaluate(self.nominal_problem, res.controller)
-            ev_batch = evaluate(self.batch_problem, res.controller) if self.batch_problem else None
-            extra_evals = 0
-            if self.settings.retune_near_miss and _near_miss(ev_batch or ev_nom):
-                # the structure nearly meets the spec: a second, longer swarm seeded with
-                # the first one's best (a new key), kept only if it is better
-                res2 = tune(
-                    template,
-                    self.tune_problem,
-                    key=jax.random.fold_in(key, 1),
-                    seeds=(res.controller,),
-                    population=self.settings.population,
-                    generations=2 * self.settings.generations,
-                    polish_steps=self.settings.polish_steps,
-                )
-                self.emit("retuned", id=aid, first=res.cost, second=res2.cost)
-                extra_evals = res2.evaluations  # both swarms count, whichever is kept
-                if res2.cost < res.cost:
-                    extra_evals = res.evaluations
-                    res = res2
-                    ev_nom = evaluate(self.nominal_problem, res.controller)
-                    ev_batch = (
-                        evaluate(self.batch_problem, res.controller) if self.batch_problem else None
-                    )
-        except Exception as e:  # untrusted structure: record, go on
-            msg = str(e).strip().splitlines()
-            return Attempt(
-                aid,
-                round_,
-                cand,
-                class_name=check.class_name,
-                failure=f"tuning failed: {type(e).__name__}: {msg[0] if msg else ''}",
-            )
-        space = ParameterSpace.of(template)
-        diag = diagnose(
-            ev_nom,
-            ev_batch,
-            gains_unit=res.unit_point,
-            gain_names=_expanded_names(space, template),
+            return Attempt(aid, round_, cand, failure=f"check ({static.stage}): {static.reason}")
+        parent = next((a for a in self.history.attempts if a.id == cand.parent and a.ok), None)
+        best = self.history.best
+        s = self.settings
+        job = AttemptJob(
+            source=cand.source,
+            aid=aid,
+            seed=s.seed,
+            population=s.population,
+            generations=s.generations,
+            polish_steps=s.polish_steps,
+            retune_near_miss=s.retune_near_miss,
+            parent_gains=dict(parent.gains) if parent else {},
             finalist_checks=self.finalist_checks,
+            best_verified_cost=best.diagnosis.cost if best and best.diagnosis.passed else None,
+            precision=s.precision,
+            agreement_tolerance=s.agreement_tolerance,
         )
-        if self._finalist(diag):
-            # it passed the search's own checks and would be the best design: the
-            # finalist checks decide whether it keeps that verdict
-            checks = self.run_checks(aid, res.controller, ev_nom)
-            diag = diag.with_checks(checks)
-        summary = {
-            "nominal": ev_nom.summary(),
-            "nominal_J": ev_nom.cost,
-            "batch": ev_batch.summary() if ev_batch else None,
-            "batch_J": ev_batch.cost if ev_batch else None,
-            "terms": ev_batch.terms if ev_batch else ev_nom.terms,
-            "nominal_terms": ev_nom.terms,
-            "tune_s": res.wall_time,
-            "evaluations": res.evaluations + extra_evals,
-            "best_history": res.best_history.tolist(),
-            "polish_gain": res.polish.gain if res.polish else None,
-        }
-        self.emit(
-            "tuned",
-            id=aid,
-            cost=res.cost,
-            gains=res.gains,
-            best_history=res.best_history.tolist(),
-            tune_s=res.wall_time,
-        )
+        try:
+            res = self.pool.run({"task": "attempt", "job": asdict(job)}, self.worker_event)
+        except WorkerFailure as e:  # hang, crash, memory: the worker is gone, the run goes on
+            self.emit("check", id=aid, ok=False, stage="worker", reason=str(e), info=None)
+            return Attempt(
+                aid, round_, cand, class_name=static.class_name, failure=f"check (worker): {e}"
+            )
+        if not res.get("ok"):
+            stage, reason = res.get("stage", "worker"), sanitize(res.get("reason", ""), 300)
+            prefix = "tuning failed" if stage == "tuning" else f"check ({stage})"
+            return Attempt(
+                aid,
+                round_,
+                cand,
+                class_name=res.get("class_name") or static.class_name,
+                failure=reason if stage == "tuning" else f"{prefix}: {reason}",
+            )
+        self.leaves[aid] = res["leaves"]
         return Attempt(
             aid,
             round_,
             cand,
-            class_name=cls.__name__,
+            class_name=res["class_name"],
             ok=True,
-            cost=res.cost,
-            gains=res.gains,
-            unit_point=tuple(float(z) for z in res.unit_point),
-            diagnosis=diag,
-            summary=summary,
+            cost=float(res["cost"]),
+            gains=res["gains"],
+            unit_point=tuple(float(z) for z in res["unit_point"]),
+            diagnosis=Diagnosis.from_dict(res["diagnosis"]),
+            summary=res["summary"],
         )
 
-    def _finalist(self, diag) -> bool:
-        """Averaged checks passed, finalist checks pending, and better than the best
-        verified design so far."""
-        v = diag.verdict
-        if not v.pending or not v.checks or not all(c.passed for c in v.checks):
-            return False
-        best = self.history.best
-        return best is None or not best.diagnosis.passed or diag.cost < best.diagnosis.cost
+    def worker_event(self, e: dict) -> None:
+        """An event from a worker: logged (PSO generations only shown as progress)."""
+        kind = e.pop("type", "")
+        if kind == "generation":
+            self.progress({"type": kind, **e})
+        elif kind in ("check", "retuned", "tuned", "verification"):
+            self.emit(kind, **e)
 
-    def run_checks(self, aid: int | None, controller, ev_nom=None) -> list:
-        """The finalist checks of one controller, logged as a ``verification`` event."""
-        t0 = time.monotonic()
-        checks = verify(
-            self.nominal_problem,
-            controller,
-            batch_problem=self.batch_problem,
-            fast_nominal=ev_nom,
-            precision=self.settings.precision,
-            agreement_tolerance=self.settings.agreement_tolerance,
-        )
-        self.emit(
-            "verification",
-            id=aid,
-            checks=[c.to_dict() for c in checks],
-            passed=all(c.passed for c in checks),
-            seconds=time.monotonic() - t0,
-        )
-        return checks
-
-    def inherited(self, template, cand: Candidate) -> tuple:
-        """The template with the gains its parent was tuned to, where the names match."""
-        parent = next((a for a in self.history.attempts if a.id == cand.parent and a.ok), None)
-        if parent is None:
-            return ()
-        shared = {n: v for n, v in parent.gains.items() if n in template.bounds()}
-        if not shared:
-            return ()
-        import equinox as eqx
-        import jax.numpy as jnp
-
-        bounds = template.bounds()
-        values = [
-            jnp.clip(
-                jnp.asarray(shared[n], getattr(template, n).dtype), bounds[n].low, bounds[n].high
-            )
-            for n in shared
-        ]
-        seeded = eqx.tree_at(lambda c: [getattr(c, n) for n in shared], template, values)
-        return (seeded,)
-
-    def controller_of(self, a: Attempt):
-        cls = load_controller_class(a.candidate.source)
-        template = cls.default(self.nominal)
-        space = ParameterSpace.of(template)
-        return space.decode(np.asarray(a.unit_point, dtype=float), template)
+    def leaves_of(self, a: Attempt) -> str:
+        """The serialised gains of an attempt (from its worker, or rebuilt in one)."""
+        if a.id not in self.leaves:
+            spec = {"source": a.candidate.source, "unit_point": list(a.unit_point)}
+            self.leaves[a.id] = self.pool.run({"task": "leaves", "controller": spec})["leaves"]
+        return self.leaves[a.id]
 
     def run(self) -> DesignResult:
+        try:
+            return self._run()
+        finally:
+            self.pool.close()
+
+    def _run(self) -> DesignResult:
         s = self.settings
+        self.emit("workers", isolation=self.pool.level.value, text=self.pool.level.text)
         t0 = time.monotonic()
         stop = ""
         best_key, stale, passed_rounds = (True, math.inf), 0, 0
@@ -452,7 +338,7 @@ class _Runner:
                     best_key, improved = rank(a), True
                     self.store.save_best(
                         a.candidate.source,
-                        self.controller_of(a),
+                        self.leaves_of(a),
                         {
                             "id": a.id,
                             "class": a.class_name,
@@ -474,14 +360,10 @@ class _Runner:
             )
             round_ += 1
         best = self.history.best
-        controller = self.controller_of(best) if best else None
         if best is not None and best.diagnosis.verdict.pending:
             # the best design never reached the finalist checks (it failed the averaged
             # ones): run them anyway, so the report shows how it does on each model
-            checks = self.run_checks(best.id, controller)
-            best = replace(best, diagnosis=best.diagnosis.with_checks(checks))
-            self.history.attempts[best.id] = best
-            self.emit("attempt_verified", attempt=best.to_dict())
+            best = self.verify_late(best)
         verification = self.verification_of(best)
         self.tune_baselines()
         self.emit(
@@ -496,9 +378,37 @@ class _Runner:
                 a.id for a in DesignResult(self.store.root, self.history, best, None, stop).lineage
             ],
         )
+        controller = load_best(self.store.root) if best else None
         return DesignResult(
             self.store.root, self.history, best, controller, stop, verification, self.policy.usage()
         )
+
+    def verify_late(self, best: Attempt) -> Attempt:
+        s = self.settings
+        job = AttemptJob(
+            source=best.candidate.source,
+            aid=best.id,
+            seed=s.seed,
+            population=s.population,
+            generations=s.generations,
+            precision=s.precision,
+            agreement_tolerance=s.agreement_tolerance,
+        )
+        spec = {"source": best.candidate.source, "unit_point": list(best.unit_point)}
+        try:
+            res = self.pool.run(
+                {"task": "verify", "controller": spec, "job": asdict(job)}, self.worker_event
+            )
+        except WorkerFailure as e:
+            self.emit("check", id=best.id, ok=False, stage="verification", reason=str(e))
+            return best
+        if not res.get("ok"):
+            return best
+        checks = [Check.from_dict(c) for c in res["checks"]]
+        best = replace(best, diagnosis=best.diagnosis.with_checks(checks))
+        self.history.attempts[best.id] = best
+        self.emit("attempt_verified", attempt=best.to_dict())
+        return best
 
     def tune_baselines(self) -> None:
         """Tune library templates with the same budget, for the report's comparison."""
@@ -510,26 +420,21 @@ class _Runner:
         for i, name in enumerate(names):
             if name in done or name not in TEMPLATES:
                 continue
-            template = TEMPLATES[name].default(self.nominal)
-            key = jax.random.fold_in(jax.random.key(self.settings.seed), 10_000 + i)
-            res = tune(
-                template,
-                self.tune_problem,
-                key=key,
-                population=self.settings.population,
-                generations=self.settings.generations,
-            )
-            ev_nom = evaluate(self.nominal_problem, res.controller)
-            ev_b = evaluate(self.batch_problem, res.controller) if self.batch_problem else None
-            self.emit(
-                "baseline",
-                template=name,
-                cost=res.cost,
-                gains=res.gains,
-                passed=bool(ev_nom.passed and (ev_b.passed if ev_b else True)),
-                nominal=ev_nom.summary(),
-                batch=ev_b.summary() if ev_b else None,
-            )
+            task = {
+                "task": "baseline",
+                "template": name,
+                "seed": self.settings.seed,
+                "offset": 10_000 + i,
+                "population": self.settings.population,
+                "generations": self.settings.generations,
+            }
+            try:
+                res = self.pool.run(task)
+            except WorkerFailure as e:
+                self.emit("baseline_failed", template=name, reason=str(e))
+                continue
+            res.pop("ok", None)
+            self.emit("baseline", **res)
 
     @staticmethod
     def verification_of(best) -> dict:

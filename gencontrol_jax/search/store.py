@@ -14,6 +14,7 @@ Every event has ``type``, ``time`` and ``seq``. A killed run loses at most the l
 being written; :meth:`RunStore.events` skips a torn last line.
 """
 
+import base64
 import json
 import os
 import pickle
@@ -84,20 +85,27 @@ class RunStore:
                 out.append(e)
         return out
 
-    def save_best(self, source: str, controller, summary: dict) -> None:
+    def save_best(self, source: str, leaves: str, summary: dict) -> None:
+        """Write the best controller: its source, its serialised gains (``leaves``: the
+        base64 text a worker produced with ``eqx.tree_serialise_leaves``; the design
+        process never builds the candidate's module) and its summary."""
         best = self.root / "best"
         best.mkdir(exist_ok=True)
         tmp = best / "controller.py.tmp"
         tmp.write_text(source)
         tmp.replace(best / "controller.py")
-        eqx.tree_serialise_leaves(best / "gains.eqx.tmp", controller)
+        (best / "gains.eqx.tmp").write_bytes(base64.b64decode(leaves))
         (best / "gains.eqx.tmp").replace(best / "gains.eqx")
         (best / "summary.json").write_text(json.dumps(summary, indent=2, default=_default))
 
 
 def load_best(run_dir: Path | str):
-    """Load the best controller of a run folder back into an identical module."""
-    from .sandbox import load_controller_class
+    """Load the best controller of a run folder back into an identical module.
+
+    The source is loaded through the capability loader (:mod:`.restricted`): in your
+    session it can reach nothing but the allowed array functions.
+    """
+    from .restricted import load_controller_class
 
     run_dir = Path(run_dir)
     source = (run_dir / "best" / "controller.py").read_text()

@@ -1,0 +1,129 @@
+"""The worker process (see :mod:`gencontrol_jax.search.worker`): run with
+``python -m gencontrol_jax.search._worker PARENT_PID``.
+
+Before it reads anything it arranges to die with its parent and lowers its own limits;
+then it reads the setup (the run's problems) and answers tasks until told to exit.
+Protocol output goes to a private copy of the original stdout; the process's own
+stdout and stderr both go to the stderr file, so nothing a task prints can forge a
+protocol line.
+"""
+
+import base64
+import ctypes
+import io
+import json
+import os
+import pickle
+import resource
+import signal
+import struct
+import sys
+
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent: int) -> None:
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+    # the parent may have died before prctl took effect (re-parented to init) -- except
+    # inside a PID namespace, where the parent is bubblewrap's init (which has
+    # --die-with-parent itself)
+    if os.getppid() != parent and os.getpid() > 2:
+        os._exit(0)
+
+
+def _limit_self() -> None:
+    limits = json.loads(os.environ.get("GENCONTROL_WORKER_LIMITS", "{}"))
+    cpu = int(limits.get("cpu_seconds", 3600))
+    file_mb = int(limits.get("file_mb", 2048))
+    for res, value in (
+        (resource.RLIMIT_CPU, cpu),
+        (resource.RLIMIT_FSIZE, file_mb << 20),
+        (resource.RLIMIT_CORE, 0),
+    ):
+        try:
+            _soft, hard = resource.getrlimit(res)
+            new = value if hard == resource.RLIM_INFINITY else min(value, hard)
+            resource.setrlimit(res, (new, new))
+        except (ValueError, OSError):
+            pass
+
+
+def _read(stream):
+    head = stream.read(8)
+    if len(head) < 8:
+        return None
+    (n,) = struct.unpack("<Q", head)
+    return pickle.loads(stream.read(n))  # from the design process: trusted
+
+
+def _default(o):
+    import numpy as np
+
+    if isinstance(o, np.ndarray | np.generic):
+        return o.tolist()
+    if hasattr(o, "value") and isinstance(o.value, str):  # enums
+        return o.value
+    return str(o)
+
+
+class Channel:
+    def __init__(self, fd: int):
+        self.out = os.fdopen(fd, "w", buffering=1)
+
+    def send(self, kind: str, payload) -> None:
+        line = json.dumps({"kind": kind, kind: payload}, default=_default, allow_nan=True)
+        self.out.write(line + "\n")
+        self.out.flush()
+
+    def emit(self, type_, **data) -> None:
+        self.send("event", {"type": type_, **data})
+
+
+def npy_b64(array) -> str:
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(array), allow_pickle=False)
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def main() -> None:
+    parent = int(sys.argv[1]) if len(sys.argv) > 1 else os.getppid()
+    _die_with_parent(parent)
+    _limit_self()
+    protocol_fd = os.dup(1)
+    os.dup2(2, 1)  # stray prints go to the stderr file
+    sys.stdout = sys.stderr
+    channel = Channel(protocol_fd)
+    stdin = sys.stdin.buffer
+    setup = _read(stdin)
+    if setup is None:
+        return
+    cache = os.environ.get("GENCONTROL_COMPILATION_CACHE")
+    import jax
+
+    if cache:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    from . import tasks
+
+    while True:
+        task = _read(stdin)
+        if task is None or task.get("task") == "exit":
+            return
+        try:
+            result = tasks.run(task, setup, channel.emit)
+        except (Exception, RecursionError) as e:  # a library error: report, never hang
+            from .errors import describe_error
+
+            result = {"ok": False, "stage": "worker", "reason": f"worker error{describe_error(e)}"}
+        channel.send("result", result)
+
+
+if __name__ == "__main__":
+    main()

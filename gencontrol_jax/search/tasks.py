@@ -1,0 +1,184 @@
+"""The tasks a worker process runs (never imported by the design process's hot path).
+
+Each takes a task dict from the design process and the worker's setup (the run's
+problems and nominal values) and returns plain JSON-able data. Candidate source is
+loaded only here, through the capability loader (:mod:`.restricted`).
+"""
+
+import base64
+import io
+
+import numpy as np
+
+from .attempt import AttemptJob, controller_bytes, controller_from, run_attempt, smoke
+from .errors import describe_error
+from .restricted import SandboxError, check_source, load_controller_class
+
+
+def _npy(array) -> str:
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(array), allow_pickle=False)
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def _controller(spec: dict, nominal: dict):
+    """A controller from ``{"template": name}`` or ``{"source", "unit_point"}``."""
+    if "template" in spec:
+        from ..controllers import get_template
+
+        template = get_template(spec["template"]).default(nominal)
+        if "unit_point" not in spec:
+            return template
+        from ..tuning.space import ParameterSpace
+
+        return ParameterSpace.of(template).decode(np.asarray(spec["unit_point"]), template)
+    return controller_from(spec["source"], nominal, spec["unit_point"])
+
+
+def task_attempt(task, setup, emit):
+    return run_attempt(AttemptJob(**task["job"]), setup["problems"], setup["nominal"], emit)
+
+
+def task_smoke(task, setup, emit):
+    """The candidate check alone: static, load, construct, first step, short runs."""
+    static = check_source(task["source"])
+    if not static.ok:
+        return {"ok": False, "stage": static.stage, "reason": static.reason, "class_name": ""}
+    from .attempt import CandidateFailure
+
+    plant, scenario = setup["problems"]["nominal"].member(0)
+    try:
+        try:
+            cls = load_controller_class(task["source"])
+        except SandboxError as e:
+            raise CandidateFailure("load", str(e)) from None
+        except (Exception, RecursionError) as e:
+            raise CandidateFailure("load", f"load failed{describe_error(e)}") from None
+        info = smoke(
+            cls,
+            setup["nominal"],
+            plant,
+            scenario,
+            periods=task.get("periods", 400),
+            n_gain_sets=task.get("n_gain_sets", 4),
+        )
+    except CandidateFailure as f:
+        return {"ok": False, "stage": "smoke", "reason": f.reason, "class_name": static.class_name}
+    return {
+        "ok": True,
+        "stage": "smoke",
+        "reason": "",
+        "class_name": static.class_name,
+        "info": {"class": cls.__name__, "gains": info["gains"], "finite_gain_sets": info["finite"]},
+    }
+
+
+def task_verify(task, setup, emit):
+    from .attempt import verification_checks
+
+    ctrl = _controller(task["controller"], setup["nominal"])
+    job = AttemptJob(**task["job"])
+    checks = verification_checks(job, setup["problems"], ctrl, None, emit)
+    return {"ok": True, "checks": [c.to_dict() for c in checks]}
+
+
+def task_leaves(task, setup, emit):
+    ctrl = _controller(task["controller"], setup["nominal"])
+    return {"ok": True, "leaves": controller_bytes(ctrl)}
+
+
+def task_baseline(task, setup, emit):
+    """Tune a library template with the run's budget (the report's comparison)."""
+    import jax
+
+    from ..controllers import get_template
+    from ..tuning import evaluate, tune
+
+    problems, nominal = setup["problems"], setup["nominal"]
+    tune_problem = problems["batch"] or problems["nominal"]
+    template = get_template(task["template"]).default(nominal)
+    res = tune(
+        template,
+        tune_problem,
+        key=jax.random.fold_in(jax.random.key(task["seed"]), task["offset"]),
+        population=task["population"],
+        generations=task["generations"],
+    )
+    ev_nom = evaluate(problems["nominal"], res.controller)
+    ev_b = evaluate(problems["batch"], res.controller) if problems["batch"] else None
+    return {
+        "ok": True,
+        "template": task["template"],
+        "cost": res.cost,
+        "gains": res.gains,
+        "passed": bool(ev_nom.passed and (ev_b.passed if ev_b else True)),
+        "nominal": ev_nom.summary(),
+        "batch": ev_b.summary() if ev_b else None,
+    }
+
+
+def task_report(task, setup, emit):
+    """Recorded runs and the linear analysis of the report's controllers."""
+    from ..tuning import evaluate
+
+    problems, nominal = setup["problems"], setup["nominal"]
+    out = {"ok": True, "waveforms": {}, "envelope": None, "linear": None}
+    final = None
+    for label, spec in task["controllers"]:
+        ctrl = _controller(spec, nominal)
+        traj = evaluate(problems["nominal"], ctrl, record=True).trajectory
+        out["waveforms"][label] = {
+            k: _npy(traj[k][0]) for k in ("time", "output", "current", "input", "reference")
+        }
+        final = ctrl
+    if problems["batch"] is not None and final is not None:
+        traj = evaluate(problems["batch"], final, record=True).trajectory
+        out["envelope"] = {"time": _npy(traj["time"][0]), "output": _npy(traj["output"])}
+    if final is not None:
+        out["linear"] = _linear(problems["nominal"], final)
+    return out
+
+
+def _linear(problem, controller) -> dict:
+    from ..analysis import analyse
+
+    plant, scenario = problem.member(0)
+    try:
+        a = analyse(plant, controller, scenario, integrator=problem.integrator, delay=problem.delay)
+    except Exception as e:  # a structure the linearisation cannot handle
+        return {"error": f"linear analysis unavailable{describe_error(e)}"}
+    return {
+        "dt": a.dt,
+        "poles_z": [[float(p.real), float(p.imag)] for p in a.poles_z],
+        "stable": a.stable,
+        "phase_margin": a.phase_margin,
+        "gain_margin_db": a.gain_margin_db,
+        "gain_crossover": a.gain_crossover,
+        "phase_crossover": a.phase_crossover,
+        "sensitivity_peak": a.sensitivity_peak,
+        "bandwidth": a.bandwidth,
+        "frequencies": _npy(a.frequencies),
+        "loop_gain": _npy(np.stack([a.loop_gain.real, a.loop_gain.imag])),
+        "closed_loop": _npy(np.stack([a.closed_loop.real, a.closed_loop.imag])),
+        "measurement_names": list(a.measurement_names),
+        "set_aside": list(a.set_aside),
+        "max_pole_real": a.max_pole_real,
+    }
+
+
+TASKS = {
+    "attempt": task_attempt,
+    "smoke": task_smoke,
+    "verify": task_verify,
+    "leaves": task_leaves,
+    "baseline": task_baseline,
+    "report": task_report,
+}
+
+
+def run(task: dict, setup: dict, emit) -> dict:
+    try:
+        fn = TASKS[task["task"]]
+    except KeyError:
+        return {"ok": False, "stage": "worker", "reason": f"unknown task {task.get('task')!r}"}
+    return fn(task, setup, emit)

@@ -1,0 +1,359 @@
+"""The worker boundary: every candidate is loaded, traced, tuned and evaluated in a
+separate process, and the design process only receives numbers.
+
+A :class:`Worker` is one child process for one candidate (recycled per candidate, so
+nothing a candidate does to its interpreter reaches the next). It is started with:
+
+- a **scrubbed environment** (no API keys, no secrets: only what Python and JAX need);
+- **limits**: a wall-time limit and a memory limit (resident set, watched by the
+  parent), ``RLIMIT_CPU``, ``RLIMIT_FSIZE`` and no core dumps (set by the worker on
+  itself before it reads any candidate code);
+- **death with its parent**: ``PR_SET_PDEATHSIG`` (and bubblewrap's
+  ``--die-with-parent``), so a SIGKILLed design process leaves nothing running;
+- **OS isolation** where available (:func:`isolation`): with Debian's ``bubblewrap``,
+  no network, a read-only file system except its scratch folder and the run's
+  compilation cache, a private ``/tmp`` and PID namespace, and the unprivileged user
+  ``nobody`` when started as root. Without bubblewrap the process boundary and the
+  limits remain (``gencontrol doctor`` says which level runs).
+
+The protocol: the parent writes length-prefixed pickles (trusted data: the run's own
+problems and jobs) to the worker's stdin; the worker answers with JSON lines on its
+stdout (events as they happen, then the result). The parent never unpickles anything
+a worker sends. A :class:`WorkerPool` keeps the next worker started (Python and JAX
+imported) while the current one works, so a candidate costs its trace and compile,
+not an interpreter start.
+"""
+
+import enum
+import json
+import os
+import pickle
+import select
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+from .errors import sanitize
+
+MAX_REPLY = 256 << 20  # bytes of JSON a worker may send back
+
+
+class Isolation(enum.StrEnum):
+    """How a worker is isolated from the machine."""
+
+    BUBBLEWRAP = "bubblewrap"
+    PROCESS = "process"
+
+    @property
+    def text(self) -> str:
+        if self is Isolation.BUBBLEWRAP:
+            return (
+                "bubblewrap: no network, read-only file system except a scratch folder, "
+                "private /tmp and PID namespace, user nobody; plus a separate process with "
+                "a scrubbed environment, wall-time / memory / CPU limits, killed with its parent"
+            )
+        return (
+            "separate process with a scrubbed environment, wall-time / memory / CPU limits, "
+            "killed with its parent (no OS sandbox: bubblewrap not available)"
+        )
+
+
+def _bwrap_prefix(scratch: Path, writable: list[Path]) -> list[str]:
+    args = [
+        "bwrap",
+        "--ro-bind", "/", "/",
+        "--dev", "/dev",
+        "--proc", "/proc",
+        "--tmpfs", "/tmp",
+        "--unshare-net",
+        "--unshare-pid",
+        "--unshare-ipc",
+        "--unshare-uts",
+        "--die-with-parent",
+        "--new-session",
+    ]  # fmt: skip
+    if os.geteuid() == 0:
+        args += ["--unshare-user", "--uid", "65534", "--gid", "65534"]
+    for path in (scratch, *writable):
+        args += ["--bind", str(path), str(path)]
+    return args
+
+
+@lru_cache(maxsize=1)
+def isolation(prefer: str = "auto") -> Isolation:
+    """The strongest isolation that works on this machine (bubblewrap if a trial
+    sandbox starts, else a plain process). ``GENCONTROL_ISOLATION=process`` forces the
+    plain process; ``=bubblewrap`` makes its absence an error."""
+    wanted = os.environ.get("GENCONTROL_ISOLATION", prefer)
+    if wanted == Isolation.PROCESS:
+        return Isolation.PROCESS
+    ok = False
+    if shutil.which("bwrap"):
+        with tempfile.TemporaryDirectory() as tmp:
+            try:
+                ok = (
+                    subprocess.run(
+                        [*_bwrap_prefix(Path(tmp), []), "true"],
+                        capture_output=True,
+                        timeout=20,
+                    ).returncode
+                    == 0
+                )
+            except (OSError, subprocess.TimeoutExpired):
+                ok = False
+    if ok:
+        return Isolation.BUBBLEWRAP
+    if wanted == Isolation.BUBBLEWRAP:
+        raise RuntimeError(
+            "GENCONTROL_ISOLATION=bubblewrap, but bubblewrap is not installed or cannot "
+            "start a sandbox here (apt-get install bubblewrap)"
+        )
+    return Isolation.PROCESS
+
+
+def scrubbed_environment(scratch: Path) -> dict:
+    """What a worker sees of the environment: nothing secret."""
+    keep = {}
+    for name in ("PATH", "LANG", "LC_ALL", "PYTHONPATH", "VIRTUAL_ENV", "XLA_FLAGS"):
+        if name in os.environ:
+            keep[name] = os.environ[name]
+    keep.update(
+        HOME=str(scratch),
+        TMPDIR=str(scratch),
+        JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"),
+        GENCONTROL_HOST_DEVICES=os.environ.get("GENCONTROL_HOST_DEVICES", "1"),
+        PYTHONDONTWRITEBYTECODE="1",
+        PYTHONHASHSEED="0",
+    )
+    return keep
+
+
+@dataclass(frozen=True)
+class Limits:
+    wall_time: float = 600.0  # s per task
+    memory_mb: int = 3000  # resident set
+    cpu_seconds: int = 3600
+
+
+class WorkerFailure(RuntimeError):
+    """The worker died, hung or exceeded a limit; the reason is one line."""
+
+
+def _rss_mb(pid: int) -> float:
+    """Resident memory of ``pid`` and its descendants (MB)."""
+    total = 0.0
+    pids = [pid]
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+        pids += [int(c) for c in children]
+    except OSError:
+        pass
+    for p in pids:
+        try:
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1]) / 1024
+        except OSError:
+            pass
+    return total
+
+
+class Worker:
+    """One worker process (one candidate). Start it early: it imports JAX and loads the
+    run's problems before the first task arrives."""
+
+    def __init__(
+        self,
+        setup: dict,
+        *,
+        limits: Limits = Limits(),
+        level: Isolation | None = None,
+        cache_dir: Path | None = None,
+    ):
+        self.limits = limits
+        self.level = level or isolation()
+        self.scratch = Path(tempfile.mkdtemp(prefix="gencontrol-worker-"))
+        os.chmod(self.scratch, 0o777)  # the sandbox user must write here
+        writable = []
+        if cache_dir is not None:
+            cache_dir.mkdir(parents=True, exist_ok=True)
+            os.chmod(cache_dir, 0o777)
+            writable.append(cache_dir)
+        cmd = [sys.executable, "-m", "gencontrol_jax.search._worker", str(os.getpid())]
+        if self.level is Isolation.BUBBLEWRAP:
+            cmd = [*_bwrap_prefix(self.scratch, writable), *cmd]
+        env = scrubbed_environment(self.scratch)
+        env["GENCONTROL_WORKER_LIMITS"] = json.dumps(
+            {"cpu_seconds": limits.cpu_seconds, "file_mb": 2048}
+        )
+        if cache_dir is not None:
+            env["GENCONTROL_COMPILATION_CACHE"] = str(cache_dir)
+        self._stderr = open(self.scratch / "stderr.txt", "wb")
+        self.proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=self._stderr,
+            env=env,
+            cwd=str(self.scratch),
+            start_new_session=True,
+        )
+        self._buffer = b""
+        self._send(setup)
+        self.started = time.monotonic()
+
+    # -- protocol --------------------------------------------------------------------
+    def _send(self, obj) -> None:
+        data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+        try:
+            self.proc.stdin.write(struct.pack("<Q", len(data)) + data)
+            self.proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            raise WorkerFailure(self._died("the worker exited before its task")) from None
+
+    def _died(self, what: str) -> str:
+        code = self.proc.poll()
+        tail = ""
+        try:
+            text = (self.scratch / "stderr.txt").read_text(errors="replace").strip().splitlines()
+            tail = text[-1] if text else ""
+        except OSError:
+            pass
+        status = f"exit {code}" if code is not None else "running"
+        if code is not None and code < 0:
+            status = f"killed by signal {signal.Signals(-code).name}"
+        return f"{what} ({status})" + (f": {sanitize(tail)}" if tail else "")
+
+    def request(self, task: dict, on_event=None) -> dict:
+        """Send ``task``; forward events to ``on_event``; return the result (JSON data).
+
+        Raises :class:`WorkerFailure` when the worker dies, hangs past the wall-time
+        limit or exceeds the memory limit (it is killed then).
+        """
+        self._send(task)
+        deadline = time.monotonic() + self.limits.wall_time
+        fd = self.proc.stdout.fileno()
+        while True:
+            while b"\n" in self._buffer:
+                line, self._buffer = self._buffer.split(b"\n", 1)
+                msg = self._parse(line)
+                if msg.get("kind") == "event":
+                    if on_event is not None:
+                        on_event(msg.get("event", {}))
+                elif msg.get("kind") == "result":
+                    return msg.get("result", {})
+            if time.monotonic() > deadline:
+                self.kill()
+                raise WorkerFailure(
+                    f"timed out after {self.limits.wall_time:.0f} s (hang at import, trace or "
+                    "run time)"
+                )
+            if _rss_mb(self.proc.pid) > self.limits.memory_mb:
+                self.kill()
+                raise WorkerFailure(f"exceeded the memory limit of {self.limits.memory_mb} MB")
+            ready, _, _ = select.select([fd], [], [], 0.05)
+            if ready:
+                chunk = os.read(fd, 1 << 20)
+                if not chunk:
+                    self.proc.wait()
+                    raise WorkerFailure(self._died("the worker process crashed"))
+                self._buffer += chunk
+                if len(self._buffer) > MAX_REPLY:
+                    self.kill()
+                    raise WorkerFailure("the worker sent more than the reply limit")
+
+    @staticmethod
+    def _parse(line: bytes) -> dict:
+        try:
+            msg = json.loads(line)
+        except (ValueError, UnicodeDecodeError):
+            return {}
+        return msg if isinstance(msg, dict) else {}
+
+    def kill(self) -> None:
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            try:
+                self.proc.kill()
+            except ProcessLookupError:
+                pass
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            pass
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self._send({"task": "exit"})
+                self.proc.wait(timeout=5)
+            except (WorkerFailure, subprocess.TimeoutExpired):
+                pass
+        self.kill()
+        self._stderr.close()
+        shutil.rmtree(self.scratch, ignore_errors=True)
+
+
+class WorkerPool:
+    """Hands out fresh workers, one per candidate, keeping the next one warming up."""
+
+    def __init__(self, setup: dict, *, limits: Limits = Limits(), cache_dir: Path | None = None):
+        self.setup, self.limits, self.cache_dir = setup, limits, cache_dir
+        self.level = isolation()
+        self._spare: Worker | None = None
+        self._lock = threading.Lock()
+        self._warming: threading.Thread | None = None
+        self.started = 0
+
+    def _new(self) -> Worker:
+        self.started += 1
+        return Worker(self.setup, limits=self.limits, level=self.level, cache_dir=self.cache_dir)
+
+    def _prespawn(self) -> None:
+        def start():
+            w = self._new()
+            with self._lock:
+                self._spare = w
+
+        self._warming = threading.Thread(target=start, daemon=True)
+        self._warming.start()
+
+    def get(self) -> Worker:
+        """A started worker for the next candidate (and start warming the one after)."""
+        if self._warming is not None:
+            self._warming.join()
+            self._warming = None
+        with self._lock:
+            w, self._spare = self._spare, None
+        if w is None or w.proc.poll() is not None:
+            if w is not None:
+                w.close()
+            w = self._new()
+        self._prespawn()
+        return w
+
+    def run(self, task: dict, on_event=None) -> dict:
+        """Run ``task`` in a fresh worker and retire the worker afterwards."""
+        w = self.get()
+        try:
+            return w.request(task, on_event)
+        finally:
+            w.close()
+
+    def close(self) -> None:
+        if self._warming is not None:
+            self._warming.join()
+            self._warming = None
+        with self._lock:
+            w, self._spare = self._spare, None
+        if w is not None:
+            w.close()
