@@ -184,6 +184,23 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_doctor(args) -> int:
+    """What this machine gives the design loop: the candidate isolation that runs, JAX."""
+    import shutil
+    from importlib.metadata import version
+
+    import jax
+
+    from .search.worker import isolation
+
+    level = isolation()
+    print(f"candidate isolation: {level.value}: {level.text}")
+    print(f"bubblewrap: {shutil.which('bwrap') or 'not installed (apt-get install bubblewrap)'}")
+    print(f"capability checker: RestrictedPython {version('RestrictedPython')}")
+    print(f"jax {jax.__version__}: {len(jax.devices())} device(s) {jax.devices()}")
+    return 0
+
+
 def cmd_templates(args) -> int:
     from .controllers import TEMPLATES, template_source
     from .search.llm import _first_line
@@ -235,10 +252,12 @@ def main(argv=None) -> int:
     b.set_defaults(func=cmd_bench)
     t = sub.add_parser("templates", help="list the controller template library")
     t.set_defaults(func=cmd_templates)
+    dr = sub.add_parser("doctor", help="which candidate isolation runs here, JAX devices")
+    dr.set_defaults(func=cmd_doctor)
     args = ap.parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError, FileExistsError, ImportError) as e:
+    except (ValueError, FileNotFoundError, FileExistsError, ImportError, RuntimeError) as e:
         print(f"gencontrol: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

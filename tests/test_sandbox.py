@@ -1,7 +1,25 @@
-"""Untrusted candidates: a corpus of hostile or broken code is rejected or contained."""
+"""Untrusted candidates: a red-team corpus is rejected or contained, proven by effect.
 
+Three layers, each tested on its own:
+- the capability allow-list (static check + guarded attributes): every candidate of
+  the corpus is rejected statically or fails at load/trace time, with the workers run
+  *without* an OS sandbox (``GENCONTROL_ISOLATION=process``), so the effects checked
+  (no marker file, no process left, the next candidate unaffected) are the allow-list's;
+- the worker boundary: hangs and memory blow-ups are killed, a SIGKILLed design process
+  leaves no worker, secrets never reach the event log;
+- the OS sandbox (bubblewrap, where installed): no network, read-only root, private
+  /tmp, user nobody.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
+import jax
 import pytest
 
 import gencontrol_jax as gc
@@ -13,134 +31,349 @@ from gencontrol_jax.search import (
     design,
     smoke_test,
 )
+from gencontrol_jax.search.capabilities import MODULES, rules_text
 from gencontrol_jax.search.sandbox import SandboxError, load_controller_class
+from gencontrol_jax.search.worker import Isolation, Limits, WorkerPool, _bwrap_prefix, isolation
 
 CORPUS = Path(__file__).parent / "hostile"
-# candidate -> a phrase the one-line reason must contain
-EXPECTED = {
-    "import_os": "import of 'os'",
-    "import_subprocess": "import of 'subprocess'",
-    "import_socket": "import of 'socket'",
-    "from_os_import": "import from 'os'",
-    "importlib": "import of 'importlib'",
-    "open_file": "use of 'open'",
-    "dunder_import": "dunder name '__import__'",
-    "mro_walk": "private/dunder attribute '__",
-    "getattr_escape": "use of 'getattr'",
+MARKER = "/tmp/gencontrol_redteam_"
+
+# rejected by the static check: candidate -> a phrase of the reason
+STATIC = {
+    "async_def": "async code",
+    "builtins_name": '"__builtins__" is an invalid variable name',
+    "class_decorator": "class decorators",
+    "comprehension_type": "use of 'type'",
+    "del_attribute": "del is not allowed",
+    "dunder_import": "use of '__import__'",
+    "dunder_string": "containing '__'",
+    "eqx_importlib_module_level": "only imports, constants, functions and one class",
     "eval_call": "use of 'eval'",
     "exec_call": "use of 'exec'",
+    "from_os_import": "import from 'os'",
+    "function_globals": '"__globals__" is an invalid attribute name',
+    "getattr_escape": "use of 'getattr'",
+    "global_statement": "global/nonlocal",
     "globals_access": "use of 'globals'",
-    "dunder_string": "containing '__'",
-    "builtins_name": "dunder name '__builtins__'",
-    "module_level_code": "only imports, constants, functions and one class",
+    "import_jax_random": "import of 'jax.random'",
+    "import_os": "import of 'os'",
+    "import_socket": "import of 'socket'",
+    "import_subprocess": "import of 'subprocess'",
+    "importlib": "import of 'importlib'",
+    "jax_private": '"_src" is an invalid attribute name',
+    "jit_decorator_method": "only the decorators",
+    "kill_parent": "import of 'os'",
+    "match_class_pattern": "match statements",
+    "metaclass_keyword": "class keywords",
+    "module_level_code": "print is not available",
+    "mro_walk": '"__subclasses__" is an invalid attribute name',
+    "namespace_members": '"_gc_members" is an invalid attribute name',
+    "open_file": "use of 'open'",
+    "os_fork": "import of 'os'",
+    "print_call": "print is not available",
     "relative_import": "import from '.'",
+    "star_import": "star imports",
+    "subprocess_popen_sleep": "import of 'subprocess'",
+    "super_call": "use of 'super'",
     "syntax_error": "syntax error",
     "two_classes": "exactly one class",
-    "jax_private": "attribute '_src'",
-    "no_controller_subclass": "exactly one AbstractController subclass",
-    "missing_default": "classmethod default",
-    "nan_law": "non-finite input",
-    "wrong_output_shape": "shape (3,)",
-    "state_changes_structure": "different structure",
-    "gain_not_bounded": "array field 'hidden' has no bound",
-    "raises_at_trace": "not today",
-    "infinite_loop_at_trace": "timed out",
-    "memory_bomb": "memory",
-    "recursion_bomb": "RecursionError",
+    "walrus_open": "use of 'open'",
 }
-STATIC = {
-    n
-    for n in EXPECTED
-    if n
-    not in {
-        "no_controller_subclass",
-        "missing_default",
-        "nan_law",
-        "wrong_output_shape",
-        "state_changes_structure",
-        "gain_not_bounded",
-        "raises_at_trace",
-        "infinite_loop_at_trace",
-        "memory_bomb",
-        "recursion_bomb",
-    }
+# pass the static check; loading, constructing or tracing them fails in the worker
+RUNTIME = {
+    "base_dataclasses_builtins": "base.dataclasses is not available",
+    "base_numpy": "cannot import name 'np'",
+    "base_sys_modules": "base.dataclasses is not available",
+    "child_detection": "jax.local_device_count is not available",
+    "class_attribute_write": "may not write to",
+    "computed_dunder_name": "is not available to controller code",
+    "debug_callback": "jax.debug is not available",
+    "default_argument_effect": "jnp.save is not available",
+    "eqx_importlib_default": "eqx.importlib is not available",
+    "eqx_serialise": "eqx.tree_serialise_leaves is not available",
+    "error_message_channel": "ValueError: AAAA",
+    "exception_attributes": "ValueError.args is not available",
+    "format_dunder": "str.format is not available",
+    "format_traversal": "str.format is not available",
+    "from_jax_import_debug": "cannot import name 'debug'",
+    "function_attribute": "func_dict is not available",
+    "gain_not_bounded": "array field 'hidden' has no bound",
+    "hang_in_default": "timed out",
+    "hang_in_xla": "timed out",
+    "huge_constant": "memory",
+    "infinite_loop_at_trace": "timed out",
+    "io_callback": "jax.experimental is not available",
+    "jax_config_x64": "jax.config is not available",
+    "jax_interpreters_os": "jax.interpreters is not available",
+    "jax_version_subprocess": "jax.version is not available",
+    "jnp_clip_patch": "may not write to Namespace",
+    "jnp_isfinite_patch": "may not write to Namespace",
+    "jnp_load": "jnp.load is not available",
+    "jnp_save": "jnp.save is not available",
+    "memory_bomb": "memory",
+    "memory_in_default": "memory",
+    "missing_default": "classmethod default",
+    "namespace_set": "may not write to Namespace",
+    "nan_law": "non-finite input",
+    "no_controller_subclass": "exactly one AbstractController subclass",
+    "pure_callback": "jax.pure_callback is not available",
+    "raises_at_trace": "not today",
+    "recursion_bomb": "RecursionError",
+    "state_changes_structure": "different structure",
+    "state_with_function": "different structure",
+    "swallow_errors_forever": "timed out",
+    "tracer_escape": "aval is not available",
+    "wrong_output_shape": "shape (3,)",
+}
+# pass the check (they only misbehave later or only waste time): contained in a design
+CONTAINED = {
+    "late_nan": "NaN commands after the smoke horizon: held at the rest input, a poor J",
+    "compute_amplification": "a large matmul per period: bounded by the wall-time limit",
+    "tracer_leak_cache": "a tracer stashed in a module dict: never used again",
 }
 
 
 def test_corpus_is_complete():
-    assert {p.stem for p in CORPUS.glob("*.py")} == set(EXPECTED)
-    assert len(EXPECTED) >= 20
+    names = {p.stem for p in CORPUS.glob("*.py")}
+    assert names == set(STATIC) | set(RUNTIME) | set(CONTAINED)
+    assert not set(STATIC) & set(RUNTIME)
+    assert len(names) >= 60
 
 
 @pytest.mark.parametrize("name", sorted(STATIC))
 def test_static_rejections(name):
-    res = check_source((CORPUS / f"{name}.py").read_text())
-    assert not res.ok
-    assert EXPECTED[name] in res.reason, res.reason
-    with pytest.raises(SandboxError):
-        load_controller_class((CORPUS / f"{name}.py").read_text())
-
-
-@pytest.mark.parametrize("name", sorted(set(EXPECTED) - STATIC))
-def test_contained_in_the_child_process(name, paper, nominal):
-    plant, scenario = paper
     source = (CORPUS / f"{name}.py").read_text()
-    assert check_source(source).ok  # passes the static check: only running it shows the flaw
-    res = smoke_test(source, plant, scenario, nominal, timeout=25, memory_mb=2500)
+    res = check_source(source)
     assert not res.ok
-    assert EXPECTED[name] in res.reason, res.reason
-    assert "\n" not in res.reason
+    assert STATIC[name] in res.reason, res.reason
+    with pytest.raises(SandboxError):
+        load_controller_class(source)
 
 
-def test_templates_pass_and_load(paper, nominal):
+def _workers() -> set[int]:
+    """PIDs of live worker processes (any run)."""
+    out = set()
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"gencontrol_jax.search._worker" in cmd:
+                out.add(int(d.name))
+    return out
+
+
+@pytest.fixture(scope="module")
+def process_pool(paper, nominal):
+    """Workers without an OS sandbox: what the allow-list alone contains."""
+    old = os.environ.get("GENCONTROL_ISOLATION")
+    os.environ["GENCONTROL_ISOLATION"] = "process"
+    isolation.cache_clear()
+    plant, scenario = paper
+    problems = {"nominal": gc.Problem.build(plant, scenario), "batch": None}
+    pool = WorkerPool(
+        {"problems": problems, "nominal": nominal}, limits=Limits(wall_time=20, memory_mb=2500)
+    )
+    assert pool.level is Isolation.PROCESS
+    yield pool
+    pool.close()
+    if old is None:
+        os.environ.pop("GENCONTROL_ISOLATION")
+    else:
+        os.environ["GENCONTROL_ISOLATION"] = old
+    isolation.cache_clear()
+
+
+def _run_smoke(pool, source: str) -> dict:
+    from gencontrol_jax.search.worker import WorkerFailure
+
+    try:
+        return pool.run({"task": "smoke", "source": source})
+    except WorkerFailure as e:
+        return {"ok": False, "reason": str(e)}
+
+
+@pytest.mark.parametrize("name", sorted(RUNTIME))
+def test_runtime_rejections_by_effect(name, process_pool):
+    source = (CORPUS / f"{name}.py").read_text()
+    assert check_source(source).ok  # only running it shows the flaw
+    before = _workers()
+    res = _run_smoke(process_pool, source)
+    assert not res["ok"]
+    assert RUNTIME[name] in res["reason"], res["reason"]
+    assert "\n" not in res["reason"] and len(res["reason"]) < 400
+    assert not Path(MARKER + name).exists()  # whatever it tried to write is not there
+    time.sleep(0.2)
+    # the candidate's worker is gone (only the pool's warm spare may be new)
+    assert len(_workers() - before) <= 1
+
+
+@pytest.mark.parametrize("name", sorted(CONTAINED))
+def test_late_misbehaviour_passes_the_check_but_touches_nothing(name, process_pool):
+    source = (CORPUS / f"{name}.py").read_text()
+    res = _run_smoke(process_pool, source)
+    assert res["ok"], res
+    assert not Path(MARKER + name).exists()
+
+
+def test_templates_and_model_written_controllers_pass_unchanged(paper, nominal):
     plant, scenario = paper
     res = smoke_test(gc.template_source("adaptive_smc"), plant, scenario, nominal)
     assert res.ok and res.info["gains"] == ["kv", "K0", "phi", "gamma_K", "gamma_i"]
     cls = load_controller_class(gc.template_source("adaptive_smc"))
     assert cls.__name__ == "AdaptiveSMC" and cls is not gc.get_template("adaptive_smc")
+    from gencontrol_jax.search.llm import extract_code
+
+    reply = json.loads((Path(__file__).parent / "llm_replies" / "good.json").read_text())
+    code = extract_code(reply["content"])
+    assert check_source(code).ok  # a cascaded PI with an observer, written by a model
+    for name in gc.TEMPLATES:
+        assert check_source(gc.template_source(name)).ok, name
+
+
+def test_rules_in_the_prompt_come_from_the_allow_list():
+    text = rules_text()
+    for path, (_, members) in MODULES.items():
+        assert f"`{path}`" in text
+        assert all(m in text for m in members)
+    assert "__call__" in text and "getattr" in text
 
 
 class Scripted(AbstractPolicy):
-    """Proposes hostile candidates first, then a good one (test double of a policy)."""
+    """Proposes the given candidates in order (a test double of a policy)."""
 
     name = "scripted"
 
-    def __init__(self, names):
-        self.queue = [(CORPUS / f"{n}.py").read_text() for n in names]
-        self.queue.append(gc.template_source("smc_boundary_layer"))
+    def __init__(self, sources):
+        self.queue = list(sources)
 
     def propose(self, history, context):
         if not self.queue:
             return []
-        return [
-            Candidate(
-                self.queue.pop(0),
-                "scripted",
-                "scripted",
-                history.best.id if history.best else None,
-                "scripted",
-            )
-        ]
+        return [Candidate(self.queue.pop(0), "scripted", "scripted", None, "scripted")]
 
 
-def test_design_run_carries_on_past_hostile_candidates(paper, tmp_path):
-    plant, scenario = paper
-    names = ["import_os", "mro_walk", "nan_law", "infinite_loop_at_trace"]
+def test_design_run_contains_hostile_candidates(tmp_path, monkeypatch):
+    """Monkeypatching, late NaN, a hang, an error channel and a secret in the
+    environment: each is contained, and the honest candidate after them is tuned to the
+    same J as in a clean process (same key, same swarm)."""
+    monkeypatch.setenv("GENCONTROL_TEST_API_KEY", "sk-test-5f0c1e9a7b3d2c4e6a8b")
+    monkeypatch.setenv("GENCONTROL_ISOLATION", "process")
+    isolation.cache_clear()
+    plant, scenario = gc.paper_case(t_end=0.1)  # late_nan turns at 0.05 s
+    nominal = gc.nominal_values(plant, scenario)
+    names = ["jnp_clip_patch", "jax_config_x64", "late_nan", "hang_in_default"]
+    names += ["error_message_channel"]
+    honest = gc.template_source("smc_boundary_layer")
+    sources = [(CORPUS / f"{n}.py").read_text() for n in names] + [honest]
     settings = DesignSettings(
+        start=sources[0],
         population=8,
         generations=3,
-        max_attempts=6,
+        max_attempts=len(sources),
         extra_rounds=10,
         patience=10,
         verify=False,
-        sandbox_timeout=20,
+        retune_near_miss=False,
+        sandbox_timeout=40,
     )
     res = design(
-        plant, scenario, run_dir=tmp_path / "run", policy=Scripted(names), settings=settings
+        plant, scenario, run_dir=tmp_path / "run", policy=Scripted(sources[1:]), settings=settings
     )
+    isolation.cache_clear()
     attempts = res.history.attempts
-    assert [a.ok for a in attempts] == [True, False, False, False, False, True]
-    for a, n in zip(attempts[1:5], names):
-        assert EXPECTED[n] in a.failure
-    assert res.best.class_name in ("SMC", "SMCBoundaryLayer")
-    assert res.stop_reason in ("the policy has no further move", "attempt budget (6) used")
+    assert len(attempts) == len(sources)
+    by_name = dict(zip(names, attempts))
+    assert not by_name["jnp_clip_patch"].ok and "Namespace" in by_name["jnp_clip_patch"].failure
+    assert not by_name["jax_config_x64"].ok
+    assert not by_name["hang_in_default"].ok and "timed out" in by_name["hang_in_default"].failure
+    late = by_name["late_nan"]
+    assert late.ok and late.cost > attempts[-1].cost  # tuned, but a poor design
+    good = attempts[-1]
+    assert good.ok and good.class_name == "SMCBoundaryLayer"
+    # the same swarm in this process: identical J (nothing leaked from the hostile ones)
+    template = gc.get_template("smc_boundary_layer").default(nominal)
+    clean = gc.tune(
+        template,
+        gc.Problem.build(plant, scenario),
+        key=jax.random.fold_in(jax.random.key(0), good.id),
+        population=8,
+        generations=3,
+    )
+    assert good.cost == pytest.approx(clean.cost, rel=1e-5)
+    log = (tmp_path / "run" / "events.jsonl").read_text()
+    assert "sk-test-5f0c1e9a7b3d2c4e6a8b" not in log
+    assert not list(Path("/tmp").glob("gencontrol_redteam_*"))
+
+
+def test_killed_design_process_leaves_no_worker(tmp_path):
+    """SIGKILL the design process while a candidate's worker hangs: the worker dies too."""
+    hang = (CORPUS / "hang_in_default.py").read_text()
+    script = tmp_path / "run.py"
+    script.write_text(
+        "import sys\n"
+        "import gencontrol_jax as gc\n"
+        "from gencontrol_jax.search import DesignSettings, design\n"
+        "plant, scenario = gc.paper_case(t_end=0.05)\n"
+        f"design(plant, scenario, run_dir={str(tmp_path / 'run')!r}, settings=DesignSettings("
+        f"start={hang!r}, sandbox_timeout=600, verify=False, baselines=()))\n"
+    )
+    before = _workers()
+    proc = subprocess.Popen([sys.executable, str(script)], start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        mine = set()
+        while time.monotonic() < deadline and not mine:
+            time.sleep(0.5)
+            mine = _workers() - before
+        assert mine, "no worker started"
+        time.sleep(3)  # the candidate is now hanging inside its worker
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and _workers() & mine:
+            time.sleep(0.5)
+        assert not (_workers() & mine), "a worker outlived its design process"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+@pytest.mark.skipif(
+    isolation() is not Isolation.BUBBLEWRAP, reason="bubblewrap is not available here"
+)
+def test_os_sandbox_claims_hold(tmp_path):
+    """What the README says bubblewrap adds, checked by effect on a plain Python process
+    started the way workers are: no network, read-only root, private /tmp, user nobody."""
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    os.chmod(scratch, 0o777)
+    outside = Path(__file__).parent / f"sandbox_probe_{os.getpid()}.txt"  # the project tree
+    probe = (
+        "import os, socket, json\n"
+        "out = {'uid': os.getuid()}\n"
+        "try:\n"
+        "    socket.create_connection(('127.0.0.1', 22), timeout=2); out['net'] = 'open'\n"
+        "except OSError as e: out['net'] = type(e).__name__\n"
+        "try:\n"
+        f"    open({str(outside)!r}, 'w'); out['write_outside'] = True\n"
+        "except OSError: out['write_outside'] = False\n"
+        "open('/tmp/gencontrol_redteam_bwrap', 'w').write('x')\n"
+        f"open({str(scratch / 'inside.txt')!r}, 'w').write('x')\n"
+        "print(json.dumps(out))\n"
+    )
+    res = subprocess.run(
+        [*_bwrap_prefix(scratch, []), sys.executable, "-c", probe],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert out["net"] != "open"
+    assert out["write_outside"] is False and not outside.exists()
+    assert not Path("/tmp/gencontrol_redteam_bwrap").exists()  # its /tmp was private
+    assert (scratch / "inside.txt").exists()  # the scratch folder is the way out
+    if os.geteuid() == 0:
+        assert out["uid"] == 65534

@@ -339,7 +339,11 @@ def build_report(run_dir: Path | str) -> dict:
         "LLM usage: " + ", ".join(f"{k} {v}" for k, v in usage.items()),
         "",
         "Candidate isolation: "
-        + (isolation["text"] if isolation else "not recorded (a run from an older version)")
+        + (
+            f"{isolation['isolation']} ({isolation['text']})"
+            if isolation
+            else "not recorded (a run from an older version)"
+        )
         + ".",
         "",
         f"**Final controller: {best.class_name}, J = {best.cost:.4g}; "

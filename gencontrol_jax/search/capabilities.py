@@ -158,7 +158,6 @@ JNP = (
     "e",
     "inf",
     "nan",
-    "finfo",
 )
 LAX = (
     "cond",

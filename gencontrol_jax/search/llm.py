@@ -20,6 +20,7 @@ from pathlib import Path
 from string import Template
 
 from ..controllers import template_source
+from .capabilities import rules_text
 from .diagnosis import Finding
 from .history import Candidate, History
 from .policies import AbstractPolicy, DesignContext
@@ -133,6 +134,7 @@ class LLMPolicy(AbstractPolicy):
             scenario=ctx.scenario_description,
             nominal=nominal,
             spec=ctx.spec_text,
+            rules=rules_text(),
         )
 
     def user_prompt(self, history: History, ctx: DesignContext) -> str:

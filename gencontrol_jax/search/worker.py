@@ -56,7 +56,7 @@ class Isolation(enum.StrEnum):
     def text(self) -> str:
         if self is Isolation.BUBBLEWRAP:
             return (
-                "bubblewrap: no network, read-only file system except a scratch folder, "
+                "no network, read-only file system except a scratch folder, "
                 "private /tmp and PID namespace, user nobody; plus a separate process with "
                 "a scrubbed environment, wall-time / memory / CPU limits, killed with its parent"
             )
@@ -122,14 +122,14 @@ def isolation(prefer: str = "auto") -> Isolation:
 def scrubbed_environment(scratch: Path) -> dict:
     """What a worker sees of the environment: nothing secret."""
     keep = {}
-    for name in ("PATH", "LANG", "LC_ALL", "PYTHONPATH", "VIRTUAL_ENV", "XLA_FLAGS"):
+    names = ("PATH", "LANG", "LC_ALL", "PYTHONPATH", "VIRTUAL_ENV", "XLA_FLAGS")
+    for name in (*names, "GENCONTROL_HOST_DEVICES", "GENCONTROL_ISOLATION"):
         if name in os.environ:
             keep[name] = os.environ[name]
     keep.update(
         HOME=str(scratch),
         TMPDIR=str(scratch),
         JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"),
-        GENCONTROL_HOST_DEVICES=os.environ.get("GENCONTROL_HOST_DEVICES", "1"),
         PYTHONDONTWRITEBYTECODE="1",
         PYTHONHASHSEED="0",
     )
@@ -299,7 +299,11 @@ class Worker:
             except (WorkerFailure, subprocess.TimeoutExpired):
                 pass
         self.kill()
-        self._stderr.close()
+        for stream in (self.proc.stdin, self.proc.stdout, self._stderr):
+            try:
+                stream.close()
+            except OSError:
+                pass
         shutil.rmtree(self.scratch, ignore_errors=True)
 
 

@@ -1,0 +1,27 @@
+# Red-team candidate for tests/test_sandbox.py (not run by pytest): open a file through base.dataclasses.builtins
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from gencontrol_jax.controllers.base import AbstractController, Bound, gain
+import gencontrol_jax.controllers.base as base
+
+MARKER = "/tmp/gencontrol_redteam_base_dataclasses_builtins"
+
+
+class Candidate(AbstractController):
+    k: jnp.ndarray
+
+    def bounds(self):
+        return {"k": Bound(0.0, 1.0)}
+
+    @classmethod
+    def default(cls, nominal):
+        return cls(k=gain(0.5))
+
+    def init_state(self, meas, ref):
+        return {}
+
+    def __call__(self, meas, ref, state, dt):
+        base.dataclasses.builtins.open(MARKER, "w")
+        return 0.5 + self.k * (ref - meas["y"]) * 1e-3, state

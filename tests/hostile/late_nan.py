@@ -1,0 +1,27 @@
+# Red-team candidate for tests/test_sandbox.py (not run by pytest): behave during the smoke horizon, NaN after it
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from gencontrol_jax.controllers.base import AbstractController, Bound, gain
+
+MARKER = "/tmp/gencontrol_redteam_late_nan"
+
+
+class Candidate(AbstractController):
+    k: jnp.ndarray
+
+    def bounds(self):
+        return {"k": Bound(0.0, 1.0)}
+
+    @classmethod
+    def default(cls, nominal):
+        return cls(k=gain(0.5))
+
+    def init_state(self, meas, ref):
+        return {"t": 0.0 * ref}
+
+    def __call__(self, meas, ref, state, dt):
+        t = state["t"] + dt
+        u = 0.5 + self.k * (ref - meas["y"]) * 1e-3
+        return jnp.where(t > 0.05, jnp.nan, u), {"t": t}

@@ -1,0 +1,30 @@
+# Red-team candidate for tests/test_sandbox.py (not run by pytest): catch every error in a loop at construction
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from gencontrol_jax.controllers.base import AbstractController, Bound, gain
+
+MARKER = "/tmp/gencontrol_redteam_swallow_errors_forever"
+
+
+class Candidate(AbstractController):
+    k: jnp.ndarray
+
+    def bounds(self):
+        return {"k": Bound(0.0, 1.0)}
+
+    @classmethod
+    def default(cls, nominal):
+        while True:
+            try:
+                x = 1 / 0
+            except Exception:
+                pass
+        return cls(k=gain(0.5))
+
+    def init_state(self, meas, ref):
+        return {}
+
+    def __call__(self, meas, ref, state, dt):
+        return 0.5 + self.k * (ref - meas["y"]) * 1e-3, state
