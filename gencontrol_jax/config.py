@@ -12,7 +12,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from .metrics import Band
-from .objective import UNITS, Objective, Spec, Weights
+from .objective import Objective, Spec, Weights
 from .plants import PLANTS, TransferFunctionPlant
 from .scenario import Scenario, uncertainty_batch
 from .tracking import scale_free_weights, tracking_scenario
@@ -331,11 +331,7 @@ def _spec_table(spec_raw: dict, plant) -> dict:
                 where_value = f"{where}.limit"
             else:
                 value, where_value = item, where
-            _check_type(where_value, value, float)
-            if value <= 0 and k != "max_pole_real":
-                unit = UNITS.get(k)
-                what = f"in {unit}" if unit else "a fraction, 0.05 = 5 %"
-                raise ConfigError(f"{where_value} must be > 0 ({what}), got {value}")
+            _check_type(where_value, value, float)  # the range is the Spec's to check
     return spec_raw
 
 

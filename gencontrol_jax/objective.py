@@ -300,7 +300,9 @@ class Spec(eqx.Module):
             if ref.quantity is Quantity.MAX_POLE_REAL:
                 continue
             if not v > 0:
-                raise ValueError(f"Spec: {name} must be > 0, got {v:g}")
+                unit = ref.info.unit
+                what = f"in {unit}" if unit else "a fraction, 0.05 = 5 %"
+                raise ValueError(f"Spec: {name} must be > 0 ({what}), got {v:g}")
             if ref.quantity is Quantity.SENSITIVITY_PEAK and v <= 1:
                 raise ValueError(f"Spec: sensitivity_peak must be > 1 (Ms >= 1 always), got {v:g}")
         if not 0 < self.steady_window <= 1:

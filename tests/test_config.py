@@ -33,7 +33,7 @@ def test_every_option_has_a_default():
         ("plant", "inductanse", 1e-3, "unknown key plant.inductanse"),
         ("spec", "overshoot", -0.05, "spec.overshoot must be > 0"),
         ("spec", "bandwidth_hz", 0.01, "unknown key spec.bandwidth_hz"),
-        ("spec", "settling_time", {"limit": -1.0}, r"spec.settling_time.limit must be > 0"),
+        ("spec", "settling_time", {"limit": -1.0}, r"spec.settling_time must be > 0 \(in s\)"),
         ("spec", "settling_time", {"limit": 0.1, "band": "2 A"}, "is in A, but the output is in V"),
         ("spec", "settling_time", {"limit": 0.1, "segments": "load"}, "segments must name"),
         ("spec", "settling_time", {"limt": 0.1}, "takes keys limit, band, segments"),

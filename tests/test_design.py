@@ -61,6 +61,10 @@ def test_rule_policy_evolves_smc_to_adaptive(paper_run):
     assert res.verification["switched_model"]["passed"]
     assert res.verification["reference_solver"]["passed"]
     assert best.diagnosis.verdict.verified and best.diagnosis.verdict.passed
+    # containment changes no result: the lineage and J of the loop as it ran in-process
+    # before the worker boundary (same objective, seeds and swarm; measured at 74047ff)
+    assert names == ["SMC", "SMCBoundaryLayer", "AdaptiveSMC"]
+    np.testing.assert_allclose([a.cost for a in lineage], [13.4347, 1.6355, 1.1719], rtol=2e-3)
 
 
 def test_run_folder_records_everything_and_reloads(paper_run):
