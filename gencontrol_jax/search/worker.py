@@ -82,9 +82,35 @@ def _bwrap_prefix(scratch: Path, writable: list[Path]) -> list[str]:
     ]  # fmt: skip
     if os.geteuid() == 0:
         args += ["--unshare-user", "--uid", "65534", "--gid", "65534"]
+    # the private /tmp hides whatever lives under the real one: the interpreter, the
+    # package and its import path stay visible (read-only) if they are there
+    for path in _code_under_tmp():
+        args += ["--ro-bind", str(path), str(path)]
     for path in (scratch, *writable):
         args += ["--bind", str(path), str(path)]
     return args
+
+
+def _code_under_tmp() -> list[Path]:
+    here = Path(__file__).resolve().parents[2]  # the folder holding gencontrol_jax/
+    candidates = {Path(sys.prefix), Path(sys.base_prefix), here}
+    candidates |= {Path(p) for p in sys.path if p}
+    candidates |= {Path(p) for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p}
+    out = []
+    for p in candidates:
+        try:
+            p = p.resolve()
+        except OSError:
+            continue
+        if p.exists() and (p == Path("/tmp") or Path("/tmp") in p.parents):
+            out.append(p)
+    # outermost first, and no path inside another one already bound
+    out.sort(key=lambda p: len(p.parts))
+    kept: list[Path] = []
+    for p in out:
+        if not any(k == p or k in p.parents for k in kept):
+            kept.append(p)
+    return kept
 
 
 @lru_cache(maxsize=1)
