@@ -42,7 +42,7 @@ class AttemptJob:
     best_verified_cost: float | None = None  # None: no verified design yet
     precision: str = "float32"
     agreement_tolerance: float = 0.05
-    smoke_periods: int = 400
+    smoke_periods: int = 0  # short simulations before tuning (0: the swarm's first step)
     n_gain_sets: int = 4
 
 
@@ -96,6 +96,8 @@ def smoke(cls, nominal: dict, plant, scenario, *, periods: int, n_gain_sets: int
                 "the controller returns a non-finite input (NaN/inf) at the first sample "
                 "with its default gains",
             )
+        if periods <= 0:  # the swarm's own first generation simulates it (one compile)
+            return {"controller": ctrl, "gains": list(space.names), "finite": 0}
         stage = "trace and simulate"
         short = truncated(scenario, periods)
         zs = jnp.concatenate(
@@ -220,8 +222,18 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
                 "generation", id=job.aid, generation=g, best=j, of=job.generations
             ),
         )
-        ev_nom = evaluate(nominal_problem, res.controller)
-        ev_batch = evaluate(batch_problem, res.controller) if batch_problem else None
+        nominal_first = batch_problem is not None and batch_problem.leads(nominal_problem)
+
+        def evaluations(controller):
+            """Nominal and batch evaluations; the nominal one is the batch's member 0 when
+            the batch starts with the nominal case (one simulation, one compile)."""
+            if batch_problem is None:
+                return evaluate(nominal_problem, controller), None
+            ev_b = evaluate(batch_problem, controller)
+            ev_n = ev_b.member(0) if nominal_first else evaluate(nominal_problem, controller)
+            return ev_n, ev_b
+
+        ev_nom, ev_batch = evaluations(res.controller)
         extra_evals = 0
         if job.retune_near_miss and _near_miss(ev_batch or ev_nom):
             # the structure nearly meets the spec: a second, longer swarm seeded with the
@@ -240,8 +252,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
             if res2.cost < res.cost:
                 extra_evals = res.evaluations
                 res = res2
-                ev_nom = evaluate(nominal_problem, res.controller)
-                ev_batch = evaluate(batch_problem, res.controller) if batch_problem else None
+                ev_nom, ev_batch = evaluations(res.controller)
         space = ParameterSpace.of(template)
         diag = diagnose(
             ev_nom,

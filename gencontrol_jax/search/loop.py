@@ -145,7 +145,6 @@ class _Runner:
         self.settings = DesignSettings(**self.config["settings"])
         probs = store.problem()
         self.nominal_problem, self.batch_problem = probs["nominal"], probs["batch"]
-        self.tune_problem = self.batch_problem or self.nominal_problem
         self.nominal = self.config["nominal"]
         self.policy = policy
         self.progress = progress or (lambda e: None)
@@ -160,7 +159,6 @@ class _Runner:
             limits=Limits(
                 wall_time=self.settings.sandbox_timeout, memory_mb=self.settings.sandbox_memory_mb
             ),
-            cache_dir=store.root / "xla_cache",
         )
         self.finalist_checks = (
             planned_checks(self.nominal_problem, precision=self.settings.precision)

@@ -13,8 +13,6 @@ Every failure is a :class:`CheckResult` with a one-line reason; nothing raises i
 design loop.
 """
 
-from pathlib import Path
-
 from .restricted import CheckResult as CheckResult
 from .restricted import SandboxError as SandboxError
 from .restricted import check_source as check_source
@@ -32,7 +30,7 @@ def smoke_test(
     memory_mb: int = 3000,
     smoke_periods: int = 400,
     n_gain_sets: int = 4,
-    cache_dir: Path | None = None,
+    cache_dir="default",
 ) -> CheckResult:
     """Static check, then load + trace + short simulations in a worker with limits."""
     from ..tuning import Problem

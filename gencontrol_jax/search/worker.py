@@ -169,6 +169,19 @@ class Limits:
     cpu_seconds: int = 3600
 
 
+def compilation_cache_dir() -> Path | None:
+    """Where workers keep JAX's persistent compilation cache: ``GENCONTROL_COMPILATION_CACHE``
+    (``off`` disables it), else ``~/.cache/gencontrol_jax/xla``. Shared by every run on
+    the machine, so a structure compiled once (same shapes) is loaded, not compiled, by
+    the next worker, run or test that needs it."""
+    value = os.environ.get("GENCONTROL_COMPILATION_CACHE")
+    if value == "off":
+        return None
+    if value:
+        return Path(value)
+    return Path.home() / ".cache" / "gencontrol_jax" / "xla"
+
+
 class WorkerFailure(RuntimeError):
     """The worker died, hung or exceeded a limit; the reason is one line."""
 
@@ -202,8 +215,10 @@ class Worker:
         *,
         limits: Limits = Limits(),
         level: Isolation | None = None,
-        cache_dir: Path | None = None,
+        cache_dir: Path | str | None = "default",
     ):
+        if cache_dir == "default":
+            cache_dir = compilation_cache_dir()
         self.limits = limits
         self.level = level or isolation()
         self.scratch = Path(tempfile.mkdtemp(prefix="gencontrol-worker-"))
@@ -336,7 +351,7 @@ class Worker:
 class WorkerPool:
     """Hands out fresh workers, one per candidate, keeping the next one warming up."""
 
-    def __init__(self, setup: dict, *, limits: Limits = Limits(), cache_dir: Path | None = None):
+    def __init__(self, setup: dict, *, limits: Limits = Limits(), cache_dir="default"):
         self.setup, self.limits, self.cache_dir = setup, limits, cache_dir
         self.level = isolation()
         self._spare: Worker | None = None

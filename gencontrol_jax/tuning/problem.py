@@ -71,6 +71,27 @@ class Problem(eqx.Module):
         """The ``i``-th (plant, scenario) pair, unbatched."""
         return jax.tree.map(lambda a: a[i], (self.plants, self.scenarios))
 
+    def leads(self, other: "Problem") -> bool:
+        """Is this problem's first member ``other`` (a one-member problem), with the same
+        objective and solver? Then ``other``'s evaluation is member 0 of this one's."""
+        if other.batch_size != 1 or self.delay != other.delay:
+            return False
+        mine = jax.tree.map(lambda a: a[:1], (self.plants, self.scenarios))
+        theirs = (other.plants, other.scenarios)
+        if jax.tree.structure(mine) != jax.tree.structure(theirs):
+            return False
+        same = [
+            np.array_equal(np.asarray(a), np.asarray(b))
+            for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(theirs))
+        ]
+        rest = (self.objective, self.integrator, self.metrics)
+        other_rest = (other.objective, other.integrator, other.metrics)
+        same_rest = jax.tree.structure(rest) == jax.tree.structure(other_rest) and all(
+            np.array_equal(np.asarray(a), np.asarray(b))
+            for a, b in zip(jax.tree.leaves(rest), jax.tree.leaves(other_rest))
+        )
+        return all(same) and same_rest
+
     def replace(self, **changes) -> "Problem":
         fields = {f: getattr(self, f) for f in self.__dataclass_fields__}
         fields.update(changes)
@@ -206,6 +227,30 @@ class Evaluation:
                 }
             )
         return rows
+
+    def member(self, i: int) -> "Evaluation":
+        """The evaluation of batch member ``i`` alone (as if scored on a problem of that
+        one member): no new simulation."""
+
+        def take(tree):
+            return jax.tree.map(lambda a: a[i : i + 1], tree) if tree is not None else None
+
+        m, fig = take(self.metrics), take(self.figures)
+        spec = self.objective.spec
+        terms = {k: float(v[i]) for k, v in self.member_terms.items()}
+        return Evaluation(
+            cost=float(self.member_costs[i]),
+            member_costs=self.member_costs[i : i + 1],
+            metrics=m,
+            spec=spec.check(m, fig),
+            passed=spec.passed(m, fig),
+            nominal_passed=spec.passed(m, fig),
+            terms=terms,
+            member_terms={k: v[i : i + 1] for k, v in self.member_terms.items()},
+            objective=self.objective,
+            trajectory=take(self.trajectory),
+            figures=fig,
+        )
 
     def _aggregate_member(self) -> int | None:
         if self.objective.aggregate == "worst":

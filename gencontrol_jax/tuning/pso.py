@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from evosax.algorithms import PSO
-from jax.sharding import Mesh, PartitionSpec
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ..controllers import AbstractController
 from .problem import Problem
@@ -115,24 +115,36 @@ def _params(strategy: PSO, settings: PSOSettings):
 
 
 @eqx.filter_jit
-def _init(key, z_first, strategy, params, fitness_fn, args):
+def _placeholder(key, z_first, strategy, params):
+    """The initial population and a state of the right structure (no fitness yet)."""
     k_pop, k_init = jax.random.split(key)
     pop = jax.random.uniform(k_pop, (strategy.population_size, z_first.shape[-1]))
     pop = pop.at[: z_first.shape[0]].set(z_first)
-    return strategy.init(k_init, pop, fitness_fn(pop, args), params)
+    state = strategy.init(k_init, pop, jnp.zeros(strategy.population_size, pop.dtype), params)
+    # strong types, as the scan returns them (a weak generation counter would retrace)
+    state = jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), state)
+    return pop, k_init, state
 
 
 @eqx.filter_jit
-def _run_chunk(state, keys, strategy, params, fitness_fn, args):
-    def generation(state, key):
+def _run_chunk(state, steps, pop0, k_init, strategy, params, fitness_fn, args):
+    """``len(steps)`` PSO steps in one ``lax.scan``. Step 0 of the run scores the
+    initial population and initialises the swarm with it, every later one is a
+    generation (ask, clip, score, tell): one scoring call in the program, so the swarm
+    cost compiles once for the whole run."""
+
+    def step(state, inp):
+        key, first = inp
         k_ask, k_tell = jax.random.split(key)
-        pop, state = strategy.ask(k_ask, state, params)
-        pop = jnp.clip(pop, 0.0, 1.0)
+        asked, asked_state = strategy.ask(k_ask, state, params)
+        pop = jnp.where(first, pop0, jnp.clip(asked, 0.0, 1.0))
         fit = fitness_fn(pop, args)
-        state, _ = strategy.tell(k_tell, pop, fit, state, params)
+        initial = strategy.init(k_init, pop0, fit, params)
+        told, _ = strategy.tell(k_tell, pop, fit, asked_state, params)
+        state = jax.tree.map(lambda a, b: jnp.where(first, a, b), initial, told)
         return state, (state.best_fitness, jnp.min(jnp.where(jnp.isnan(fit), jnp.inf, fit)))
 
-    return jax.lax.scan(generation, state, keys)
+    return jax.lax.scan(step, state, steps)
 
 
 def _chunk_length(generations: int, chunk: int) -> int:
@@ -168,6 +180,7 @@ def minimize(
     chunk: int = 10,
     settings: PSOSettings = PSOSettings(),
     progress: Callable[[int, float], None] | None = None,
+    mesh: Mesh | None = None,
 ) -> SwarmResult:
     """PSO over the unit cube ``[0, 1]^d``: the engine under :func:`tune`.
 
@@ -186,22 +199,35 @@ def minimize(
     strategy = _strategy(population, int(z_first.shape[-1]))
     params = _params(strategy, settings)
     k_init, k_run = jax.random.split(key)
-    state = _init(k_init, z_first, strategy, params, fitness_fn, args)
-    length = _chunk_length(generations, chunk)
-    keys = jax.random.split(k_run, generations)
-    keys = keys.reshape((generations // length, length, *keys.shape[1:]))
+    pop0, k_pop_init, state = _placeholder(k_init, z_first, strategy, params)
+    if mesh is not None and mesh.size > 1:
+        # replicated over the mesh, as the sharded swarm cost returns the state: the
+        # first chunk then has the inputs of every later one (no second compile)
+        pop0, k_pop_init, state = jax.device_put(
+            (pop0, k_pop_init, state), NamedSharding(mesh, PartitionSpec())
+        )
+    # step 0 initialises (its key is unused), steps 1..G are the generations
+    n_steps = generations + 1
+    keys = jnp.concatenate([k_run[None], jax.random.split(k_run, generations)])
+    first = jnp.arange(n_steps) == 0
+    length = _chunk_length(n_steps, chunk)
+    shape = (n_steps // length, length)
+    keys = keys.reshape((*shape, *keys.shape[1:]))
+    first = first.reshape(shape)
     best_hist, gen_hist = [], []
-    for i, chunk_keys in enumerate(keys):
-        state, (best, gen_best) = _run_chunk(state, chunk_keys, strategy, params, fitness_fn, args)
+    for i in range(shape[0]):
+        state, (best, gen_best) = _run_chunk(
+            state, (keys[i], first[i]), pop0, k_pop_init, strategy, params, fitness_fn, args
+        )
         best_hist.append(np.asarray(best))
         gen_hist.append(np.asarray(gen_best))
         if progress is not None:
-            progress((i + 1) * length, float(best[-1]))
+            progress((i + 1) * length - 1, float(best[-1]))
     return SwarmResult(
         best=np.asarray(state.best_solution),
         cost=float(state.best_fitness),
-        best_history=np.concatenate(best_hist),
-        generation_history=np.concatenate(gen_hist),
+        best_history=np.concatenate(best_hist)[1:],
+        generation_history=np.concatenate(gen_hist)[1:],
         population=population,
     )
 
@@ -266,6 +292,7 @@ def tune(
         chunk=chunk,
         settings=settings,
         progress=progress,
+        mesh=mesh,
     )
     z_best, cost = jnp.asarray(swarm.best), swarm.cost
     polish = None

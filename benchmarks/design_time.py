@@ -1,0 +1,97 @@
+"""Where the main job's time goes: the paper-case design, broken down from its event log.
+
+Runs the README's main job (offline rule policy, the paper case's config: 4 attempts,
+finalist verification; ``--report`` adds the baselines and the report) and prints the
+wall time of each phase, measured from the events the run logs as it goes:
+
+- worker start + check: from an attempt's proposal to its check (interpreter, JAX,
+  problem load when the pool had no warm worker; the candidate's load and first step);
+- tune: the PSO run (compile included), as the worker measured it;
+- verification: the finalist checks (switched model, reference solver, agreement);
+- evaluation: the rest of the attempt (scoring the tuned controller, diagnosis);
+- baselines and report (with ``--report``).
+
+Writes ``benchmarks/results/design_time.json``.
+
+    python benchmarks/design_time.py [--report] [--out runs/design_time]
+"""
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+
+import gencontrol_jax as gc  # noqa: F401  (host devices before JAX starts)
+from gencontrol_jax.config import load_config
+from gencontrol_jax.search import DesignSettings, design
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def breakdown(events: list[dict]) -> dict:
+    t0 = events[0]["time"]
+    by_id: dict[int, dict] = {}
+    out = {"check": 0.0, "tune": 0.0, "verification": 0.0, "evaluation": 0.0}
+    for e in events:
+        if "id" in e and e["type"] in ("proposal", "check", "tuned", "verification"):
+            by_id.setdefault(e["id"], {})[e["type"]] = e
+    for a in by_id.values():
+        if "proposal" in a and "check" in a:
+            out["check"] += a["check"]["time"] - a["proposal"]["time"]
+        if "tuned" in a and "check" in a:
+            tune = a["tuned"]["tune_s"]
+            verify = a.get("verification", {}).get("seconds", 0.0)
+            out["tune"] += tune
+            out["verification"] += verify
+            out["evaluation"] += a["tuned"]["time"] - a["check"]["time"] - tune - verify
+    rounds = [e for e in events if e["type"] == "round_done"]
+    base = [e for e in events if e["type"] == "baseline"]
+    out["design"] = (rounds[-1]["time"] if rounds else events[-1]["time"]) - t0
+    if base:
+        out["baselines"] = base[-1]["time"] - rounds[-1]["time"]
+    out["total"] = events[-1]["time"] - t0
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--report", action="store_true", help="also tune the baselines and report")
+    ap.add_argument("--out", default="runs/design_time")
+    args = ap.parse_args()
+    cfg = load_config()
+    out = Path(args.out)
+    if out.exists():
+        shutil.rmtree(out)
+    settings = DesignSettings(**{**cfg.design, **({} if args.report else {"baselines": ()})})
+    t0 = time.perf_counter()
+    res = design(
+        cfg.plant,
+        cfg.scenario,
+        run_dir=out,
+        batch=cfg.batch,
+        objective=cfg.objective,
+        settings=settings,
+        extra_config={"config": cfg.raw},
+    )
+    t_design = time.perf_counter() - t0
+    t_report = 0.0
+    if args.report:
+        from gencontrol_jax.report import build_report
+
+        t1 = time.perf_counter()
+        build_report(out)
+        t_report = time.perf_counter() - t1
+    events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
+    row = breakdown(events)
+    row.update(wall_design=t_design, report=t_report, wall=t_design + t_report)
+    row["lineage"] = [(a.class_name, a.cost) for a in res.lineage]
+    row["verdict"] = res.best.diagnosis.verdict.text() if res.best else None
+    for k, v in row.items():
+        print(f"{k:14s} {v:8.1f} s" if isinstance(v, float) else f"{k:14s} {v}")
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "design_time.json").write_text(json.dumps(row, indent=2))
+
+
+if __name__ == "__main__":
+    main()
