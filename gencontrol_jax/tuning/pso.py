@@ -127,7 +127,7 @@ def _placeholder(key, z_first, strategy, params):
 
 
 @eqx.filter_jit
-def _run_chunk(state, steps, pop0, k_init, strategy, params, fitness_fn, args):
+def _run_chunk(state, steps, pop0, k_init, strategy, params, fitness_fn, args, replicated):
     """``len(steps)`` PSO steps in one ``lax.scan``. Step 0 of the run scores the
     initial population and initialises the swarm with it, every later one is a
     generation (ask, clip, score, tell): one scoring call in the program, so the swarm
@@ -144,7 +144,12 @@ def _run_chunk(state, steps, pop0, k_init, strategy, params, fitness_fn, args):
         state = jax.tree.map(lambda a, b: jnp.where(first, a, b), initial, told)
         return state, (state.best_fitness, jnp.min(jnp.where(jnp.isnan(fit), jnp.inf, fit)))
 
-    return jax.lax.scan(step, state, steps)
+    state, hist = jax.lax.scan(step, state, steps)
+    if replicated is not None:
+        # the state leaves as they came in (replicated), whatever sharding XLA propagated
+        # from the sharded swarm cost: the next chunk's inputs are this one's (one compile)
+        state = jax.lax.with_sharding_constraint(state, replicated)
+    return state, hist
 
 
 def _chunk_length(generations: int, chunk: int) -> int:
@@ -200,12 +205,12 @@ def minimize(
     params = _params(strategy, settings)
     k_init, k_run = jax.random.split(key)
     pop0, k_pop_init, state = _placeholder(k_init, z_first, strategy, params)
+    replicated = None
     if mesh is not None and mesh.size > 1:
-        # replicated over the mesh, as the sharded swarm cost returns the state: the
-        # first chunk then has the inputs of every later one (no second compile)
-        pop0, k_pop_init, state = jax.device_put(
-            (pop0, k_pop_init, state), NamedSharding(mesh, PartitionSpec())
-        )
+        # replicated over the mesh in and out of every chunk: the first chunk then has
+        # the inputs of every later one (no second compile)
+        replicated = NamedSharding(mesh, PartitionSpec())
+        pop0, k_pop_init, state = jax.device_put((pop0, k_pop_init, state), replicated)
     # step 0 initialises (its key is unused), steps 1..G are the generations
     n_steps = generations + 1
     keys = jnp.concatenate([k_run[None], jax.random.split(k_run, generations)])
@@ -217,7 +222,15 @@ def minimize(
     best_hist, gen_hist = [], []
     for i in range(shape[0]):
         state, (best, gen_best) = _run_chunk(
-            state, (keys[i], first[i]), pop0, k_pop_init, strategy, params, fitness_fn, args
+            state,
+            (keys[i], first[i]),
+            pop0,
+            k_pop_init,
+            strategy,
+            params,
+            fitness_fn,
+            args,
+            replicated,
         )
         best_hist.append(np.asarray(best))
         gen_hist.append(np.asarray(gen_best))
