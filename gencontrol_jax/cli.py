@@ -222,7 +222,11 @@ def main(argv=None) -> int:
     d.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
     d.add_argument("--seed", type=int, default=None)
     d.add_argument(
-        "--start", default=None, help="template name or a .py file with a controller (default smc)"
+        "--start",
+        default=None,
+        help="template name or a .py file with a controller (default: the first rung of "
+        "the plant's family: smc on a boost, pi_voltage on other converters, pi on linear "
+        "plants and drives)",
     )
     d.add_argument("--population", type=int, default=None)
     d.add_argument("--generations", type=int, default=None)

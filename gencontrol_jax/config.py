@@ -30,31 +30,47 @@ def _num(v):
 
 SCENARIO_KEYS = {"t_end": "s", "control_period": "s", "reference": "", "initial_state": ""}
 UNCERTAINTY_KEYS = {"mode", "n_draws", "seed"}
-DESIGN_KEYS = {
-    "start": str,
-    "population": int,
-    "generations": int,
-    "max_attempts": int,
-    "extra_rounds": int,
-    "patience": int,
-    "seed": int,
-    "wall_time": float,
-    "polish_steps": int,
-    "sandbox_timeout": float,
-    "verify": bool,
-    "precision": str,
-    "agreement_tolerance": float,
-}
-LLM_KEYS = {
-    "model": str,
-    "api_base": str,
-    "n_candidates": int,
-    "temperature": float,
-    "timeout": float,
-    "max_retries": int,
-    "max_tokens": int,
-    "max_cost_usd": float,
-}
+
+
+def _field_kinds(fields_: dict, skip: frozenset = frozenset()) -> dict:
+    """``{name: python type}`` of the scalar/str/bool/tuple-of-str settings of a class
+    (its annotations, ``X | None`` as ``X``): the config accepts exactly these keys."""
+    import types
+    import typing
+
+    out = {}
+    for name, hint in fields_.items():
+        if name in skip:
+            continue
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+            hint = args[0] if len(args) == 1 else hint
+        if typing.get_origin(hint) is tuple:
+            out[name] = list
+        elif hint in (int, float, str, bool):
+            out[name] = hint
+    return out
+
+
+def _design_keys() -> dict:
+    import typing
+
+    from .search.loop import DesignSettings
+
+    return _field_kinds(typing.get_type_hints(DesignSettings))
+
+
+def _llm_keys() -> dict:
+    import inspect
+
+    from .search.llm import LLMPolicy
+
+    params = inspect.signature(LLMPolicy.__init__).parameters
+    hints = {n: p.annotation for n, p in params.items() if n not in ("self", "model")}
+    kinds = _field_kinds(hints, skip=frozenset({"api_key", "cache_dir"}))
+    return {"model": str, **kinds}
+
+
 TABLES = {"plant", "scenario", "uncertainty", "spec", "weights", "objective", "design", "llm"}
 
 
@@ -71,10 +87,14 @@ class DesignConfig:
 
 def load_config(path: Path | str | None = None) -> DesignConfig:
     path = Path(path) if path is not None else PAPER_CASE
+    if path.is_dir():
+        raise ConfigError(f"config path {path} is a directory; give a .toml file")
     try:
         raw = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise ConfigError(f"config file {path} not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"config file {path} cannot be read: {e}") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
     return build_config(raw)
@@ -101,6 +121,7 @@ def build_config(raw: dict) -> DesignConfig:
     if kind not in PLANTS:
         raise ConfigError(f"plant.type must be one of {sorted(PLANTS)}, got {kind!r}")
     plant = _build_plant(kind, p)
+    case = type(plant).default_case
     tracking = isinstance(plant, TransferFunctionPlant)
 
     s = dict(raw.get("scenario", {}))
@@ -123,11 +144,12 @@ def build_config(raw: dict) -> DesignConfig:
                 disturbance=_schedule(s.get("input_disturbance", 0.0)),
             )
         else:
-            defaults = SCENARIO_DEFAULTS.get(type(plant).__name__, SCENARIO_DEFAULTS["boost"])
+            defaults = case.scenario
             if "control_period" in defaults:
                 period = s.get("control_period", defaults["control_period"])
-            else:
+            else:  # a converter: one control period per switching period
                 period = s.get("control_period", 1.0 / float(plant.switching_frequency))
+            _check_signals(plant, {n: s.get(n, defaults.get(n, 0.0)) for n in exo_names})
             scenario = Scenario.build(
                 t_end=float(s.get("t_end", defaults["t_end"])),
                 control_period=float(period),
@@ -136,6 +158,8 @@ def build_config(raw: dict) -> DesignConfig:
                 initial_state=s.get("initial_state"),
             )
         scenario.check(plant)
+    except ConfigError:
+        raise
     except ValueError as e:
         raise ConfigError(_as_key(str(e), "scenario")) from None
 
@@ -198,74 +222,40 @@ def build_config(raw: dict) -> DesignConfig:
     objective = Objective(spec=spec, weights=weights, aggregate=agg)
 
     design = dict(raw.get("design", {}))
+    design_keys = _design_keys()
     for k, v in design.items():
-        if k not in DESIGN_KEYS:
-            raise ConfigError(f"unknown key design.{k}; allowed: {sorted(DESIGN_KEYS)}")
-        _check_type(f"design.{k}", v, DESIGN_KEYS[k])
-        if DESIGN_KEYS[k] is int and k != "seed" and v < (0 if k == "extra_rounds" else 1):
-            raise ConfigError(f"design.{k} must be >= {0 if k == 'extra_rounds' else 1}, got {v}")
-    if tracking:
-        design.setdefault("start", "pi")
+        if k not in design_keys:
+            raise ConfigError(f"unknown key design.{k}; allowed: {sorted(design_keys)}")
+        _check_type(f"design.{k}", v, design_keys[k])
+        if design_keys[k] is list:
+            if not all(isinstance(x, str) for x in v):
+                raise ConfigError(f"design.{k} must be a list of strings, got {v!r}")
+            design[k] = tuple(v)
+    try:
+        from .search.loop import DesignSettings
+
+        DesignSettings(**design)  # every range check lives in the class
+    except (ValueError, TypeError) as e:
+        raise ConfigError("design." + str(e).removeprefix("DesignSettings: ")) from None
     llm = dict(raw.get("llm", {}))
+    llm_keys = _llm_keys()
     for k, v in llm.items():
-        if k not in LLM_KEYS:
-            raise ConfigError(f"unknown key llm.{k}; allowed: {sorted(LLM_KEYS)}")
-        _check_type(f"llm.{k}", v, LLM_KEYS[k])
+        if k not in llm_keys:
+            raise ConfigError(f"unknown key llm.{k}; allowed: {sorted(llm_keys)}")
+        _check_type(f"llm.{k}", v, llm_keys[k])
     return DesignConfig(plant, scenario, batch, objective, design, llm, raw)
 
-
-# scenario defaults per plant class (the paper case for the converters)
-SCENARIO_DEFAULTS = {
-    "boost": {
-        "t_end": 0.75,
-        "reference": 100.0,
-        "input_voltage": 50.0,
-        "load_resistance": [[0.0, 50.0], [0.25, 100.0], [0.5, 50.0]],
-    },
-    "BoostCPLAveraged": {
-        "t_end": 0.75,
-        "reference": 100.0,
-        "input_voltage": 50.0,
-        "load_power": [[0.0, 100.0], [0.25, 200.0], [0.5, 100.0]],
-    },
-    "BuckBoostAveraged": {
-        "t_end": 0.3,
-        "reference": -48.0,
-        "input_voltage": 24.0,
-        "load_resistance": [[0.0, 24.0], [0.1, 12.0], [0.2, 24.0]],
-    },
-    "BuckBoostSwitched": {
-        "t_end": 0.3,
-        "reference": -48.0,
-        "input_voltage": 24.0,
-        "load_resistance": [[0.0, 24.0], [0.1, 12.0], [0.2, 24.0]],
-    },
-    "DCMotor": {
-        "control_period": 1e-4,
-        "t_end": 0.4,
-        "reference": 300.0,
-        "load_torque": [[0.0, 0.0], [0.2, 0.1]],
-    },
-    "BoostCPLSwitched": {
-        "t_end": 0.75,
-        "reference": 100.0,
-        "input_voltage": 50.0,
-        "load_power": [[0.0, 100.0], [0.25, 200.0], [0.5, 100.0]],
-    },
-    "PMSM": {
-        "control_period": 1e-4,
-        "t_end": 0.4,
-        "reference": 300.0,
-        "load_torque": [[0.0, 0.0], [0.2, 0.2]],
-    },
-}
 
 TF_KEYS = {"num": list, "den": list, "delay": float, "gain": float, "input_limits": list}
 
 
 def _build_plant(kind: str, p: dict):
+    """The plant of ``[plant]``: the class's default case with the table's keys over it
+    (a partial table keeps the other defaults; a TF plant takes num and den together)."""
     cls = PLANTS[kind]
     if cls is TransferFunctionPlant:
+        if "num" not in p and "den" not in p:
+            p = {**cls.default_case.parameters, **p}
         for k, v in p.items():
             if k not in TF_KEYS:
                 raise ConfigError(f"unknown key plant.{k}; {kind} takes {sorted(TF_KEYS)}")
@@ -288,12 +278,9 @@ def _build_plant(kind: str, p: dict):
         if k not in allowed:
             raise ConfigError(f"unknown key plant.{k}; {kind} takes {sorted(allowed)}")
         _check_type(f"plant.{k}", v, float)
+    merged = {**cls.default_case.parameters, **p}
     try:
-        return cls(
-            **{k: float(v) for k, v in p.items()}
-            if p
-            else {"inductance": 1e-3, "capacitance": 1100e-6, "switching_frequency": 20e3}
-        )
+        return cls(**{k: float(v) for k, v in merged.items()})
     except TypeError as e:
         raise ConfigError(f"plant: {e}") from None
     except ValueError as e:
@@ -333,6 +320,21 @@ def _spec_table(spec_raw: dict, plant) -> dict:
                 value, where_value = item, where
             _check_type(where_value, value, float)  # the range is the Spec's to check
     return spec_raw
+
+
+def _check_signals(plant, signals: dict) -> None:
+    """Every value of a resistance, power or voltage signal must be usable: a load
+    resistance > 0 (a short circuit is not a load), an input voltage > 0."""
+    positive = {"load_resistance": "ohm", "input_voltage": "V"}
+    for name, v in signals.items():
+        if name not in positive:
+            continue
+        values = [v] if _num(v) else [x[1] for x in v if isinstance(x, list) and len(x) == 2]
+        bad = [x for x in values if _num(x) and not x > 0]
+        if bad:
+            raise ConfigError(
+                f"scenario.{name} must be > 0 {positive[name]} at all times, got {bad[0]:g}"
+            )
 
 
 def _schedule(v):

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .metrics import SegmentKind
-from .plants import AbstractPlant, BoostAveraged
+from .plants import AbstractConverter, AbstractPlant, BoostAveraged
 
 ScheduleLike = float | Sequence[tuple[float, float]]
 
@@ -225,18 +225,17 @@ def paper_case(*, inductor_resistance: float = 0.0, t_end: float = 0.75):
     Load steps R = 50 -> 100 ohm at 0.25 s and back to 50 ohm at 0.5 s; start-up
     from the rest state (v_C = V_in, i_L = 0). Returns ``(plant, scenario)``.
     """
-    plant = BoostAveraged(
-        inductance=1e-3,
-        capacitance=1100e-6,
-        switching_frequency=20e3,
-        inductor_resistance=inductor_resistance,
-    )
-    steps = [(0.0, 50.0), (0.25, 100.0), (0.5, 50.0)]
+    case = BoostAveraged.default_case  # the one place the paper's numbers live
+    plant = BoostAveraged(**case.parameters, inductor_resistance=inductor_resistance)
+    steps = [tuple(s) for s in case.scenario["load_resistance"]]
     scenario = Scenario.build(
         t_end=t_end,
-        control_period=1 / 20e3,
-        reference=100.0,
-        exogenous={"input_voltage": 50.0, "load_resistance": [s for s in steps if s[0] < t_end]},
+        control_period=1 / float(plant.switching_frequency),
+        reference=case.scenario["reference"],
+        exogenous={
+            "input_voltage": case.scenario["input_voltage"],
+            "load_resistance": [s for s in steps if s[0] < t_end],
+        },
     )
     scenario.check(plant)
     return plant, scenario
@@ -388,14 +387,14 @@ def uncertainty_batch(
     return stack([p for p, _ in pairs]), stack([s for _, s in pairs])
 
 
-def nominal_values(plant: AbstractPlant, scenario: Scenario) -> dict[str, float]:
+def nominal_values(plant: AbstractPlant, scenario: Scenario) -> dict[str, float | str]:
     """What a controller designer knows: nominal plant parameters and signals at t = 0.
 
     For a batch, the first member (the nominal case of :func:`uncertainty_batch`).
     Keys: the plant's scalar array parameters, its input limits (``duty_min``,
     ``duty_max`` and the same as ``input_min``, ``input_max``), the plant's
     :meth:`~AbstractPlant.design_values`, ``reference``, each exogenous signal,
-    ``control_period``.
+    ``control_period``; for a converter its ``topology`` (a :class:`Topology` value).
     """
     first = jax.tree.map(lambda a: a[0], (plant, scenario)) if batch_size_of(scenario) else None
     if first is not None:
@@ -418,6 +417,8 @@ def nominal_values(plant: AbstractPlant, scenario: Scenario) -> dict[str, float]
         g = out["load_power"] / out["reference"] ** 2 + 1.0 / out.get("parallel_resistance", np.inf)
         out["load_resistance"] = 1.0 / g
     out["control_period"] = scenario.control_period
+    if isinstance(plant, AbstractConverter):  # its templates' feed-forward comes from it
+        out["topology"] = plant.topology.value
     return out
 
 

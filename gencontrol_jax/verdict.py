@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .integrators import RK4, Diffrax
+from .plants import AbstractConverter
 from .tuning.problem import Evaluation, Problem, evaluate
 
 
@@ -242,8 +243,12 @@ def planned_checks(nominal_problem: Problem, *, precision: str = "float32") -> t
 
 
 def _switched_twin(plants):
-    switched = getattr(type(plants), "switched", None)
-    return switched(plants) if callable(switched) else None
+    """The switched model of an averaged converter (``None`` for any other plant, and for
+    a plant that already is the switched model)."""
+    if not isinstance(plants, AbstractConverter):
+        return None
+    twin = plants.switched()
+    return None if type(twin) is type(plants) else twin
 
 
 def to_float64(tree):

@@ -18,6 +18,7 @@ def test_paper_case_config_matches_the_builtin_case(paper):
     assert cfg.batch[0].inductance.shape == (9,)
     assert cfg.objective.spec.value("overshoot") == pytest.approx(0.05)
     assert cfg.design["start"] == "smc"
+    assert build_config({}).design.get("start") is None  # the family picks: smc on a boost
 
 
 def test_every_option_has_a_default():
@@ -110,3 +111,57 @@ def test_cli_bad_config_exits_with_one_line(tmp_path):
     assert res.returncode == 2
     assert res.stderr.strip() == ("gencontrol: error: plant.capacitance must be > 0 F, got -0.001")
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("kind", sorted(__import__("gencontrol_jax").plants.PLANTS))
+def test_every_registered_plant_builds_from_its_type_alone(kind):
+    """``{plant = {type = NAME}}`` is the plant's own default case (parameters and
+    scenario from its class), whatever the paper's boost defaults are."""
+    from gencontrol_jax.plants import PLANTS
+
+    cfg = build_config({"plant": {"type": kind}})
+    cls = PLANTS[kind]
+    assert type(cfg.plant) is cls
+    case = cls.default_case
+    if "t_end" in case.scenario:
+        assert cfg.scenario.t_end == pytest.approx(case.scenario["t_end"])
+    r0, _ = cfg.scenario.signals(0)
+    assert float(r0) == pytest.approx(case.scenario["reference"])
+
+
+def test_a_partial_plant_table_keeps_the_other_defaults():
+    cfg = build_config({"plant": {"type": "buck", "inductance": 220e-6}})
+    assert float(cfg.plant.inductance) == pytest.approx(220e-6)
+    assert float(cfg.plant.switching_frequency) == pytest.approx(50e3)  # the buck's default
+    assert cfg.scenario.control_period == pytest.approx(1 / 50e3)
+    cfg = build_config({"plant": {"type": "boost", "duty_max": 0.9}})
+    assert float(cfg.plant.capacitance) == pytest.approx(1100e-6)
+
+
+def test_bad_inputs_are_one_line_errors(tmp_path):
+    with pytest.raises(ConfigError, match=r"scenario.load_resistance must be > 0 ohm .* got 0$"):
+        build_config({"scenario": {"load_resistance": [[0, 0.0]]}})
+    with pytest.raises(ConfigError, match=r"scenario.input_voltage must be > 0 V"):
+        build_config({"scenario": {"input_voltage": -5.0}})
+    with pytest.raises(ConfigError, match="is a directory"):
+        load_config(tmp_path)
+    with pytest.raises(ConfigError, match=r"plant.type must be one of"):
+        build_config({"plant": {"type": "flyback"}})
+    with pytest.raises(ConfigError, match=r"unknown key plant.capacitance; dc_motor takes"):
+        build_config({"plant": {"type": "dc_motor", "capacitance": 1e-3}})
+    with pytest.raises(ConfigError, match=r"design.baselines must be a list of strings"):
+        build_config({"design": {"baselines": [1, 2]}})
+
+
+def test_design_and_llm_keys_are_the_classes_fields():
+    """The config accepts exactly the fields of DesignSettings and LLMPolicy (generated,
+    not a hand-kept list)."""
+    import dataclasses
+
+    from gencontrol_jax.config import _design_keys, _llm_keys
+    from gencontrol_jax.search import DesignSettings
+
+    assert set(_design_keys()) == {f.name for f in dataclasses.fields(DesignSettings)}
+    assert {"model", "api_base", "n_candidates", "temperature", "max_history"} <= set(_llm_keys())
+    cfg = build_config({"design": {"max_cost_usd": 0.5, "retune_near_miss": False}})
+    assert DesignSettings(**cfg.design).max_cost_usd == 0.5

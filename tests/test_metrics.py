@@ -236,7 +236,7 @@ def test_divergence_is_finite_and_flagged():
     assert np.isfinite(float(j)) and float(j) >= 1000
 
 
-@pytest.mark.parametrize("name", sorted(templates_for("BoostAveraged")))
+@pytest.mark.parametrize("name", sorted(templates_for(gc.BoostAveraged)))
 def test_online_metrics_match_trajectory(paper, nominal, name):
     plant, scenario = paper
     ctrl = gc.get_template(name).default(nominal)

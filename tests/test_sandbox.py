@@ -150,8 +150,18 @@ def test_static_rejections(name):
         load_controller_class(source)
 
 
-def _workers() -> set[int]:
-    """PIDs of live worker processes (any run)."""
+def _parent(pid: int) -> int:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return 0
+    return int(stat.rpartition(")")[2].split()[1])
+
+
+def _workers(mine: bool = False) -> set[int]:
+    """PIDs of live worker processes: of any run, or (``mine``) those this test process
+    started (its descendants) and orphans re-parented to init, so that the workers of
+    another run on the same machine do not count."""
     out = set()
     for d in Path("/proc").iterdir():
         if d.name.isdigit():
@@ -161,6 +171,20 @@ def _workers() -> set[int]:
                 continue
             if b"gencontrol_jax.search._worker" in cmd:
                 out.add(int(d.name))
+    if mine:
+        me = os.getpid()
+
+        def ours(pid: int) -> bool:
+            parent = _parent(pid)
+            if parent == 1:
+                return True
+            while parent > 1:
+                if parent == me:
+                    return True
+                parent = _parent(parent)
+            return False
+
+        out = {p for p in out if ours(p)}
     return out
 
 
@@ -198,7 +222,7 @@ def _run_smoke(pool, source: str) -> dict:
 def test_runtime_rejections_by_effect(name, process_pool):
     source = (CORPUS / f"{name}.py").read_text()
     assert check_source(source).ok  # only running it shows the flaw
-    before = _workers()
+    before = _workers(mine=True)
     res = _run_smoke(process_pool, source)
     assert not res["ok"]
     assert RUNTIME[name] in res["reason"], res["reason"]
@@ -206,7 +230,7 @@ def test_runtime_rejections_by_effect(name, process_pool):
     assert not Path(MARKER + name).exists()  # whatever it tried to write is not there
     time.sleep(0.2)
     # the candidate's worker is gone (only the pool's warm spare may be new)
-    assert len(_workers() - before) <= 1
+    assert len(_workers(mine=True) - before) <= 1
 
 
 @pytest.mark.parametrize("name", sorted(CONTAINED))

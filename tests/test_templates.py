@@ -1,4 +1,6 @@
-"""Every template in the registry: builds, simulates, tunes to a stable loop; two meet the spec."""
+"""Every template in the registry: loads through the sandbox and runs on every plant it
+applies to (each plant's own default case); the boost templates tune to a stable loop;
+two meet the paper's spec."""
 
 import ast
 
@@ -7,8 +9,44 @@ import numpy as np
 import pytest
 
 import gencontrol_jax as gc
-from gencontrol_jax.controllers import templates_for
+from gencontrol_jax.config import build_config
+from gencontrol_jax.controllers import TEMPLATES, templates_for
+from gencontrol_jax.plants import PLANTS, AbstractBoost, AbstractConverter
+from gencontrol_jax.scenario import truncated
+from gencontrol_jax.search.restricted import check_source, load_controller_class
 from gencontrol_jax.tuning import Problem, evaluate, tune
+
+PAIRS = [(kind, name) for kind, cls in PLANTS.items() for name in templates_for(cls)]
+
+
+@pytest.mark.parametrize(("kind", "name"), PAIRS)
+def test_template_runs_on_every_plant_it_applies_to(kind, name):
+    cfg = build_config({"plant": {"type": kind}})
+    source = gc.template_source(name)
+    assert check_source(source).ok
+    cls = load_controller_class(source)  # as the design loop loads it: restricted
+    assert cls.applies_to(cfg.plant) and cls.__name__ == TEMPLATES[name].__name__
+    ctrl = cls.default(gc.nominal_values(cfg.plant, cfg.scenario))
+    res = gc.simulate(cfg.plant, ctrl, truncated(cfg.scenario, 200), record=True)
+    assert np.all(np.isfinite(np.asarray(res.trajectory["command"]))), (kind, name)
+    assert not bool(res.metrics.diverged), (kind, name)
+
+
+def test_families_are_types():
+    """A template applies to a plant by subclassing, never by a class-name string."""
+    assert set(templates_for(gc.BoostAveraged)) >= {"smc", "cascaded_pi", "pi_voltage"}
+    assert "smc" not in templates_for(PLANTS["buck"])  # a sliding-mode law written for boosts
+    assert "cascaded_pi" in templates_for(PLANTS["buck_boost_switched"])
+    assert templates_for(PLANTS["tf"]) == ("pi", "pid", "lead_lag", "pid_2dof")
+    for name, cls in TEMPLATES.items():
+        assert isinstance(cls.family, type | tuple), name
+    assert issubclass(PLANTS["buck"], AbstractConverter)
+    assert not issubclass(PLANTS["buck"], AbstractBoost)
+
+    class NewTopology(PLANTS["buck"]):  # a new converter class: the ladder applies at once
+        pass
+
+    assert templates_for(NewTopology) == templates_for(PLANTS["buck"])
 
 
 @pytest.fixture(scope="module")
@@ -16,7 +54,7 @@ def problem(paper):
     return Problem.build(*paper)
 
 
-@pytest.mark.parametrize("name", sorted(templates_for("BoostAveraged")))
+@pytest.mark.parametrize("name", sorted(templates_for(gc.BoostAveraged)))
 def test_template_is_stable_somewhere_in_its_bounds(name, problem, nominal):
     cls = gc.get_template(name)
     ctrl = cls.default(nominal)

@@ -290,7 +290,7 @@ def test_example_configs_load(name):
         ("dc_motor", "MotorCascade"),
         ("pmsm", "PI"),
         ("boost_cpl", "CascadedPI"),
-        ("buck_boost", "CascadedPIBuckBoost"),
+        ("buck_boost", "CascadedPI"),
     ],
 )
 def test_gencontrol_design_solves_the_example_config(tmp_path, name, final):

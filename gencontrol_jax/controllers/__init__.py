@@ -10,15 +10,14 @@ from pathlib import Path
 from .adaptive_smc import AdaptiveSMC as AdaptiveSMC
 from .base import AbstractController as AbstractController
 from .base import Bound as Bound
+from .base import Structure as Structure
 from .base import check_gains as check_gains
 from .base import gain as gain
 from .cascaded_pi import CascadedPI as CascadedPI
-from .cascaded_pi_buckboost import CascadedPIBuckBoost as CascadedPIBuckBoost
 from .lead_lag import LeadLag as LeadLag
 from .motor_cascade import MotorCascade as MotorCascade
 from .open_loop import OpenLoop as OpenLoop
 from .pi import PI as PI
-from .pi_buckboost import PIBuckBoost as PIBuckBoost
 from .pi_voltage import PIVoltage as PIVoltage
 from .pid import PID as PID
 from .pid_2dof import PID2DOF as PID2DOF
@@ -41,20 +40,15 @@ TEMPLATES: dict[str, type[AbstractController]] = {
     "lead_lag": LeadLag,
     "pid_2dof": PID2DOF,
     "motor_cascade": MotorCascade,
-    "pi_buckboost": PIBuckBoost,
-    "cascaded_pi_buckboost": CascadedPIBuckBoost,
 }
 
 _HERE = Path(__file__).parent
 
 
-def templates_for(plant_class: str) -> tuple[str, ...]:
-    """Names of the templates written for a plant class (``applies_to``), in order."""
-    return tuple(
-        name
-        for name, cls in TEMPLATES.items()
-        if plant_class in cls.applies_to or "any" in cls.applies_to
-    )
+def templates_for(plant) -> tuple[str, ...]:
+    """Names of the templates written for ``plant`` (a plant or a plant class: every
+    template whose ``family`` it belongs to), in registry order."""
+    return tuple(name for name, cls in TEMPLATES.items() if cls.applies_to(plant))
 
 
 def get_template(name: str) -> type[AbstractController]:

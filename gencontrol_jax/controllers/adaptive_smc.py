@@ -18,8 +18,10 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from gencontrol_jax.controllers.base import (
+    AbstractBoost,
     AbstractController,
     Bound,
+    Structure,
     boost_equivalent_duty,
     gain,
     nominal_value,
@@ -37,7 +39,8 @@ class AdaptiveSMC(AbstractController):
     i_max: float = eqx.field(static=True, default=16.0)
     K_min: float = eqx.field(static=True, default=1e-3)
     K_max: float = eqx.field(static=True, default=0.5)
-    applies_to = ("BoostAveraged", "BoostSwitched", "BoostCPLAveraged", "BoostCPLSwitched")
+    family = AbstractBoost
+    structure = Structure.SLIDING_MODE
 
     def bounds(self):
         return {

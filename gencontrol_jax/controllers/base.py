@@ -15,6 +15,7 @@ This module is the public surface that generated controller code imports::
 
 import abc
 import dataclasses
+import enum
 from typing import Any, ClassVar, NamedTuple
 
 import equinox as eqx
@@ -23,6 +24,29 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validation import concrete
+from ..plants import (
+    AbstractBoost,
+    AbstractBuck,
+    AbstractBuckBoost,
+    AbstractConverter,
+    AbstractLTI,
+    AbstractMotorDrive,
+    AbstractPlant,
+    DCMotor,
+    Topology,
+)
+
+__all__ = [
+    "AbstractBoost",
+    "AbstractBuck",
+    "AbstractBuckBoost",
+    "AbstractConverter",
+    "AbstractLTI",
+    "AbstractMotorDrive",
+    "AbstractPlant",
+    "DCMotor",
+    "Topology",
+]
 
 Measurement = dict[str, jax.Array]
 
@@ -41,10 +65,32 @@ def gain(value) -> jax.Array:
     return jnp.asarray(value, dtype=jnp.result_type(float))
 
 
-class AbstractController(eqx.Module):
-    """Base of every controller (templates and generated code alike)."""
+class Structure(enum.StrEnum):
+    """The kind of control law a template is (what the rule policy moves between)."""
 
-    applies_to: ClassVar[tuple[str, ...]] = ("any",)
+    OPEN_LOOP = "open loop"
+    VOLTAGE_MODE = "voltage mode"  # one loop from the output error to the input
+    CURRENT_MODE = "current mode"  # an inner current loop under an outer loop
+    SLIDING_MODE = "sliding mode"
+    LINEAR = "linear"  # PI/PID/lead-lag on a linear plant or drive
+    OTHER = "other"
+
+
+class AbstractController(eqx.Module):
+    """Base of every controller (templates and generated code alike).
+
+    ``family`` is the plant family the controller is written for (a class from
+    :mod:`gencontrol_jax.plants`): it applies to every plant that is an instance of it.
+    """
+
+    family: ClassVar[type[AbstractPlant] | tuple[type[AbstractPlant], ...]] = AbstractPlant
+    structure: ClassVar[Structure] = Structure.OTHER
+
+    @classmethod
+    def applies_to(cls, plant: AbstractPlant | type[AbstractPlant]) -> bool:
+        """Is this controller written for ``plant`` (an instance or a plant class)?"""
+        kind = plant if isinstance(plant, type) else type(plant)
+        return issubclass(kind, cls.family)
 
     @abc.abstractmethod
     def bounds(self) -> dict[str, Bound]:
@@ -138,7 +184,41 @@ def conditional_integral(z, e, dt, u_unclipped, lo, hi):
 
 def boost_equivalent_duty(v_in, v_out):
     """Ideal boost duty that holds the inductor current: ``1 - v_in / v_out``."""
-    return 1.0 - v_in / jnp.maximum(v_out, 1e-3)
+    return Topology.BOOST.ideal_duty(v_in, v_out)
+
+
+# --- converter topology (the feed-forward of every converter template) -----------------
+
+
+def topology_of(nominal: dict, owner: str = "controller") -> Topology:
+    """The converter topology of the plant the nominal values describe."""
+    try:
+        return Topology(nominal["topology"])
+    except (KeyError, ValueError):
+        raise ValueError(
+            f"{owner} is written for DC-DC converters; the nominal values name no converter "
+            f"topology (got {nominal.get('topology')!r})"
+        ) from None
+
+
+def polarity(topology: Topology) -> float:
+    """Sign of the converter's output voltage (-1 for the inverting buck-boost)."""
+    return topology.polarity
+
+
+def ideal_duty(topology: Topology, v_in, v):
+    """The duty that holds output magnitude ``v`` from ``v_in`` (CCM, lossless)."""
+    return topology.ideal_duty(v_in, v)
+
+
+def inductor_current(topology: Topology, v_in, v, load_resistance):
+    """The DC inductor current that feeds output magnitude ``v`` into a load."""
+    return topology.inductor_current(v_in, v, load_resistance)
+
+
+def right_half_plane_zero(topology: Topology) -> bool:
+    """Does the duty-to-output path have a right-half-plane zero (boost, buck-boost)?"""
+    return topology is not Topology.BUCK
 
 
 # --- discretisation of continuous-time sections (Tustin) ------------------------------

@@ -16,7 +16,10 @@ import jax.numpy as jnp
 
 from gencontrol_jax.controllers.base import (
     AbstractController,
+    AbstractLTI,
+    AbstractMotorDrive,
     Bound,
+    Structure,
     freeze_if_pushing,
     gain,
     linear_design_scales,
@@ -36,7 +39,8 @@ class LeadLag(AbstractController):
     sign: float = eqx.field(static=True, default=1.0)
     u_min: float = eqx.field(static=True, default=-100.0)
     u_max: float = eqx.field(static=True, default=100.0)
-    applies_to = ("TransferFunctionPlant", "DCMotor", "PMSM")
+    family = (AbstractLTI, AbstractMotorDrive)
+    structure = Structure.LINEAR
 
     def bounds(self):
         return {

@@ -20,6 +20,8 @@ import jax.numpy as jnp
 from gencontrol_jax.controllers.base import (
     AbstractController,
     Bound,
+    DCMotor,
+    Structure,
     freeze_if_pushing,
     gain,
     nominal_value,
@@ -37,7 +39,8 @@ class MotorCascade(AbstractController):
     j: float = eqx.field(static=True, default=1e-4)
     i_max: float = eqx.field(static=True, default=10.0)
     u_max: float = eqx.field(static=True, default=24.0)
-    applies_to = ("DCMotor",)
+    family = DCMotor
+    structure = Structure.CURRENT_MODE
 
     def bounds(self):
         w_el = self.r / self.l  # the armature's electrical corner

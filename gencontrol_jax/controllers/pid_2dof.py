@@ -15,7 +15,10 @@ import jax.numpy as jnp
 
 from gencontrol_jax.controllers.base import (
     AbstractController,
+    AbstractLTI,
+    AbstractMotorDrive,
     Bound,
+    Structure,
     freeze_if_pushing,
     gain,
     linear_design_scales,
@@ -35,7 +38,8 @@ class PID2DOF(AbstractController):
     sign: float = eqx.field(static=True, default=1.0)
     u_min: float = eqx.field(static=True, default=-100.0)
     u_max: float = eqx.field(static=True, default=100.0)
-    applies_to = ("TransferFunctionPlant", "DCMotor", "PMSM")
+    family = (AbstractLTI, AbstractMotorDrive)
+    structure = Structure.LINEAR
 
     def bounds(self):
         return {

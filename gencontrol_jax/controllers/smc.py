@@ -16,8 +16,10 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from gencontrol_jax.controllers.base import (
+    AbstractBoost,
     AbstractController,
     Bound,
+    Structure,
     boost_equivalent_duty,
     gain,
     nominal_value,
@@ -29,7 +31,8 @@ class SMC(AbstractController):
     K: jnp.ndarray  # switching gain, duty
     r_nom: float = eqx.field(static=True, default=50.0)
     i_max: float = eqx.field(static=True, default=16.0)
-    applies_to = ("BoostAveraged", "BoostSwitched", "BoostCPLAveraged", "BoostCPLSwitched")
+    family = AbstractBoost
+    structure = Structure.SLIDING_MODE
 
     def bounds(self):
         return {

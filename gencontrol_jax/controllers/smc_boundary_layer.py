@@ -13,8 +13,10 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from gencontrol_jax.controllers.base import (
+    AbstractBoost,
     AbstractController,
     Bound,
+    Structure,
     boost_equivalent_duty,
     gain,
     nominal_value,
@@ -28,7 +30,8 @@ class SMCBoundaryLayer(AbstractController):
     phi: jnp.ndarray  # boundary-layer width, A
     r_nom: float = eqx.field(static=True, default=50.0)
     i_max: float = eqx.field(static=True, default=16.0)
-    applies_to = ("BoostAveraged", "BoostSwitched", "BoostCPLAveraged", "BoostCPLSwitched")
+    family = AbstractBoost
+    structure = Structure.SLIDING_MODE
 
     def bounds(self):
         return {

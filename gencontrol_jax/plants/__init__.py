@@ -3,12 +3,20 @@
 from ._base import AbstractPlant as AbstractPlant
 from ._base import Exogenous as Exogenous
 from ._base import Measurement as Measurement
+from ._families import AbstractConverter as AbstractConverter
+from ._families import AbstractLTI as AbstractLTI
+from ._families import AbstractMotorDrive as AbstractMotorDrive
+from ._families import Topology as Topology
 from .boost import AbstractBoost as AbstractBoost
 from .boost import BoostAveraged as BoostAveraged
 from .boost import BoostCPLAveraged as BoostCPLAveraged
 from .boost import BoostCPLSwitched as BoostCPLSwitched
 from .boost import BoostSwitched as BoostSwitched
+from .buck import AbstractBuck as AbstractBuck
 from .buck import Buck as Buck
+from .buck import BuckAveraged as BuckAveraged
+from .buck import BuckSwitched as BuckSwitched
+from .buck_boost import AbstractBuckBoost as AbstractBuckBoost
 from .buck_boost import BuckBoostAveraged as BuckBoostAveraged
 from .buck_boost import BuckBoostSwitched as BuckBoostSwitched
 from .motor import PMSM as PMSM
@@ -20,7 +28,8 @@ PLANTS: dict[str, type[AbstractPlant]] = {
     "boost_switched": BoostSwitched,
     "boost_cpl": BoostCPLAveraged,
     "boost_cpl_switched": BoostCPLSwitched,
-    "buck": Buck,
+    "buck": BuckAveraged,
+    "buck_switched": BuckSwitched,
     "buck_boost": BuckBoostAveraged,
     "buck_boost_switched": BuckBoostSwitched,
     "tf": TransferFunctionPlant,

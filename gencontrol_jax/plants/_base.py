@@ -1,6 +1,8 @@
 """The plant interface shared by every model in the zoo."""
 
 import abc
+import dataclasses
+from collections.abc import Mapping
 from typing import ClassVar
 
 import equinox as eqx
@@ -10,6 +12,19 @@ import numpy as np
 
 Measurement = dict[str, jax.Array]
 Exogenous = dict[str, jax.Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class PlantCase:
+    """A registered plant's default case, in the config's own terms: the constructor's
+    ``parameters`` and the ``scenario`` (``t_end``, ``reference``, optional
+    ``control_period`` (default: one switching period), and a value or a schedule
+    ``[[t, value], ...]`` per exogenous signal). A config table overrides any key; the
+    rest comes from here."""
+
+    parameters: Mapping[str, object]
+    scenario: Mapping[str, object]
+    note: str = ""
 
 
 class AbstractPlant(eqx.Module):
@@ -35,6 +50,7 @@ class AbstractPlant(eqx.Module):
     output_name: ClassVar[str]
     output_unit: ClassVar[str] = ""  # the unit of y, for absolute settling bands
     current_label: ClassVar[str] = "current"  # what `current` is, for plots
+    default_case: ClassVar[PlantCase]  # what `{plant = {type = NAME}}` alone builds
 
     @abc.abstractmethod
     def derivative(self, x: jax.Array, v: jax.Array, w: Exogenous) -> jax.Array:

@@ -24,7 +24,6 @@ and Maksimovic ch. 11): the steady states are exact and the step stays stable. T
 inductor current never goes negative: the diode blocks reverse current.
 """
 
-import dataclasses
 from typing import ClassVar
 
 import equinox as eqx
@@ -33,13 +32,26 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validation import check_converter, concrete
-from ._base import AbstractPlant, DiodeTurnOff, Exogenous, Measurement, array_field
+from ._base import DiodeTurnOff, Exogenous, Measurement, PlantCase, array_field
+from ._families import AbstractConverter, Topology
 
 _EPS = 1e-9
 
 
-class AbstractBoost(AbstractPlant):
+class AbstractBoost(AbstractConverter):
     """Parameters and shared physics of the boost converter models."""
+
+    topology: ClassVar[Topology] = Topology.BOOST
+    default_case: ClassVar[PlantCase] = PlantCase(
+        parameters={"inductance": 1e-3, "capacitance": 1100e-6, "switching_frequency": 20e3},
+        scenario={
+            "t_end": 0.75,
+            "reference": 100.0,
+            "input_voltage": 50.0,
+            "load_resistance": [[0.0, 50.0], [0.25, 100.0], [0.5, 50.0]],
+        },
+        note="the paper's case: 50 V -> 100 V, load steps 50 -> 100 -> 50 ohm",
+    )
 
     inductance: jax.Array = array_field()
     capacitance: jax.Array = array_field()
@@ -215,9 +227,8 @@ class BoostAveraged(AbstractBoost):
     def segments(self, u, dt):
         return ((jnp.asarray(dt, dtype=jnp.result_type(float)), u),)
 
-    def switched(self) -> "AbstractBoost":
-        """The switched (PWM) model with the same parameters (for finalist checks)."""
-        return BoostSwitched(**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+    def switched(self) -> "BoostSwitched":
+        return self._twin(BoostSwitched)
 
 
 class BoostSwitched(DiodeTurnOff, AbstractBoost):
@@ -247,8 +258,26 @@ class BoostSwitched(DiodeTurnOff, AbstractBoost):
         one = jnp.ones_like(u)
         return ((u * dt, one), ((1.0 - u) * dt, 0.0 * one))
 
+    def switched(self) -> "BoostSwitched":
+        return self
+
 
 class _ConstantPowerLoad:
+    default_case: ClassVar[PlantCase] = PlantCase(
+        parameters={
+            "inductance": 1e-3,
+            "capacitance": 1100e-6,
+            "switching_frequency": 20e3,
+            "inductor_resistance": 0.05,
+        },
+        scenario={
+            "t_end": 0.75,
+            "reference": 100.0,
+            "input_voltage": 50.0,
+            "load_power": [[0.0, 100.0], [0.25, 200.0], [0.5, 100.0]],
+        },
+        note="the paper's converter feeding a 100 W -> 200 W -> 100 W constant-power load",
+    )
     """Mixin: the load is a constant-power sink ``P`` (W) instead of a resistance.
 
     A tightly regulated downstream converter draws ``P`` whatever its input voltage:
@@ -301,8 +330,7 @@ class BoostCPLAveraged(_ConstantPowerLoad, BoostAveraged):
     parallel_resistance: jax.Array = array_field(default=np.inf)
 
     def switched(self) -> "BoostCPLSwitched":
-        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        return BoostCPLSwitched(**fields)
+        return self._twin(BoostCPLSwitched)
 
 
 class BoostCPLSwitched(_ConstantPowerLoad, BoostSwitched):

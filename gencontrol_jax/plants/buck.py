@@ -1,4 +1,4 @@
-"""DC-DC buck converter, averaged (CCM/DCM).
+"""DC-DC buck converter: averaged (CCM/DCM) and switched (PWM) models.
 
 States ``x = [i_L, v_C]``; exogenous ``input_voltage`` and ``load_resistance``;
 input the duty ``d``. The inductor always feeds the output node; the switch
@@ -9,6 +9,11 @@ the boost (see :mod:`gencontrol_jax.plants.boost`), in DCM the inductor current
 relaxes within one switching period to its quasi-static value from the volt-second
 balance (reduced-order DCM model), which keeps a fixed step of one period stable and
 the DCM steady state exact. The inductor current never goes negative.
+
+The switched model integrates the on-interval (switch closed: ``L di/dt = V_in -
+i (r_L + r_on) - v_o``) and the off-interval (diode freewheeling: ``L di/dt = -i r_L -
+v_D - v_o``) of each period exactly where the duty puts the edge; the diode turns
+off where the current reaches zero (:class:`~gencontrol_jax.plants._base.DiodeTurnOff`).
 """
 
 from typing import ClassVar
@@ -19,18 +24,31 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validation import check_converter, concrete
-from ._base import AbstractPlant, Exogenous, Measurement, array_field
+from ._base import DiodeTurnOff, Exogenous, Measurement, PlantCase, array_field
+from ._families import AbstractConverter, Topology
 
 _EPS = 1e-9
 
 
-class Buck(AbstractPlant):
-    """Averaged buck converter with inductor, ESR, switch and diode losses.
+class AbstractBuck(AbstractConverter):
+    """Parameters and shared physics of the buck converter models."""
 
-    Example::
-
-        plant = Buck(inductance=100e-6, capacitance=470e-6, switching_frequency=50e3)
-    """
+    topology: ClassVar[Topology] = Topology.BUCK
+    default_case: ClassVar[PlantCase] = PlantCase(
+        parameters={
+            "inductance": 100e-6,
+            "capacitance": 470e-6,
+            "switching_frequency": 50e3,
+            "inductor_resistance": 0.02,
+        },
+        scenario={
+            "t_end": 0.08,
+            "reference": 12.0,
+            "input_voltage": [[0.0, 48.0], [0.06, 36.0]],
+            "load_resistance": [[0.0, 2.4], [0.02, 1.2], [0.04, 2.4]],
+        },
+        note="48 V -> 12 V, load steps 5 A -> 10 A -> 5 A, input step 48 -> 36 V",
+    )
 
     inductance: jax.Array = array_field()
     capacitance: jax.Array = array_field()
@@ -55,6 +73,52 @@ class Buck(AbstractPlant):
     def _output_voltage(self, x, w):
         r = w["load_resistance"]
         return r / (r + self.capacitor_esr) * (x[1] + self.capacitor_esr * x[0])
+
+    def measure(self, x: jax.Array, w: Exogenous) -> Measurement:
+        v_out = self._output_voltage(x, w)
+        return {"y": v_out, "v_out": v_out, "i_L": x[0], "v_in": w["input_voltage"]}
+
+    def current(self, x):
+        return x[0]
+
+    def input_bounds(self):
+        return (self.duty_min, self.duty_max)
+
+    def rest_state(self, w):
+        z = jnp.zeros_like(w["input_voltage"])
+        return jnp.stack([z, z])
+
+    def project(self, x):
+        return jnp.maximum(x, jnp.array([0.0, -jnp.inf], x.dtype))
+
+    def check_operating_point(self, reference, w):
+        vin, ref = concrete(w["input_voltage"]), concrete(reference)
+        if vin is None or ref is None:
+            return
+        if np.any(ref <= 0) or np.any(ref >= self.duty_max * vin):
+            raise ValueError(
+                f"{type(self).__name__}: reference {np.max(ref):g} V must lie in "
+                f"(0, duty_max * V_in) = (0, {self.duty_max * np.min(vin):g}) V; a buck "
+                "converter can only step down"
+            )
+
+    def describe(self) -> str:
+        def g(v):
+            return ", ".join(f"{x:g}" for x in np.atleast_1d(concrete(v)))
+
+        return (
+            f"{type(self).__name__}: L = {g(self.inductance)} H, C = {g(self.capacitance)} F, "
+            f"f_sw = {g(self.switching_frequency)} Hz, r_L = {g(self.inductor_resistance)} ohm"
+        )
+
+
+class BuckAveraged(AbstractBuck):
+    """Averaged buck converter with inductor, ESR, switch and diode losses.
+
+    Example::
+
+        plant = BuckAveraged(inductance=100e-6, capacitance=470e-6, switching_frequency=50e3)
+    """
 
     def diode_fraction(self, x, d, w):
         """Freewheeling fraction ``d2``: ``1 - d`` in CCM, less in DCM."""
@@ -86,38 +150,31 @@ class Buck(AbstractPlant):
     def segments(self, u, dt):
         return ((jnp.asarray(dt, dtype=jnp.result_type(float)), u),)
 
-    def measure(self, x: jax.Array, w: Exogenous) -> Measurement:
-        v_out = self._output_voltage(x, w)
-        return {"y": v_out, "v_out": v_out, "i_L": x[0], "v_in": w["input_voltage"]}
+    def switched(self) -> "BuckSwitched":
+        return self._twin(BuckSwitched)
 
-    def current(self, x):
-        return x[0]
 
-    def input_bounds(self):
-        return (self.duty_min, self.duty_max)
+class BuckSwitched(DiodeTurnOff, AbstractBuck):
+    """Buck converter with its switch: on for ``d T``, diode freewheeling for the rest."""
 
-    def rest_state(self, w):
-        z = jnp.zeros_like(w["input_voltage"])
-        return jnp.stack([z, z])
+    def derivative(self, x, v, w):
+        q = v  # switch state: 1 closed, 0 open
+        i_l = x[0]
+        v_o = self._output_voltage(x, w)
+        v_on = w["input_voltage"] - i_l * (self.inductor_resistance + self.switch_resistance) - v_o
+        v_off = -i_l * self.inductor_resistance - self.diode_drop - v_o
+        di = (q * v_on + (1.0 - q) * v_off) * (1.0 / self.inductance)
+        di = jnp.where((i_l <= 0.0) & (di < 0.0), 0.0, di)
+        i_l = jnp.maximum(i_l, 0.0)  # an RK4 stage may step just below zero
+        dv = (i_l - v_o * (1.0 / w["load_resistance"])) * (1.0 / self.capacitance)
+        return jnp.stack([di, dv])
 
-    def project(self, x):
-        return jnp.maximum(x, jnp.array([0.0, -jnp.inf], x.dtype))
+    def segments(self, u, dt):
+        one = jnp.ones_like(u)
+        return ((u * dt, one), ((1.0 - u) * dt, 0.0 * one))
 
-    def check_operating_point(self, reference, w):
-        vin, ref = concrete(w["input_voltage"]), concrete(reference)
-        if vin is None or ref is None:
-            return
-        if np.any(ref <= 0) or np.any(ref >= self.duty_max * vin):
-            raise ValueError(
-                f"Buck: reference {np.max(ref):g} V must lie in (0, duty_max * V_in) = "
-                f"(0, {self.duty_max * np.min(vin):g}) V; a buck converter can only step down"
-            )
+    def switched(self) -> "BuckSwitched":
+        return self
 
-    def describe(self) -> str:
-        def g(v):
-            return ", ".join(f"{x:g}" for x in np.atleast_1d(concrete(v)))
 
-        return (
-            f"Buck: L = {g(self.inductance)} H, C = {g(self.capacitance)} F, "
-            f"f_sw = {g(self.switching_frequency)} Hz, r_L = {g(self.inductor_resistance)} ohm"
-        )
+Buck = BuckAveraged  # the averaged model under its short name

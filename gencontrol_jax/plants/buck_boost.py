@@ -15,7 +15,6 @@ model: the inductor current relaxes in one period to its quasi-static value from
 volt-second balance, the diode carries ``d2 i_pk / 2`` on average).
 """
 
-import dataclasses
 from typing import ClassVar
 
 import equinox as eqx
@@ -24,12 +23,32 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validation import check_converter, concrete
-from ._base import AbstractPlant, DiodeTurnOff, Exogenous, Measurement, array_field
+from ._base import DiodeTurnOff, Exogenous, Measurement, PlantCase, array_field
+from ._families import AbstractConverter, Topology
 
 _EPS = 1e-9
 
 
-class AbstractBuckBoost(AbstractPlant):
+class AbstractBuckBoost(AbstractConverter):
+    """Parameters and shared physics of the inverting buck-boost models."""
+
+    topology: ClassVar[Topology] = Topology.BUCK_BOOST
+    default_case: ClassVar[PlantCase] = PlantCase(
+        parameters={
+            "inductance": 220e-6,
+            "capacitance": 470e-6,
+            "switching_frequency": 50e3,
+            "inductor_resistance": 0.02,
+            "duty_max": 0.85,
+        },
+        scenario={
+            "t_end": 0.3,
+            "reference": -48.0,
+            "input_voltage": 24.0,
+            "load_resistance": [[0.0, 24.0], [0.1, 12.0], [0.2, 24.0]],
+        },
+        note="24 V -> -48 V, load steps 24 -> 12 -> 24 ohm",
+    )
     inductance: jax.Array = array_field()
     capacitance: jax.Array = array_field()
     switching_frequency: jax.Array = array_field()
@@ -126,8 +145,7 @@ class BuckBoostAveraged(AbstractBuckBoost):
         return ((jnp.asarray(dt, dtype=jnp.result_type(float)), u),)
 
     def switched(self) -> "BuckBoostSwitched":
-        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        return BuckBoostSwitched(**fields)
+        return self._twin(BuckBoostSwitched)
 
 
 class BuckBoostSwitched(DiodeTurnOff, AbstractBuckBoost):
@@ -147,3 +165,6 @@ class BuckBoostSwitched(DiodeTurnOff, AbstractBuckBoost):
     def segments(self, u, dt):
         one = jnp.ones_like(u)
         return ((u * dt, one), ((1.0 - u) * dt, 0.0 * one))
+
+    def switched(self) -> "BuckBoostSwitched":
+        return self

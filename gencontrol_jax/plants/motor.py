@@ -23,20 +23,23 @@ is the **speed loop**: its input is the q-axis current reference ``i_q*``, bound
 the current limit ``[-I_max, I_max]``. States ``[i_d, i_q, w, z_d, z_q]``.
 """
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .._validation import check_nonnegative, check_positive, concrete
-from ._base import AbstractPlant, Exogenous, Measurement, array_field
+from ._base import Exogenous, Measurement, PlantCase, array_field
+from ._families import AbstractMotorDrive
 
 
 def _f(v):
     return float(np.ravel(concrete(v))[0])
 
 
-class DCMotor(AbstractPlant):
+class DCMotor(AbstractMotorDrive):
     """Permanent-magnet DC motor driven by its armature voltage.
 
     Example (a 24 V, 100 W class motor)::
@@ -44,6 +47,25 @@ class DCMotor(AbstractPlant):
         motor = DCMotor(resistance=1.0, inductance=2e-3, torque_constant=0.05,
                         inertia=1e-4, friction=1e-5, voltage_limit=24.0, current_limit=8.0)
     """
+
+    default_case: ClassVar[PlantCase] = PlantCase(
+        parameters={
+            "resistance": 1.0,
+            "inductance": 2e-3,
+            "torque_constant": 0.05,
+            "inertia": 1e-4,
+            "friction": 1e-5,
+            "voltage_limit": 24.0,
+            "current_limit": 8.0,
+        },
+        scenario={
+            "t_end": 0.4,
+            "control_period": 1e-4,
+            "reference": 300.0,
+            "load_torque": [[0.0, 0.0], [0.2, 0.1]],
+        },
+        note="a 24 V, 100 W class motor: 0 -> 300 rad/s, then a 0.1 N m load step",
+    )
 
     resistance: jax.Array = array_field()
     inductance: jax.Array = array_field()
@@ -145,7 +167,7 @@ class DCMotor(AbstractPlant):
         )
 
 
-class PMSM(AbstractPlant):
+class PMSM(AbstractMotorDrive):
     """PMSM with field-oriented current control; the input is the q-axis current reference.
 
     Example (a 400 W servo motor on a 48 V bus)::
@@ -154,6 +176,28 @@ class PMSM(AbstractPlant):
                     flux_linkage=0.02, pole_pairs=4, inertia=5e-5, friction=1e-5,
                     dc_voltage=48.0, current_limit=10.0)
     """
+
+    default_case: ClassVar[PlantCase] = PlantCase(
+        parameters={
+            "resistance": 0.5,
+            "inductance_d": 1.2e-3,
+            "inductance_q": 1.4e-3,
+            "flux_linkage": 0.02,
+            "pole_pairs": 4,
+            "inertia": 5e-5,
+            "friction": 1e-5,
+            "dc_voltage": 48.0,
+            "current_limit": 10.0,
+            "current_bandwidth": 2000.0,
+        },
+        scenario={
+            "t_end": 0.4,
+            "control_period": 1e-4,
+            "reference": 300.0,
+            "load_torque": [[0.0, 0.0], [0.2, 0.2]],
+        },
+        note="a 48 V servo PMSM: 0 -> 300 rad/s, then a 0.2 N m load step",
+    )
 
     resistance: jax.Array = array_field()
     inductance_d: jax.Array = array_field()

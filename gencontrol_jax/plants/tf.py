@@ -13,6 +13,7 @@ sample at a period boundary is ``y = C x + D u_held`` and there is no algebraic 
 """
 
 from collections.abc import Sequence
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -21,7 +22,8 @@ import numpy as np
 import scipy.linalg
 
 from .._validation import check_finite, concrete
-from ._base import AbstractPlant, Exogenous, Measurement, array_field
+from ._base import Exogenous, Measurement, PlantCase, array_field
+from ._families import AbstractLTI
 
 MAX_ORDER = 6
 
@@ -67,7 +69,7 @@ def realise(num: Sequence[float], den: Sequence[float]):
     return A, B, C, float(d)
 
 
-class TransferFunctionPlant(AbstractPlant):
+class TransferFunctionPlant(AbstractLTI):
     """A SISO LTI plant ``gain * num(s)/den(s) * exp(-delay s)``, order 1 to 6.
 
     **Arguments:**
@@ -85,6 +87,12 @@ class TransferFunctionPlant(AbstractPlant):
         plant = TransferFunctionPlant(num=[2.0], den=[1.0, 3.0, 2.0], delay=0.1)
         scenario = step_scenario(plant)   # unit reference step, period from the poles
     """
+
+    default_case: ClassVar[PlantCase] = PlantCase(
+        parameters={"num": [2.0], "den": [1.0, 3.0, 2.0], "delay": 0.0},
+        scenario={"reference": 1.0},
+        note="G(s) = 2 / (s^2 + 3 s + 2), a unit step",
+    )
 
     num: tuple[float, ...] = eqx.field(static=True)
     den: tuple[float, ...] = eqx.field(static=True)

@@ -189,6 +189,19 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
             raise CandidateFailure("load", str(e)) from None
         except (Exception, RecursionError) as e:
             raise CandidateFailure("load", f"load failed{describe_error(e)}") from None
+        try:
+            fits = bool(cls.applies_to(plant))
+        except Exception:  # a family that is not a plant class
+            fits = False
+        if not fits:
+            family = getattr(cls, "family", None)
+            names = family if isinstance(family, tuple) else (family,)
+            raise CandidateFailure(
+                "load",
+                f"{cls.__name__} is written for "
+                + " or ".join(getattr(f, "__name__", repr(f)) for f in names)
+                + f" plants; the plant is a {type(plant).__name__}",
+            )
         checked = smoke(
             cls, nominal, plant, scenario, periods=job.smoke_periods, n_gain_sets=job.n_gain_sets
         )

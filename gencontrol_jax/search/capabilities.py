@@ -226,6 +226,21 @@ BASE = (
     "nominal_value",
     "conditional_integral",
     "boost_equivalent_duty",
+    "topology_of",
+    "polarity",
+    "ideal_duty",
+    "inductor_current",
+    "right_half_plane_zero",
+    "Topology",
+    "Structure",
+    "AbstractPlant",
+    "AbstractConverter",
+    "AbstractBoost",
+    "AbstractBuck",
+    "AbstractBuckBoost",
+    "AbstractMotorDrive",
+    "AbstractLTI",
+    "DCMotor",
     "tustin_section",
     "section_step",
     "tustin_integral",
@@ -405,9 +420,10 @@ def guarded_getattr_for(candidate_classes: list):
     themselves expose their own names)."""
     import jax
 
-    from ..controllers.base import AbstractController, Bound
+    from ..controllers.base import AbstractController, Bound, Structure, Topology
 
     interface = set(INSTANCE_ATTRIBUTES)
+    enums = (Structure, Topology)  # their members (plain string values) only
     array_types = (jax.Array,)
 
     def own_names(cls) -> set[str]:
@@ -437,6 +453,9 @@ def guarded_getattr_for(candidate_classes: list):
         elif isinstance(obj, Bound):
             if name in BOUND_ATTRIBUTES:
                 return getattr(obj, name)
+        elif any(obj is e for e in enums):
+            if name in obj.__members__:
+                return obj[name]
         elif isinstance(obj, type) and obj in candidate_classes:
             if name in own_names(obj) or name in interface:
                 return getattr(obj, name)
@@ -459,6 +478,7 @@ def _is_tracer(obj) -> bool:
 
 def rules_text() -> str:
     """The exact rules of controller code, generated from :data:`CAPABILITIES`."""
+    from ..controllers.base import Structure, Topology
 
     def names(xs):
         return ", ".join(x for x in xs)
@@ -485,7 +505,11 @@ def rules_text() -> str:
         + names(DICT_ATTRIBUTES)
         + "; of a Bound: "
         + names(BOUND_ATTRIBUTES)
-        + "; of your own controller: its fields, the methods and "
+        + "; of `Topology` and `Structure`: their members ("
+        + ", ".join(f"`Topology.{m}`" for m in Topology.__members__)
+        + ", "
+        + ", ".join(f"`Structure.{m}`" for m in Structure.__members__)
+        + "); of your own controller: its fields, the methods and "
         "constants its class defines, and " + names(INSTANCE_ATTRIBUTES) + ".",
         "- Decorators: " + names(DECORATORS) + " only; no metaclass or class keywords; no "
         "`global`, `nonlocal`, `yield`, `async`, `match`, attribute assignment or `del` of "

@@ -122,7 +122,9 @@ class LLMPolicy(AbstractPolicy):
 
     # -- prompts -------------------------------------------------------------------
     def system_prompt(self, ctx: DesignContext) -> str:
-        nominal = ", ".join(f"{k} = {v:g}" for k, v in ctx.nominal.items())
+        nominal = ", ".join(
+            f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}" for k, v in ctx.nominal.items()
+        )
         return prompt(
             "system",
             plant=ctx.plant_description,

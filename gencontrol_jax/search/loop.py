@@ -25,7 +25,7 @@ from .diagnosis import Diagnosis
 from .errors import sanitize
 from .history import Attempt, Candidate, History, rank
 from .llm import LLMPolicy
-from .policies import AbstractPolicy, DesignContext, RulePolicy
+from .policies import AbstractPolicy, DesignContext, RulePolicy, default_start
 from .restricted import check_source
 from .store import RunStore, load_best
 from .worker import Limits, WorkerFailure, WorkerPool
@@ -35,7 +35,7 @@ from .worker import Limits, WorkerFailure, WorkerPool
 class DesignSettings:
     """Budgets and tuning sizes of a design run (every field has a sensible default)."""
 
-    start: str = "smc"  # a template name, or controller source code
+    start: str | None = None  # a template name or controller source; None: the family's first
     population: int = 32
     generations: int = 20
     polish_steps: int = 0
@@ -58,7 +58,7 @@ class DesignSettings:
         for name in ("population", "generations", "max_attempts"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DesignSettings: {name} must be >= 1, got {getattr(self, name)}")
-        if "\n" not in self.start and self.start not in TEMPLATES:
+        if self.start is not None and "\n" not in self.start and self.start not in TEMPLATES:
             raise ValueError(
                 f"DesignSettings: start {self.start!r} is neither a template name "
                 f"({', '.join(TEMPLATES)}) nor controller source code"
@@ -119,6 +119,7 @@ def context_of(nominal_problem: Problem, nominal: dict, objective: Objective) ->
     return DesignContext(
         plant_description=plant.describe(),
         plant_class=type(plant).__name__,
+        plant_type=type(plant),
         measurements=tuple(k for k in meas if k != "y") or ("y",),
         input_name=plant.input_name,
         input_bounds=tuple(float(b) for b in plant.input_bounds()),
@@ -126,7 +127,7 @@ def context_of(nominal_problem: Problem, nominal: dict, objective: Objective) ->
         scenario_description=f"{scenario.t_end:g} s, reference {float(r0):g}; {steps}",
         nominal=nominal,
         spec_text=spec_text,
-        templates=templates_for(type(plant).__name__),
+        templates=templates_for(plant),
     )
 
 
@@ -486,11 +487,15 @@ def design(
     """
     policy = policy or RulePolicy()
     objective = objective or Objective()
-    fits = templates_for(type(plant).__name__)
-    if settings.start in TEMPLATES and settings.start not in fits:
+    fits = templates_for(plant)
+    if settings.start is None:
+        settings = replace(settings, start=default_start(plant))
+    elif settings.start in TEMPLATES and settings.start not in fits:
+        family = TEMPLATES[settings.start].family
+        family = family if isinstance(family, tuple) else (family,)
         raise ValueError(
             f"design: the start template {settings.start!r} is written for "
-            f"{', '.join(TEMPLATES[settings.start].applies_to)}; for "
+            f"{' or '.join(f.__name__ for f in family)} plants; for "
             f"{type(plant).__name__} start from one of {', '.join(fits)}"
         )
     nominal_problem = Problem.build(plant, scenario, objective=objective)

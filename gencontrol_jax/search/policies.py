@@ -11,7 +11,15 @@ import abc
 import re
 from dataclasses import dataclass
 
-from ..controllers import TEMPLATES, template_source
+from ..controllers import TEMPLATES, Structure, template_source
+from ..plants import (
+    AbstractBoost,
+    AbstractConverter,
+    AbstractLTI,
+    AbstractMotorDrive,
+    AbstractPlant,
+    Topology,
+)
 from .diagnosis import Diagnosis, Finding
 from .history import Attempt, Candidate, History
 
@@ -22,6 +30,7 @@ class DesignContext:
 
     plant_description: str
     plant_class: str
+    plant_type: type[AbstractPlant]
     measurements: tuple[str, ...]
     input_name: str
     input_bounds: tuple[float, float]
@@ -44,24 +53,8 @@ class AbstractPolicy(abc.ABC):
         return {"calls": 0, "prompt_tokens": 0, "completion_tokens": 0, "cost_usd": 0.0}
 
 
-# Structural moves: (template, the facts it answers, the families it applies to, why).
-FAMILY = {
-    "SMC": "smc",
-    "SMCBoundaryLayer": "smc",
-    "AdaptiveSMC": "smc",
-    "SuperTwisting": "smc",
-    "PIVoltage": "pi",
-    "PIDVoltage": "pi",
-    "CascadedPI": "cascade",
-    "OpenLoop": "open",
-    "PI": "linear",
-    "PID": "linear",
-    "LeadLag": "linear",
-    "PID2DOF": "linear",
-    "MotorCascade": "cascade",
-    "PIBuckBoost": "pi",
-    "CascadedPIBuckBoost": "cascade",
-}
+# the structure of each template, by the class name an attempt records
+STRUCTURE: dict[str, Structure] = {cls.__name__: cls.structure for cls in TEMPLATES.values()}
 SMC_LADDER = ["smc", "smc_boundary_layer", "adaptive_smc", "super_twisting"]
 LINEAR_LADDER = ["pi", "pid", "lead_lag"]
 LINEAR_WHY = {
@@ -74,6 +67,39 @@ LINEAR_WHY = {
 
 def _template_for(class_name: str) -> str | None:
     return next((k for k, v in TEMPLATES.items() if v.__name__ == class_name), None)
+
+
+def default_start(plant: AbstractPlant | type[AbstractPlant]) -> str:
+    """The first rung of the plant family's ladder: the paper's plain SMC on a boost
+    (the loop evolves it), a voltage-mode PI on any other converter, a PI on a linear
+    plant or a drive; otherwise the first template that applies."""
+    from ..controllers import templates_for
+
+    kind = plant if isinstance(plant, type) else type(plant)
+    if issubclass(kind, AbstractBoost):
+        return "smc"
+    if issubclass(kind, AbstractConverter):
+        return "pi_voltage"
+    if issubclass(kind, (AbstractLTI, AbstractMotorDrive)):
+        return "pi"
+    fits = templates_for(kind)
+    if not fits:
+        raise ValueError(f"no template in the library applies to {kind.__name__}")
+    return fits[0]
+
+
+def _current_loop_why(kind: type[AbstractPlant]) -> str:
+    if issubclass(kind, AbstractConverter) and kind.topology is not Topology.BUCK:
+        return (
+            f"the duty-to-voltage path of a {kind.topology.value.replace('_', '-')} has a "
+            "right-half-plane zero: close a fast inner current loop and set its reference "
+            "from the voltage error (with the load feed-forward)"
+        )
+    return (
+        "an inner current loop turns the LC filter into a first-order current source, so "
+        "the voltage loop crosses over faster with phase margin in hand, and clips the "
+        "inductor current at start-up"
+    )
 
 
 class RulePolicy(AbstractPolicy):
@@ -111,10 +137,9 @@ class RulePolicy(AbstractPolicy):
 
     def _fallback(self, history: History, context: DesignContext) -> list[Candidate]:
         tried = history.tried_sources()
-        boost_like = all(m in context.measurements for m in ("v_out", "i_L", "v_in"))
-        order = ("cascaded_pi", "cascaded_pi_buckboost", "smc_boundary_layer", "pid", "lead_lag")
-        if not boost_like:
-            order = ("pid", "lead_lag", "motor_cascade")
+        order = ("pid", "lead_lag", "motor_cascade")
+        if issubclass(context.plant_type, AbstractConverter):
+            order = ("cascaded_pi", "smc_boundary_layer", "pid_voltage")
         for name in (n for n in order if n in context.templates):
             src = template_source(name)
             if src not in tried:
@@ -132,23 +157,23 @@ class RulePolicy(AbstractPolicy):
     def _moves(self, best: Attempt, context: DesignContext):
         """Applicable moves, best first, as ``(move, source, rationale)``."""
         d: Diagnosis = best.diagnosis
-        family = FAMILY.get(best.class_name, "other")
+        structure = STRUCTURE.get(best.class_name, Structure.OTHER)
         name = _template_for(best.class_name)
-        boost_like = all(m in context.measurements for m in ("v_out", "i_L", "v_in"))
-        boost_like = boost_like and "cascaded_pi" in context.templates
-        converter = "cascaded_pi_buckboost" in context.templates  # the inverting buck-boost
+        kind = context.plant_type
+        boost_like = issubclass(kind, AbstractBoost) and "cascaded_pi" in context.templates
+        converter = issubclass(kind, AbstractConverter) and "cascaded_pi" in context.templates
         if (
             converter
+            and not boost_like
             and (d.has(Finding.UNSTABLE) or not d.passed)
-            and name != "cascaded_pi_buckboost"
+            and structure in (Structure.VOLTAGE_MODE, Structure.OPEN_LOOP, Structure.OTHER)
         ):
             f = d.facts[0] if d.facts else None
             yield (
                 "inner current loop",
-                template_source("cascaded_pi_buckboost"),
-                f"{best.class_name}: {f.detail if f else 'spec not met'}; the duty-to-voltage "
-                "path of a buck-boost has a right-half-plane zero: close a fast inner current "
-                "loop and set its reference from the voltage error",
+                template_source("cascaded_pi"),
+                f"{best.class_name}: {f.detail if f else 'spec not met'}; "
+                + _current_loop_why(kind),
             )
         if d.has(Finding.UNSTABLE) and boost_like:
             yield (
@@ -165,9 +190,10 @@ class RulePolicy(AbstractPolicy):
                 f"chattering: {f.detail}; a boundary layer sat(s/phi) replaces sign(s) so the "
                 "law is linear inside |s| < phi",
             )
-        if (d.has(Finding.STEADY_STATE_ERROR) or d.has(Finding.MISMATCH_SENSITIVE)) and boost_like:
+        if (d.has(Finding.STEADY_STATE_ERROR) or d.has(Finding.MISMATCH_SENSITIVE)) and converter:
             f = d.fact(Finding.STEADY_STATE_ERROR) or d.fact(Finding.MISMATCH_SENSITIVE)
-            if family == "smc" and best.class_name != "AdaptiveSMC":
+            smc = structure is Structure.SLIDING_MODE
+            if smc and boost_like and best.class_name != "AdaptiveSMC":
                 yield (
                     "adaptive law",
                     template_source("adaptive_smc"),
@@ -175,14 +201,14 @@ class RulePolicy(AbstractPolicy):
                     "action) and an adaptive switching gain make the law robust to the load "
                     "and parameter mismatch",
                 )
-            if family in ("pi", "open", "smc"):
+            if structure in (Structure.VOLTAGE_MODE, Structure.OPEN_LOOP, Structure.SLIDING_MODE):
                 yield (
                     "integral current loop",
                     template_source("cascaded_pi"),
                     f"{f.name}: {f.detail}; a cascaded PI integrates the voltage error and "
                     "closes a fast inner current loop",
                 )
-        if family == "smc" and boost_like and name in SMC_LADDER:
+        if structure is Structure.SLIDING_MODE and boost_like and name in SMC_LADDER:
             ess = d.specs.get("steady_state_error", {}).get("worst", 0.0)
             for nxt in SMC_LADDER[SMC_LADDER.index(name) + 1 :]:
                 why = {
@@ -200,8 +226,9 @@ class RulePolicy(AbstractPolicy):
                     template_source(nxt),
                     f"spec {'met' if d.passed else 'not met'}; address {why}",
                 )
+        linear = structure is Structure.LINEAR
         if (
-            family == "linear"
+            linear
             and "motor_cascade" in context.templates
             and (not d.passed or d.has(Finding.SATURATED))
         ):
@@ -218,7 +245,7 @@ class RulePolicy(AbstractPolicy):
                 + "; a cascade with an inner current loop clips its current reference at the "
                 "drive's limit and cancels the armature pole",
             )
-        if family == "linear" and not d.passed and d.has(Finding.OVERSHOOT) and name != "pid_2dof":
+        if linear and not d.passed and d.has(Finding.OVERSHOOT) and name != "pid_2dof":
             f = d.fact(Finding.OVERSHOOT)
             yield (
                 "setpoint weighting",
@@ -227,7 +254,7 @@ class RulePolicy(AbstractPolicy):
                 "proportional term (2-DOF PID) so reference steps do not kick the loop; "
                 "the feedback loop and its margins are unchanged",
             )
-        if family == "linear" and name in LINEAR_LADDER and not d.passed:
+        if linear and name in LINEAR_LADDER and not d.passed:
             failing = [k for k, v in d.specs.items() if not v["passed"]]
             for nxt in LINEAR_LADDER[LINEAR_LADDER.index(name) + 1 :]:
                 if nxt in context.templates:
@@ -246,11 +273,18 @@ class RulePolicy(AbstractPolicy):
                     f"tuned gains {', '.join(names)} sit at their search bounds; widen those "
                     "ranges tenfold and retune the same structure",
                 )
-        if boost_like:
+        if converter:
             yield (
                 "improve",
                 template_source("cascaded_pi"),
                 "try the classical average-current-mode cascade",
+            )
+        if converter and not boost_like and not d.passed and "pid_voltage" in context.templates:
+            yield (
+                "add phase lead",
+                template_source("pid_voltage"),
+                f"{best.class_name} misses the spec (J {d.cost:.3g}); derivative action on the "
+                "output adds phase lead at the LC resonance in a single voltage loop",
             )
 
 

@@ -1,0 +1,92 @@
+"""Plant families as types: what a template may assume about the plant it controls.
+
+A template declares the family it is written for (``family = AbstractConverter``) and
+applies to every plant class that is a subclass of it; a new topology is a new
+subclass and nothing else changes. Converter templates take their feed-forward from
+the plant's :class:`Topology` (the ideal duty and the DC inductor current of that
+topology), never from one converter's formulas.
+"""
+
+import abc
+import dataclasses
+import enum
+from typing import ClassVar
+
+import jax.numpy as jnp
+
+from ._base import AbstractPlant
+
+
+class Topology(enum.StrEnum):
+    """A DC-DC converter topology and its ideal (lossless, CCM) DC relations.
+
+    ``v`` is the output voltage **magnitude** (the inverting buck-boost's output is
+    negative: ``polarity = -1``); ``d`` the duty. Every relation is written with
+    ``jnp`` so it runs inside a controller's step.
+    """
+
+    BOOST = "boost"
+    BUCK = "buck"
+    BUCK_BOOST = "buck_boost"
+
+    @property
+    def polarity(self) -> float:
+        """Sign of the output voltage in operation (-1 for the inverting buck-boost)."""
+        return -1.0 if self is Topology.BUCK_BOOST else 1.0
+
+    def ideal_duty(self, v_in, v):
+        """The duty that holds output magnitude ``v`` from ``v_in`` (CCM, lossless)."""
+        v = jnp.maximum(v, 0.0)
+        v_in = jnp.maximum(v_in, 1e-3)
+        if self is Topology.BOOST:
+            return 1.0 - v_in / jnp.maximum(v, 1e-3)
+        if self is Topology.BUCK:
+            return v / v_in
+        return v / (v + v_in)
+
+    def conversion_ratio(self, d):
+        """Output magnitude over input voltage at duty ``d`` (CCM, lossless)."""
+        if self is Topology.BOOST:
+            return 1.0 / (1.0 - d)
+        if self is Topology.BUCK:
+            return d
+        return d / (1.0 - d)
+
+    def inductor_current(self, v_in, v, load_resistance):
+        """DC inductor current that feeds ``v`` into ``load_resistance`` (lossless): the
+        load current times the share of the period the inductor feeds the output."""
+        i_load = v / load_resistance
+        v_in = jnp.maximum(v_in, 1e-3)
+        if self is Topology.BOOST:
+            return i_load * v / v_in
+        if self is Topology.BUCK:
+            return i_load
+        return i_load * (v + v_in) / v_in
+
+
+class AbstractConverter(AbstractPlant):
+    """A DC-DC converter: duty input, states ``[i_L, v_C]``, measurements ``v_out``,
+    ``i_L``, ``v_in``; exogenous ``input_voltage`` and a load. Each averaged model knows
+    its switched (PWM) twin."""
+
+    topology: ClassVar[Topology]
+
+    def ideal_duty(self, v_in, v_out):
+        """The topology's ideal duty for a signed output ``v_out``."""
+        return self.topology.ideal_duty(v_in, self.topology.polarity * v_out)
+
+    @abc.abstractmethod
+    def switched(self) -> "AbstractConverter":
+        """The switched (PWM) model with the same parameters (itself for a switched
+        model), for the finalist checks."""
+
+    def _twin(self, cls: type["AbstractConverter"]) -> "AbstractConverter":
+        return cls(**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+
+
+class AbstractMotorDrive(AbstractPlant):
+    """An electric drive: armature/stator voltage input, speed output, current limit."""
+
+
+class AbstractLTI(AbstractPlant):
+    """A linear time-invariant plant given by its transfer function."""
