@@ -11,14 +11,21 @@ wall time of each phase, measured from the events the run logs as it goes:
 - evaluation: the rest of the attempt (scoring the tuned controller, diagnosis);
 - baselines and report (with ``--report``).
 
+With ``--cold-and-warm`` it runs the design twice in one invocation with a fresh
+persistent compilation cache: first cold (every structure compiled), then warm (the
+compiled programs loaded from the cache, as on a second run on the same machine), and
+prints both breakdowns side by side with their ratio.
+
 Writes ``benchmarks/results/design_time.json``.
 
-    python benchmarks/design_time.py [--report] [--out runs/design_time]
+    python benchmarks/design_time.py [--report] [--cold-and-warm] [--out runs/design_time]
 """
 
 import argparse
 import json
+import os
 import shutil
+import tempfile
 import time
 from pathlib import Path
 
@@ -54,16 +61,10 @@ def breakdown(events: list[dict]) -> dict:
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--report", action="store_true", help="also tune the baselines and report")
-    ap.add_argument("--out", default="runs/design_time")
-    args = ap.parse_args()
-    cfg = load_config()
-    out = Path(args.out)
+def run_once(cfg, out: Path, report: bool) -> dict:
     if out.exists():
         shutil.rmtree(out)
-    settings = DesignSettings(**{**cfg.design, **({} if args.report else {"baselines": ()})})
+    settings = DesignSettings(**{**cfg.design, **({} if report else {"baselines": ()})})
     t0 = time.perf_counter()
     res = design(
         cfg.plant,
@@ -76,7 +77,7 @@ def main() -> None:
     )
     t_design = time.perf_counter() - t0
     t_report = 0.0
-    if args.report:
+    if report:
         from gencontrol_jax.report import build_report
 
         t1 = time.perf_counter()
@@ -85,12 +86,45 @@ def main() -> None:
     events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
     row = breakdown(events)
     row.update(wall_design=t_design, report=t_report, wall=t_design + t_report)
-    row["lineage"] = [(a.class_name, a.cost) for a in res.lineage]
+    row["lineage"] = [(a.class_name, round(a.cost, 6)) for a in res.lineage]
     row["verdict"] = res.best.diagnosis.verdict.text() if res.best else None
-    for k, v in row.items():
-        print(f"{k:14s} {v:8.1f} s" if isinstance(v, float) else f"{k:14s} {v}")
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--report", action="store_true", help="also tune the baselines and report")
+    ap.add_argument(
+        "--cold-and-warm",
+        action="store_true",
+        help="two runs with a fresh compilation cache: cold, then warm",
+    )
+    ap.add_argument("--out", default="runs/design_time")
+    args = ap.parse_args()
+    cfg = load_config()
+    out = Path(args.out)
+    if not args.cold_and_warm:
+        row = run_once(cfg, out, args.report)
+        for k, v in row.items():
+            print(f"{k:14s} {v:8.1f} s" if isinstance(v, float) else f"{k:14s} {v}")
+        result = row
+    else:
+        cache = Path(tempfile.mkdtemp(prefix="gencontrol-xla-"))
+        os.environ["GENCONTROL_COMPILATION_CACHE"] = str(cache)  # read by every worker
+        cold = run_once(cfg, out / "cold", args.report)
+        warm = run_once(cfg, out / "warm", args.report)
+        shutil.rmtree(cache, ignore_errors=True)
+        print(f"{'phase':14s} {'cold':>8s} {'warm':>8s} {'warm/cold':>9s}")
+        for k, v in cold.items():
+            if isinstance(v, float):
+                ratio = warm[k] / v if v > 0 else float("nan")
+                print(f"{k:14s} {v:8.1f} {warm[k]:8.1f} {ratio:9.2f}")
+        same = cold["lineage"] == warm["lineage"]
+        print(f"lineage        {cold['lineage']} (warm run {'identical' if same else 'DIFFERS'})")
+        print(f"verdict        {cold['verdict']}")
+        result = {"cold": cold, "warm": warm, "identical_lineage": same}
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "design_time.json").write_text(json.dumps(row, indent=2))
+    (RESULTS / "design_time.json").write_text(json.dumps(result, indent=2))
 
 
 if __name__ == "__main__":

@@ -103,6 +103,18 @@ def test_tune_is_reproducible_and_sharding_matches_one_device(nominal_problem, n
     assert evaluate(nominal_problem, a.controller).cost == pytest.approx(a.cost, rel=1e-5)
 
 
+def test_a_seed_gives_the_same_swarm_on_any_device_count(nominal_problem, nominal):
+    """An odd population on every local device and on one: the same particles, the same
+    J history (the sharded evaluation pads the swarm, the optimiser never sees it)."""
+    ctrl = gc.get_template("cascaded_pi").default(nominal)
+    kw = dict(population=5, generations=3, chunk=3)
+    a = tune(ctrl, nominal_problem, key=jax.random.key(7), **kw)
+    one = tune(ctrl, nominal_problem, key=jax.random.key(7), devices=jax.devices()[:1], **kw)
+    assert a.population == one.population == 5
+    np.testing.assert_allclose(a.best_history, one.best_history, rtol=1e-6)
+    np.testing.assert_allclose(a.unit_point, one.unit_point, rtol=1e-6)
+
+
 def test_swarm_cost_compiles_once_per_structure(nominal_problem, nominal):
     ctrl = gc.get_template("super_twisting").default(nominal)
     tune(ctrl, nominal_problem, key=jax.random.key(0), population=8, generations=4, chunk=2)

@@ -4,12 +4,12 @@ One generation = ``ask`` -> clip to the unit cube -> score the whole swarm
 (particles x scenarios) in **one** ``vmap`` -> ``tell``. Generations are fused in
 ``lax.scan``, in chunks of equal length so a caller can show progress between them
 without recompiling; the swarm axis is split over all local devices with
-``shard_map`` (population rounded up to a multiple of the device count). The whole
+``shard_map`` (padded to a multiple of the device count with copies of particle 0 whose
+costs are dropped, so the same seed gives the same swarm on any device count). The whole
 thing compiles once per controller structure and problem shape.
 """
 
 import functools
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -92,13 +92,20 @@ def swarm_cost(z_pop, space, template, problem, mesh: Mesh | None):
         sp, tm, pr = eqx.combine(dyn, stat)
         return _swarm_cost(z, sp, tm, pr)
 
-    return jax.shard_map(
+    # the swarm is padded to a multiple of the device count with copies of particle 0
+    # (their costs are dropped): the optimiser sees exactly the population it asked for,
+    # so a seed gives the same swarm on any number of devices
+    n = z_pop.shape[0]
+    pad = -n % mesh.size
+    z_all = jnp.concatenate([z_pop, jnp.repeat(z_pop[:1], pad, axis=0)]) if pad else z_pop
+    costs = jax.shard_map(
         local,
         mesh=mesh,
         in_specs=(PartitionSpec("swarm"), PartitionSpec()),
         out_specs=PartitionSpec("swarm"),
         check_vma=False,
-    )(z_pop, dyn)
+    )(z_all, dyn)
+    return costs[:n]
 
 
 @functools.lru_cache(maxsize=64)
@@ -273,8 +280,8 @@ def tune(
       uniform in the bounds (log-uniform where declared).
     - ``problem``: a :class:`Problem` (nominal or batch).
     - ``key``: PRNG key (keyword-only; same key, same result).
-    - ``population``, ``generations``: swarm size (rounded up to a multiple of the
-      device count) and number of generations.
+    - ``population``, ``generations``: swarm size (exactly; the sharded evaluation pads
+      it) and number of generations.
     - ``chunk``: generations per jitted ``lax.scan`` call between ``progress`` calls.
     - ``devices``: devices to shard the swarm over (default: all local devices).
     - ``polish_steps``: Adam steps on ``jax.grad`` of J from the PSO best (same unit-cube
@@ -293,7 +300,6 @@ def tune(
     """
     t0 = time.perf_counter()
     mesh = device_mesh(devices)
-    population = int(math.ceil(population / mesh.size) * mesh.size)
     space = ParameterSpace.of(controller)
     swarm = minimize(
         _controller_fitness,
