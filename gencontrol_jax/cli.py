@@ -25,13 +25,33 @@ def _policy(args, llm: dict):
     opts = {
         k: v
         for k, v in llm.items()
-        if k in ("api_base", "n_candidates", "temperature", "timeout", "max_retries")
+        if k
+        in (
+            "api_base",
+            "n_candidates",
+            "temperature",
+            "timeout",
+            "max_retries",
+            "backoff",
+            "max_history",
+        )
     }
     if args.api_base:
         opts["api_base"] = args.api_base
     if args.candidates:
         opts["n_candidates"] = args.candidates
     return LLMPolicy(model, cache_dir=cache, **opts)
+
+
+def stored_llm(stored: dict) -> dict:
+    """The LLM settings a run was made with, from its config: its ``[llm]`` table, its
+    model, and the policy's own recorded settings (server, candidates, temperature, ...),
+    so that ``--resume`` makes the same requests (and replays them from the cache)."""
+    llm = dict(stored.get("config", {}).get("llm", {}))
+    if str(stored.get("policy", "")).startswith("llm:"):
+        llm["model"] = stored["policy"][4:]
+    llm.update({k: v for k, v in stored.get("policy_settings", {}).items() if v is not None})
+    return llm
 
 
 def cmd_design(args) -> int:
@@ -43,12 +63,9 @@ def cmd_design(args) -> int:
         from .search import RunStore
 
         stored = RunStore(args.resume).config
-        llm = dict(stored.get("config", {}).get("llm", {}))
-        if str(stored.get("policy", "")).startswith("llm:"):
-            llm["model"] = stored["policy"][4:]  # resume with the run's own model
         printer = make_progress(stored["settings"]["max_attempts"])
         try:
-            result = resume(args.resume, policy=_policy(args, llm), progress=printer)
+            result = resume(args.resume, policy=_policy(args, stored_llm(stored)), progress=printer)
         finally:
             printer.close()
         printer = PlainProgress()

@@ -117,3 +117,39 @@ def test_design_loop_with_llm_replies(server, tmp_path):
     calls = [e for e in events if e["type"] == "llm_call"]
     assert len(calls) == 3 and all(c["prompt_tokens"] == 1200 for c in calls)
     assert res.usage["prompt_tokens"] == 3600
+
+
+def test_resume_rebuilds_the_policy_with_the_runs_own_server(server, tmp_path):
+    """`gencontrol design --resume RUN` of a language-model run rebuilds its policy with
+    the server and the settings the run was made with (it went to the provider's public
+    host before), and the run's config never holds the key."""
+    import argparse
+
+    from gencontrol_jax.cli import _policy, stored_llm
+    from gencontrol_jax.search import RunStore
+
+    server.queue += ["good"]
+    plant, scenario = gc.paper_case()
+    policy = LLMPolicy(
+        "openai/fake-model",
+        api_base=server.url,
+        api_key="test",
+        n_candidates=1,
+        temperature=0.3,
+        cache_dir=tmp_path / "run" / "llm_cache",
+    )
+    settings = DesignSettings(
+        population=8, generations=2, max_attempts=2, extra_rounds=0, verify=False, baselines=()
+    )
+    design(plant, scenario, run_dir=tmp_path / "run", policy=policy, settings=settings)
+    stored = RunStore(tmp_path / "run").config
+    assert "api_key" not in json.dumps(stored) and "test" not in stored["policy_settings"].values()
+    args = argparse.Namespace(
+        llm=None, api_base=None, candidates=None, out=None, resume=str(tmp_path / "run")
+    )
+    again = _policy(args, stored_llm(stored))
+    assert isinstance(again, LLMPolicy)
+    assert again.api_base == server.url and again.temperature == 0.3
+    assert again.model == "openai/fake-model"
+    args.api_base = "http://127.0.0.1:1/v1"  # a flag given at resume time still wins
+    assert _policy(args, stored_llm(stored)).api_base == "http://127.0.0.1:1/v1"

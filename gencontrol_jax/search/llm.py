@@ -25,7 +25,29 @@ from .diagnosis import Finding
 from .history import Candidate, History
 from .policies import AbstractPolicy, DesignContext
 
-PROMPTS = Path(os.environ.get("GENCONTROL_PROMPTS", Path(__file__).parents[2] / "prompts"))
+
+def prompts_dir() -> Path:
+    """Where the prompt texts are: ``GENCONTROL_PROMPTS`` if set; in a source checkout
+    the top-level ``prompts/`` (the files you edit); in an installed package the same
+    files as package data (``gencontrol_jax.prompts``)."""
+    env = os.environ.get("GENCONTROL_PROMPTS")
+    if env:
+        return Path(env)
+    checkout = Path(__file__).parents[2] / "prompts"
+    if (checkout / "system.md").is_file():
+        return checkout
+    import importlib.util
+
+    spec = importlib.util.find_spec("gencontrol_jax.prompts")  # package data, no code
+    if spec is None or not spec.submodule_search_locations:
+        raise FileNotFoundError(
+            "gencontrol_jax: the prompt texts are missing (neither a checkout's prompts/ nor "
+            "the installed gencontrol_jax/prompts); set GENCONTROL_PROMPTS to their folder"
+        )
+    return Path(next(iter(spec.submodule_search_locations)))
+
+
+PROMPTS = prompts_dir()
 GUIDANCE = {  # diagnosis finding -> guidance snippet in prompts/guidance/
     Finding.STEADY_STATE_ERROR: "steady_state_error",
     Finding.CHATTERING: "chattering",
@@ -119,6 +141,20 @@ class LLMPolicy(AbstractPolicy):
         self.mock_response, self.max_history, self.on_call = mock_response, max_history, on_call
         self.name = f"llm:{model}"
         self.calls: list[dict] = []
+
+    def settings(self) -> dict:
+        """Model, server and request settings (never the API key): a resumed run makes
+        the same requests, so its cache replays them."""
+        return {
+            "model": self.model,
+            "api_base": self.api_base,
+            "n_candidates": self.n_candidates,
+            "temperature": self.temperature,
+            "timeout": self.timeout,
+            "max_retries": self.max_retries,
+            "backoff": self.backoff,
+            "max_history": self.max_history,
+        }
 
     # -- prompts -------------------------------------------------------------------
     def system_prompt(self, ctx: DesignContext) -> str:

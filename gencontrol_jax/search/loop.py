@@ -503,6 +503,7 @@ def design(
     config = {
         "settings": asdict(settings),
         "policy": policy.name,
+        "policy_settings": policy.settings(),
         "nominal": nominal_values(plant, scenario),
         "plant": plant.describe(),
         **(extra_config or {}),

@@ -48,6 +48,11 @@ class AbstractPolicy(abc.ABC):
     def propose(self, history: History, context: DesignContext) -> list[Candidate]:
         """Candidates for the next round (empty: no further move)."""
 
+    def settings(self) -> dict:
+        """What a resumed run needs to rebuild this policy (recorded in the run's config;
+        never a secret). Empty for the offline policies."""
+        return {}
+
     def usage(self) -> dict:
         """Token and cost accounting so far (zero for offline policies)."""
         return {"calls": 0, "prompt_tokens": 0, "completion_tokens": 0, "cost_usd": 0.0}
