@@ -153,3 +153,28 @@ def test_resume_rebuilds_the_policy_with_the_runs_own_server(server, tmp_path):
     assert again.model == "openai/fake-model"
     args.api_base = "http://127.0.0.1:1/v1"  # a flag given at resume time still wins
     assert _policy(args, stored_llm(stored)).api_base == "http://127.0.0.1:1/v1"
+
+
+def test_accounting_splits_calls_and_never_prices_the_unknown_at_zero():
+    from gencontrol_jax.report.build import active_time
+    from gencontrol_jax.search.llm import cost_text, usage_of
+
+    tok = {"prompt_tokens": 10, "completion_tokens": 5}
+    calls = [
+        {"text": "a", "cost_usd": None, **tok},  # a local model: litellm has no price
+        {"text": "b", "cost_usd": None, "cached": True, **tok},
+        {"error": "Timeout", "cached": False},
+    ]
+    u = usage_of(calls)
+    assert (u["calls"], u["fresh_calls"], u["cached_calls"], u["failed_calls"]) == (3, 1, 1, 1)
+    assert u["prompt_tokens"] == 10 and u["unpriced_calls"] == 1
+    assert cost_text(u) == "unknown (1 call at a price litellm does not know)"
+    priced = usage_of([{"text": "c", "cost_usd": 0.002, **tok}, *calls])
+    assert cost_text(priced) == "$0.0020 + 1 call at an unknown price"
+    events = [
+        {"type": "run_started", "time": 0.0},
+        {"type": "round_done", "time": 10.0},
+        {"type": "resumed", "time": 1000.0},  # the run sat idle for 990 s
+        {"type": "finished", "time": 1005.0},
+    ]
+    assert active_time(events) == 15.0

@@ -25,7 +25,7 @@ def test_template_runs_on_every_plant_it_applies_to(kind, name):
     source = gc.template_source(name)
     assert check_source(source).ok
     cls = load_controller_class(source)  # as the design loop loads it: restricted
-    assert cls.applies_to(cfg.plant) and cls.__name__ == TEMPLATES[name].__name__
+    assert cls.fits(cfg.plant) and cls.__name__ == TEMPLATES[name].__name__
     ctrl = cls.default(gc.nominal_values(cfg.plant, cfg.scenario))
     res = gc.simulate(cfg.plant, ctrl, truncated(cfg.scenario, 200), record=True)
     assert np.all(np.isfinite(np.asarray(res.trajectory["command"]))), (kind, name)

@@ -48,7 +48,7 @@ _HERE = Path(__file__).parent
 def templates_for(plant) -> tuple[str, ...]:
     """Names of the templates written for ``plant`` (a plant or a plant class: every
     template whose ``family`` it belongs to), in registry order."""
-    return tuple(name for name, cls in TEMPLATES.items() if cls.applies_to(plant))
+    return tuple(name for name, cls in TEMPLATES.items() if cls.fits(plant))
 
 
 def get_template(name: str) -> type[AbstractController]:

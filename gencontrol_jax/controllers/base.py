@@ -87,7 +87,7 @@ class AbstractController(eqx.Module):
     structure: ClassVar[Structure] = Structure.OTHER
 
     @classmethod
-    def applies_to(cls, plant: AbstractPlant | type[AbstractPlant]) -> bool:
+    def fits(cls, plant: AbstractPlant | type[AbstractPlant]) -> bool:
         """Is this controller written for ``plant`` (an instance or a plant class)?"""
         kind = plant if isinstance(plant, type) else type(plant)
         return issubclass(kind, cls.family)

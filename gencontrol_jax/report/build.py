@@ -22,6 +22,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ..search.history import Attempt, rank
+from ..search.llm import cost_text, usage_of
 from ..search.store import RunStore
 from ..search.worker import WorkerPool
 
@@ -258,6 +259,18 @@ def _md_table(head, rows) -> str:
     return "\n".join(out)
 
 
+def active_time(events: list[dict]) -> float:
+    """Wall time the run was working: the sum of its segments (a resume starts a new
+    one), without the idle time between an interrupted run and its resume."""
+    total, start, last = 0.0, events[0]["time"], events[0]["time"]
+    for e in events[1:]:
+        if e["type"] in ("resumed", "resumed_finished_run"):
+            total += last - start
+            start = e["time"]
+        last = e["time"]
+    return total + (last - start)
+
+
 def build_report(run_dir: Path | str) -> dict:
     """Write ``report.md``, ``report.html`` and the PNGs into ``RUN/report/``."""
     store = RunStore(run_dir)
@@ -314,13 +327,14 @@ def build_report(run_dir: Path | str) -> dict:
         a = by_id.get(a.candidate.parent) if a.candidate.parent is not None else None
     lineage.reverse()
     calls = [e for e in events if e["type"] == "llm_call"]
-    fresh = [c for c in calls if not c.get("cached") and "text" in c]
-    wall = events[-1]["time"] - events[0]["time"]
+    u = usage_of(calls)
+    wall = active_time(events)
     usage = {
-        "calls": len(calls),
-        "prompt tokens": sum(c["prompt_tokens"] for c in fresh),
-        "completion tokens": sum(c["completion_tokens"] for c in fresh),
-        "cost (USD)": f"{sum(c['cost_usd'] for c in fresh):.4f}",
+        "calls": f"{u['calls']} ({u['fresh_calls']} answered, {u['cached_calls']} replayed "
+        f"from the cache, {u['failed_calls']} failed)",
+        "prompt tokens": u["prompt_tokens"],
+        "completion tokens": u["completion_tokens"],
+        "cost (USD)": cost_text(u),
     }
     baselines = [e for e in events if e["type"] == "baseline"]
     spec = nominal_problem.objective.spec

@@ -190,7 +190,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
         except (Exception, RecursionError) as e:
             raise CandidateFailure("load", f"load failed{describe_error(e)}") from None
         try:
-            fits = bool(cls.applies_to(plant))
+            fits = bool(cls.fits(plant))
         except Exception:  # a family that is not a plant class
             fits = False
         if not fits:

@@ -515,5 +515,11 @@ def rules_text() -> str:
         "`global`, `nonlocal`, `yield`, `async`, `match`, attribute assignment or `del` of "
         "attributes.",
         "- The law must be pure JAX: no host callbacks, printing, files or randomness.",
+        "- Declare the plant family the controller is written for as a class attribute, "
+        "`family = AbstractConverter` (or `AbstractBoost`, `AbstractBuck`, "
+        "`AbstractBuckBoost`, `AbstractMotorDrive`, `AbstractLTI`, `DCMotor`; a tuple for "
+        "several); without it the controller claims every plant. A controller written for "
+        "another family is rejected before it runs. Converter feed-forward comes from "
+        "`topology_of(nominal)` with `ideal_duty`, `inductor_current` and `polarity`.",
     ]
     return "\n".join(lines)

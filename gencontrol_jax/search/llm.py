@@ -26,6 +26,38 @@ from .history import Candidate, History
 from .policies import AbstractPolicy, DesignContext
 
 
+def _value_text(v) -> str:
+    """A nominal value as the prompt shows it (numbers ``%g``, a topology by name)."""
+    return f"{v:g}" if isinstance(v, int | float) else str(v)
+
+
+def usage_of(calls: list[dict]) -> dict:
+    """Accounting of LLM calls: fresh (answered by the provider), cached (replayed, no
+    request) and failed calls counted apart; tokens and cost of the fresh ones; calls at
+    a price litellm does not know are counted, not priced at zero."""
+    fresh = [c for c in calls if not c.get("cached") and "text" in c]
+    unknown = [c for c in fresh if c.get("cost_usd") is None]
+    return {
+        "calls": len(calls),
+        "fresh_calls": len(fresh),
+        "cached_calls": sum(bool(c.get("cached", False)) for c in calls),
+        "failed_calls": sum("error" in c for c in calls),
+        "prompt_tokens": sum(c["prompt_tokens"] for c in fresh),
+        "completion_tokens": sum(c["completion_tokens"] for c in fresh),
+        "cost_usd": sum(c["cost_usd"] for c in fresh if c.get("cost_usd") is not None),
+        "unpriced_calls": len(unknown),
+    }
+
+
+def cost_text(usage: dict) -> str:
+    """``$0.0123``, ``unknown (3 calls at a price litellm does not know)``, or both."""
+    n = usage.get("unpriced_calls", 0)
+    if n and usage["fresh_calls"] == n:
+        return f"unknown ({n} call{'s' * (n > 1)} at a price litellm does not know)"
+    text = f"${usage['cost_usd']:.4f}"
+    return text + (f" + {n} call{'s' * (n > 1)} at an unknown price" if n else "")
+
+
 def prompts_dir() -> Path:
     """Where the prompt texts are: ``GENCONTROL_PROMPTS`` if set; in a source checkout
     the top-level ``prompts/`` (the files you edit); in an installed package the same
@@ -158,9 +190,7 @@ class LLMPolicy(AbstractPolicy):
 
     # -- prompts -------------------------------------------------------------------
     def system_prompt(self, ctx: DesignContext) -> str:
-        nominal = ", ".join(
-            f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}" for k, v in ctx.nominal.items()
-        )
+        nominal = ", ".join(f"{k} = {_value_text(v)}" for k, v in ctx.nominal.items())
         return prompt(
             "system",
             plant=ctx.plant_description,
@@ -191,7 +221,9 @@ class LLMPolicy(AbstractPolicy):
                 library=library,
                 objective=ctx.spec_text,
                 components=", ".join(
-                    f"{k} = {n[k]:g}" for k in n if k not in ("reference", "control_period")
+                    f"{k} = {_value_text(n[k])}"
+                    for k in n
+                    if k not in ("reference", "control_period")
                 ),
                 operating=f"reference = {n.get('reference', 0):g}",
             )
@@ -309,9 +341,9 @@ class LLMPolicy(AbstractPolicy):
         prompt_tokens = int(getattr(usage, "prompt_tokens", 0) or 0)
         completion_tokens = int(getattr(usage, "completion_tokens", 0) or 0)
         try:
-            cost = float(litellm.completion_cost(completion_response=resp) or 0.0)
-        except Exception:  # unknown price (local model, mock): no cost
-            cost = 0.0
+            cost = float(litellm.completion_cost(completion_response=resp))
+        except Exception:  # the provider's price is unknown to litellm (local model, mock)
+            cost = None
         record = {
             "key": key,
             "text": text,
@@ -333,14 +365,7 @@ class LLMPolicy(AbstractPolicy):
             self.on_call(record)
 
     def usage(self) -> dict:
-        fresh = [c for c in self.calls if not c.get("cached") and "text" in c]
-        return {
-            "calls": len(self.calls),
-            "cached_calls": sum(c.get("cached", False) for c in self.calls),
-            "prompt_tokens": sum(c["prompt_tokens"] for c in fresh),
-            "completion_tokens": sum(c["completion_tokens"] for c in fresh),
-            "cost_usd": sum(c["cost_usd"] for c in fresh),
-        }
+        return usage_of(self.calls)
 
     def _cache_get(self, key):
         if self.cache_dir is None:

@@ -55,7 +55,16 @@ class AbstractPolicy(abc.ABC):
 
     def usage(self) -> dict:
         """Token and cost accounting so far (zero for offline policies)."""
-        return {"calls": 0, "prompt_tokens": 0, "completion_tokens": 0, "cost_usd": 0.0}
+        return {
+            "calls": 0,
+            "fresh_calls": 0,
+            "cached_calls": 0,
+            "failed_calls": 0,
+            "prompt_tokens": 0,
+            "completion_tokens": 0,
+            "cost_usd": 0.0,
+            "unpriced_calls": 0,
+        }
 
 
 # the structure of each template, by the class name an attempt records
