@@ -147,8 +147,16 @@ def test_dcm_boundary_and_no_negative_current():
     assert np.mean(x[-40:, 0] == 0.0) > 0.2  # part of each period with zero current
 
 
-def test_buck_ccm_and_dcm():
+@pytest.mark.parametrize("switched", [False, True])
+def test_buck_ccm_and_dcm(switched):
+    """The averaged buck and its PWM twin: CCM ``V = D V_in``; DCM
+    ``M = 2 / (1 + sqrt(1 + 4 K / D^2))`` with ``K = 2 L / (R T)`` (the switched model
+    sampled as the switch turns on: the ripple's valley, within 0.5 % here)."""
     plant = gc.Buck(inductance=100e-6, capacitance=470e-6, switching_frequency=50e3)
+    if switched:
+        plant = plant.switched()
+        assert isinstance(plant, gc.BuckSwitched) and plant.switched() is plant
+    rk4 = gc.RK4(substeps=20 if switched else 1)
     for load in (5.0, 100.0):
         sc = gc.Scenario.build(
             t_end=0.2,
@@ -156,7 +164,7 @@ def test_buck_ccm_and_dcm():
             reference=6.0,
             exogenous={"input_voltage": 12.0, "load_resistance": load},
         )
-        res = gc.simulate(plant, OpenLoop(duty=gain(0.5)), sc)
+        res = gc.simulate(plant, OpenLoop(duty=gain(0.5)), sc, integrator=rk4)
         v = float(res.final_state[1])
         k = 2 * 100e-6 / (load * 20e-6)
         if k > 1 - 0.5:  # CCM: V = D Vin
