@@ -55,9 +55,24 @@ def test_frequency_spec_keys_are_validated():
 
 
 def test_design_refuses_a_start_template_for_another_plant(tmp_path):
+    """A start template of another family is refused naming both; without one the
+    design starts at the plant family's first rung (a PI for a linear plant)."""
+    from gencontrol_jax.search.policies import default_start
+
     plant = gc.TransferFunctionPlant(num=[1.0], den=[1.0, 1.0])
-    with pytest.raises(ValueError, match="start template 'smc' is written for BoostAveraged"):
-        design(plant, gc.step_scenario(plant), run_dir=tmp_path / "r")
+    with pytest.raises(
+        ValueError,
+        match="start template 'smc' is written for AbstractBoost plants; for "
+        "TransferFunctionPlant start from one of pi, pid, lead_lag, pid_2dof",
+    ):
+        design(
+            plant,
+            gc.step_scenario(plant),
+            run_dir=tmp_path / "r",
+            settings=DesignSettings(start="smc"),
+        )
+    assert default_start(plant) == "pi" and default_start(gc.BoostAveraged) == "smc"
+    assert default_start(gc.BuckSwitched) == "pi_voltage"
 
 
 @pytest.mark.slow

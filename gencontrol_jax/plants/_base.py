@@ -135,9 +135,8 @@ class AbstractPlant(eqx.Module):
         from .._linalg import solve_small
 
         f = jnp.result_type(float)
-        x0 = jnp.asarray(self.rest_state(w), f)
-        lo, hi = self.input_bounds()
-        u0 = jnp.asarray(0.5 * (lo + hi) if np.isfinite(lo + hi) else 0.0, f)
+        x0, u0 = self.equilibrium_guess(reference, w)
+        x0, u0 = jnp.asarray(x0, f), jnp.asarray(u0, f)
         ref = jnp.asarray(reference, f)
         n = x0.shape[-1]
 
@@ -158,6 +157,13 @@ class AbstractPlant(eqx.Module):
 
         z, _ = jax.lax.scan(step, jnp.concatenate([x0, u0[None]]), None, length=iterations)
         return self.latch(self.project(z[:n]), z[n]), z[n]
+
+    def equilibrium_guess(self, reference, w: Exogenous):
+        """``(x, u)`` the equilibrium solver starts from: the rest state and mid-range
+        input by default; a plant whose rest state is a degenerate point of its vector
+        field (a buck at zero current) gives a better one."""
+        lo, hi = self.input_bounds()
+        return self.rest_state(w), 0.5 * (lo + hi) if np.isfinite(lo + hi) else 0.0
 
     def output(self, x: jax.Array, w: Exogenous) -> jax.Array:
         """The controlled output ``y`` (defaults to ``measure(x, w)["y"]``)."""

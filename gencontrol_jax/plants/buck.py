@@ -88,6 +88,14 @@ class AbstractBuck(AbstractConverter):
         z = jnp.zeros_like(w["input_voltage"])
         return jnp.stack([z, z])
 
+    def equilibrium_guess(self, reference, w):
+        """The lossless CCM point, ``i_L = v / R``, ``v_C = v``, ``D = v / V_in`` (the rest
+        state, at zero current, is a kink of the averaged model's DCM switch)."""
+        v = jnp.asarray(reference, jnp.result_type(float))
+        i_l = v / w["load_resistance"]
+        d = jnp.clip(v / w["input_voltage"], self.duty_min, self.duty_max)
+        return jnp.stack([i_l, v]), d
+
     def project(self, x):
         return jnp.maximum(x, jnp.array([0.0, -jnp.inf], x.dtype))
 

@@ -225,8 +225,12 @@ class Worker:
         os.chmod(self.scratch, 0o777)  # the sandbox user must write here
         writable = []
         if cache_dir is not None:
+            cache_dir = Path(cache_dir)
             cache_dir.mkdir(parents=True, exist_ok=True)
-            os.chmod(cache_dir, 0o777)
+            if self.level is Isolation.BUBBLEWRAP and os.geteuid() == 0:
+                # the worker runs as nobody and must write its compiled programs; the
+                # default cache is under /root, which other users cannot enter
+                os.chmod(cache_dir, 0o777)
             writable.append(cache_dir)
         cmd = [sys.executable, "-m", "gencontrol_jax.search._worker", str(os.getpid())]
         if self.level is Isolation.BUBBLEWRAP:
