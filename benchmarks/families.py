@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 import gencontrol_jax as gc
-from gencontrol_jax.search import DesignSettings, design
+from gencontrol_jax.search import design
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results"
@@ -37,19 +37,13 @@ def main() -> None:
     for kind in sorted(mod.CASES):
         cfg, limits, hand = mod.case(kind)
         objective = gc.Objective(spec=gc.Spec(**limits), weights=cfg.objective.weights)
-        settings = DesignSettings(
-            population=16,
-            generations=10,
-            max_attempts=6,
-            extra_rounds=0,
-            baselines=(),
-            retune_near_miss=False,
-        )
         out = Path("runs/families") / kind
         if out.exists():
             shutil.rmtree(out)
         t0 = time.perf_counter()
-        res = design(cfg.plant, cfg.scenario, run_dir=out, objective=objective, settings=settings)
+        res = design(
+            cfg.plant, cfg.scenario, run_dir=out, objective=objective, settings=mod.SETTINGS
+        )
         wall = time.perf_counter() - t0
         sw = gc.simulate(cfg.plant.switched(), res.controller, cfg.scenario).metrics.summary()
         row = {

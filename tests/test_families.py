@@ -39,6 +39,15 @@ CASES = {
         "input_voltage": [[0.0, 24.0], [0.1, 20.0]],
     },
 }
+# the offline design's budget (also benchmarks/families.py)
+SETTINGS = DesignSettings(
+    population=16,
+    generations=10,
+    max_attempts=6,
+    extra_rounds=0,
+    baselines=(),
+    retune_near_miss=False,
+)
 SPEC_KEYS = ("overshoot", "peak_deviation", "steady_state_error")
 FLOORS = {"overshoot": 0.02, "peak_deviation": 0.02, "steady_state_error": 0.01}
 
@@ -86,16 +95,8 @@ def test_offline_design_matches_a_hand_tuned_cascade_on_every_converter(tmp_path
     assert not figures["diverged"]
     spec = gc.Spec(**limits)
     objective = gc.Objective(spec=spec, weights=cfg.objective.weights)
-    settings = DesignSettings(
-        population=16,
-        generations=10,
-        max_attempts=6,
-        extra_rounds=0,
-        baselines=(),
-        retune_near_miss=False,
-    )
     res = design(
-        cfg.plant, cfg.scenario, run_dir=tmp_path / kind, objective=objective, settings=settings
+        cfg.plant, cfg.scenario, run_dir=tmp_path / kind, objective=objective, settings=SETTINGS
     )
     first = res.history.attempts[0]
     assert first.class_name == gc.get_template(default_start(cfg.plant)).__name__

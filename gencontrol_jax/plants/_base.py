@@ -197,6 +197,20 @@ class DiodeTurnOff:
         return jnp.where(crosses, x_idle, full), jnp.where(crosses, ok1 & ok2, ok)
 
 
+class PWMSwitched(DiodeTurnOff):
+    """Mixin for a converter's switched (PWM) twin: each control period is the switch's
+    on-interval ``d T`` (segment input 1) and off-interval ``(1 - d) T`` (segment input 0),
+    with the diode turning off where the inductor current reaches zero; the switched
+    model is its own switched model."""
+
+    def segments(self, u, dt):
+        one = jnp.ones_like(u)
+        return ((u * dt, one), ((1.0 - u) * dt, 0.0 * one))
+
+    def switched(self):
+        return self
+
+
 def array_field(**kwargs):
     """A plant/controller parameter stored as a floating JAX array (tunable, batchable)."""
     return eqx.field(converter=lambda v: jnp.asarray(v, dtype=jnp.result_type(float)), **kwargs)

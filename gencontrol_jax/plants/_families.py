@@ -12,6 +12,7 @@ import dataclasses
 import enum
 from typing import ClassVar
 
+import equinox as eqx
 import jax.numpy as jnp
 
 from ._base import AbstractPlant
@@ -70,6 +71,25 @@ class AbstractConverter(AbstractPlant):
     its switched (PWM) twin."""
 
     topology: ClassVar[Topology]
+    state_names: ClassVar[tuple[str, ...]] = ("inductor_current", "capacitor_voltage")
+    exogenous_names: ClassVar[tuple[str, ...]] = ("input_voltage", "load_resistance")
+    input_name: ClassVar[str] = "duty"
+    output_name: ClassVar[str] = "output_voltage"
+    output_unit: ClassVar[str] = "V"
+    current_label: ClassVar[str] = "inductor current (A)"
+    duty_min: eqx.AbstractVar[float]
+    duty_max: eqx.AbstractVar[float]
+
+    def current(self, x):
+        return x[0]
+
+    def input_bounds(self):
+        return (self.duty_min, self.duty_max)
+
+    def segments(self, u, dt):
+        """Averaged model: one segment per period at the duty itself (the switched
+        models replace it by the on- and off-interval, :class:`PWMSwitched`)."""
+        return ((jnp.asarray(dt, dtype=jnp.result_type(float)), u),)
 
     def ideal_duty(self, v_in, v_out):
         """The topology's ideal duty for a signed output ``v_out``."""

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validation import check_converter, concrete
-from ._base import DiodeTurnOff, Exogenous, Measurement, PlantCase, array_field
+from ._base import Exogenous, Measurement, PlantCase, PWMSwitched, array_field
 from ._families import AbstractConverter, Topology
 
 _EPS = 1e-9
@@ -63,13 +63,6 @@ class AbstractBoost(AbstractConverter):
     duty_min: float = eqx.field(static=True, default=0.0)
     duty_max: float = eqx.field(static=True, default=0.95)
 
-    state_names: ClassVar[tuple[str, ...]] = ("inductor_current", "capacitor_voltage")
-    exogenous_names: ClassVar[tuple[str, ...]] = ("input_voltage", "load_resistance")
-    input_name: ClassVar[str] = "duty"
-    output_name: ClassVar[str] = "output_voltage"
-    output_unit: ClassVar[str] = "V"
-    current_label: ClassVar[str] = "inductor current (A)"
-
     def __check_init__(self):
         check_converter(self)
 
@@ -89,12 +82,6 @@ class AbstractBoost(AbstractConverter):
         """
         v_out = self._esr_factor(w) * x[1]
         return {"y": v_out, "v_out": v_out, "i_L": x[0], "v_in": w["input_voltage"]}
-
-    def current(self, x: jax.Array) -> jax.Array:
-        return x[0]
-
-    def input_bounds(self) -> tuple[float, float]:
-        return (self.duty_min, self.duty_max)
 
     def rest_state(self, w: Exogenous) -> jax.Array:
         """Before switching starts the output charges to ``V_in - v_D`` through the diode."""
@@ -224,14 +211,11 @@ class BoostAveraged(AbstractBoost):
         dv = (i_diode - v_o * (1.0 / w["load_resistance"])) * (1.0 / self.capacitance)
         return jnp.stack([di, dv])
 
-    def segments(self, u, dt):
-        return ((jnp.asarray(dt, dtype=jnp.result_type(float)), u),)
-
     def switched(self) -> "BoostSwitched":
         return self._twin(BoostSwitched)
 
 
-class BoostSwitched(DiodeTurnOff, AbstractBoost):
+class BoostSwitched(PWMSwitched, AbstractBoost):
     """Boost converter with its switch: PWM at ``switching_frequency``, exact edges.
 
     Each control period (one switching period, trailing-edge PWM synchronised to
@@ -253,13 +237,6 @@ class BoostSwitched(DiodeTurnOff, AbstractBoost):
         di = jnp.where((i_l <= 0.0) & (di < 0.0), 0.0, di)
         dv = (i_diode - v_o * (1.0 / w["load_resistance"])) * (1.0 / self.capacitance)
         return jnp.stack([di, dv])
-
-    def segments(self, u, dt):
-        one = jnp.ones_like(u)
-        return ((u * dt, one), ((1.0 - u) * dt, 0.0 * one))
-
-    def switched(self) -> "BoostSwitched":
-        return self
 
 
 class _ConstantPowerLoad:

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validation import check_converter, concrete
-from ._base import DiodeTurnOff, Exogenous, Measurement, PlantCase, array_field
+from ._base import Exogenous, Measurement, PlantCase, PWMSwitched, array_field
 from ._families import AbstractConverter, Topology
 
 _EPS = 1e-9
@@ -60,13 +60,6 @@ class AbstractBuck(AbstractConverter):
     duty_min: float = eqx.field(static=True, default=0.0)
     duty_max: float = eqx.field(static=True, default=1.0)
 
-    state_names: ClassVar[tuple[str, ...]] = ("inductor_current", "capacitor_voltage")
-    exogenous_names: ClassVar[tuple[str, ...]] = ("input_voltage", "load_resistance")
-    input_name: ClassVar[str] = "duty"
-    output_name: ClassVar[str] = "output_voltage"
-    output_unit: ClassVar[str] = "V"
-    current_label: ClassVar[str] = "inductor current (A)"
-
     def __check_init__(self):
         check_converter(self)
 
@@ -77,12 +70,6 @@ class AbstractBuck(AbstractConverter):
     def measure(self, x: jax.Array, w: Exogenous) -> Measurement:
         v_out = self._output_voltage(x, w)
         return {"y": v_out, "v_out": v_out, "i_L": x[0], "v_in": w["input_voltage"]}
-
-    def current(self, x):
-        return x[0]
-
-    def input_bounds(self):
-        return (self.duty_min, self.duty_max)
 
     def rest_state(self, w):
         z = jnp.zeros_like(w["input_voltage"])
@@ -155,14 +142,11 @@ class BuckAveraged(AbstractBuck):
         dv = (i_l - v_o * (1.0 / w["load_resistance"])) * (1.0 / self.capacitance)
         return jnp.stack([di, dv])
 
-    def segments(self, u, dt):
-        return ((jnp.asarray(dt, dtype=jnp.result_type(float)), u),)
-
     def switched(self) -> "BuckSwitched":
         return self._twin(BuckSwitched)
 
 
-class BuckSwitched(DiodeTurnOff, AbstractBuck):
+class BuckSwitched(PWMSwitched, AbstractBuck):
     """Buck converter with its switch: on for ``d T``, diode freewheeling for the rest."""
 
     def derivative(self, x, v, w):
@@ -176,13 +160,6 @@ class BuckSwitched(DiodeTurnOff, AbstractBuck):
         i_l = jnp.maximum(i_l, 0.0)  # an RK4 stage may step just below zero
         dv = (i_l - v_o * (1.0 / w["load_resistance"])) * (1.0 / self.capacitance)
         return jnp.stack([di, dv])
-
-    def segments(self, u, dt):
-        one = jnp.ones_like(u)
-        return ((u * dt, one), ((1.0 - u) * dt, 0.0 * one))
-
-    def switched(self) -> "BuckSwitched":
-        return self
 
 
 Buck = BuckAveraged  # the averaged model under its short name

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validation import check_converter, concrete
-from ._base import DiodeTurnOff, Exogenous, Measurement, PlantCase, array_field
+from ._base import Exogenous, Measurement, PlantCase, PWMSwitched, array_field
 from ._families import AbstractConverter, Topology
 
 _EPS = 1e-9
@@ -58,25 +58,12 @@ class AbstractBuckBoost(AbstractConverter):
     duty_min: float = eqx.field(static=True, default=0.0)
     duty_max: float = eqx.field(static=True, default=0.9)
 
-    state_names: ClassVar[tuple[str, ...]] = ("inductor_current", "capacitor_voltage")
-    exogenous_names: ClassVar[tuple[str, ...]] = ("input_voltage", "load_resistance")
-    input_name: ClassVar[str] = "duty"
-    output_name: ClassVar[str] = "output_voltage"
-    output_unit: ClassVar[str] = "V"
-    current_label: ClassVar[str] = "inductor current (A)"
-
     def __check_init__(self):
         check_converter(self, duty_max_below_one=True)
 
     def measure(self, x: jax.Array, w: Exogenous) -> Measurement:
         """Keys: ``v_out`` (V, negative), ``i_L`` (A), ``v_in`` (V), ``y`` (= ``v_out``)."""
         return {"y": x[1], "v_out": x[1], "i_L": x[0], "v_in": w["input_voltage"]}
-
-    def current(self, x):
-        return x[0]
-
-    def input_bounds(self):
-        return (self.duty_min, self.duty_max)
 
     def rest_state(self, w):
         z = jnp.zeros_like(w["input_voltage"])
@@ -141,14 +128,11 @@ class BuckBoostAveraged(AbstractBuckBoost):
         dv = (-i_diode - v_c / w["load_resistance"]) / self.capacitance
         return jnp.stack([di, dv])
 
-    def segments(self, u, dt):
-        return ((jnp.asarray(dt, dtype=jnp.result_type(float)), u),)
-
     def switched(self) -> "BuckBoostSwitched":
         return self._twin(BuckBoostSwitched)
 
 
-class BuckBoostSwitched(DiodeTurnOff, AbstractBuckBoost):
+class BuckBoostSwitched(PWMSwitched, AbstractBuckBoost):
     """Inverting buck-boost with its switch: on for ``d T``, off for ``(1 - d) T``."""
 
     def derivative(self, x, v, w):
@@ -161,10 +145,3 @@ class BuckBoostSwitched(DiodeTurnOff, AbstractBuckBoost):
         # the diode carries no reverse current (an RK4 stage may step just below zero)
         dv = (-(1.0 - q) * jnp.maximum(i_l, 0.0) - v_c / w["load_resistance"]) / self.capacitance
         return jnp.stack([di, dv])
-
-    def segments(self, u, dt):
-        one = jnp.ones_like(u)
-        return ((u * dt, one), ((1.0 - u) * dt, 0.0 * one))
-
-    def switched(self) -> "BuckBoostSwitched":
-        return self
