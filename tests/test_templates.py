@@ -37,7 +37,9 @@ def test_families_are_types():
     assert set(templates_for(gc.BoostAveraged)) >= {"smc", "cascaded_pi", "pi_voltage"}
     assert "smc" not in templates_for(PLANTS["buck"])  # a sliding-mode law written for boosts
     assert "cascaded_pi" in templates_for(PLANTS["buck_boost_switched"])
-    assert templates_for(PLANTS["tf"]) == ("pi", "pid", "lead_lag", "pid_2dof")
+    assert templates_for(PLANTS["tf"]) == (
+        "pi", "pid", "lead_lag", "pid_2dof", "pid_rolloff", "double_lead"
+    )
     for name, cls in TEMPLATES.items():
         assert isinstance(cls.family, type | tuple), name
     assert issubclass(PLANTS["buck"], AbstractConverter)

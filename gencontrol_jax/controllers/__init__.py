@@ -8,12 +8,14 @@ maps a short name to the class; ``template_source(name)`` returns the file text.
 from pathlib import Path
 
 from .adaptive_smc import AdaptiveSMC as AdaptiveSMC
+from .base import AbstractContinuous as AbstractContinuous
 from .base import AbstractController as AbstractController
 from .base import Bound as Bound
 from .base import Structure as Structure
 from .base import check_gains as check_gains
 from .base import gain as gain
 from .cascaded_pi import CascadedPI as CascadedPI
+from .double_lead import DoubleLead as DoubleLead
 from .lead_lag import LeadLag as LeadLag
 from .motor_cascade import MotorCascade as MotorCascade
 from .open_loop import OpenLoop as OpenLoop
@@ -21,6 +23,7 @@ from .pi import PI as PI
 from .pi_voltage import PIVoltage as PIVoltage
 from .pid import PID as PID
 from .pid_2dof import PID2DOF as PID2DOF
+from .pid_rolloff import PIDRolloff as PIDRolloff
 from .pid_voltage import PIDVoltage as PIDVoltage
 from .smc import SMC as SMC
 from .smc_boundary_layer import SMCBoundaryLayer as SMCBoundaryLayer
@@ -39,6 +42,8 @@ TEMPLATES: dict[str, type[AbstractController]] = {
     "pid": PID,
     "lead_lag": LeadLag,
     "pid_2dof": PID2DOF,
+    "pid_rolloff": PIDRolloff,
+    "double_lead": DoubleLead,
     "motor_cascade": MotorCascade,
 }
 

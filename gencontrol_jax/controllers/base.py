@@ -274,3 +274,83 @@ def linear_design_scales(nominal: dict, owner: str) -> dict[str, float]:
         "u_min": nominal_value(nominal, "input_min", owner),
         "u_max": nominal_value(nominal, "input_max", owner),
     }
+
+
+def _tustin_states(a, b, x, e, e_prev, dt):
+    """Trapezoidal update of ``x' = a x + b e`` over one period (Tustin exactly)."""
+    n = a.shape[0]
+    if n == 0:
+        return x
+    from .._linalg import solve_small
+
+    eye = jnp.eye(n, dtype=a.dtype)
+    rhs = (eye + 0.5 * dt * a) @ x + 0.5 * dt * b * (e + e_prev)
+    return solve_small(eye - 0.5 * dt * a, rhs[:, None])[:, 0]
+
+
+class AbstractContinuous(AbstractController):
+    """A linear controller given by continuous transfer functions,
+    ``u = C(s) (F(s) r - y)`` (``F = 1``: unity feedback).
+
+    Subclasses define :meth:`feedback` (``C``, the plant's feedback sign included) and
+    optionally :meth:`prefilter` (``F``) as descending coefficient arrays of the gains,
+    both proper. The library judges such a controller in continuous time
+    (:mod:`gencontrol_jax.lti`) and exports it with :meth:`transfer_functions`. The
+    discrete law below is the Tustin (bilinear) discretisation of ``C`` and ``F`` from
+    rest, with conditional anti-windup against static fields ``u_min``/``u_max`` if it
+    has them (the controller state is held while the output is beyond a limit and the
+    update would push it further); a template may write its
+    own ``__call__`` as long as it is the Tustin discretisation of the same ``C``, ``F``.
+    """
+
+    structure: ClassVar[Structure] = Structure.LINEAR
+
+    @abc.abstractmethod
+    def feedback(self) -> tuple[jax.Array, jax.Array]:
+        """``(num, den)`` of ``C(s)``, descending powers of ``s``."""
+
+    def prefilter(self) -> tuple[jax.Array, jax.Array]:
+        """``(num, den)`` of the setpoint filter ``F(s)`` (default 1)."""
+        one = jnp.ones(1, jnp.result_type(float))
+        return one, one
+
+    def transfer_functions(self, dt: float | None = None):
+        """:class:`~gencontrol_jax.lti.export.TransferFunctions`: ``C(s)``, ``F(s)`` and,
+        with a control period ``dt``, the Tustin ``C(z)``, ``F(z)`` the discrete law runs."""
+        from ..lti.export import TransferFunctions
+
+        c = tuple(np.asarray(v, float) for v in self.feedback())
+        f = tuple(np.asarray(v, float) for v in self.prefilter())
+        return TransferFunctions.of(c, f, dt)
+
+    def to_control(self, dt: float | None = None):
+        """The transfer functions as python-control objects (see ``TransferFunctions``)."""
+        return self.transfer_functions(dt).to_control()
+
+    def _sections(self):
+        from ..lti.systems import realise
+
+        return realise(*self.feedback()), realise(*self.prefilter())
+
+    def init_state(self, meas, ref):
+        (ac, _, _, _), (af, _, _, _) = self._sections()
+        z = jnp.zeros_like(ref)
+        return {
+            "xc": jnp.zeros(ac.shape[0], z.dtype),
+            "xf": jnp.zeros(af.shape[0], z.dtype),
+            "e_prev": z,
+            "r_prev": z,
+        }
+
+    def __call__(self, meas, ref, state, dt):
+        (ac, bc, cc, dc), (af, bf, cf, df) = self._sections()
+        xf = _tustin_states(af, bf, state["xf"], ref, state["r_prev"], dt)
+        e = jnp.dot(cf, xf) + df * ref - meas["y"]
+        xc_new = _tustin_states(ac, bc, state["xc"], e, state["e_prev"], dt)
+        u_new = jnp.dot(cc, xc_new) + dc * e
+        push = jnp.dot(cc, xc_new - state["xc"])
+        lo, hi = getattr(self, "u_min", -np.inf), getattr(self, "u_max", np.inf)
+        frozen = ((u_new > hi) & (push > 0)) | ((u_new < lo) & (push < 0))
+        xc = jnp.where(frozen, state["xc"], xc_new)
+        u = jnp.dot(cc, xc) + dc * e
+        return u, {"xc": xc, "xf": xf, "e_prev": e, "r_prev": ref}

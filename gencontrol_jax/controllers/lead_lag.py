@@ -15,7 +15,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from gencontrol_jax.controllers.base import (
-    AbstractController,
+    AbstractContinuous,
     AbstractLTI,
     AbstractMotorDrive,
     Bound,
@@ -29,7 +29,7 @@ from gencontrol_jax.controllers.base import (
 )
 
 
-class LeadLag(AbstractController):
+class LeadLag(AbstractContinuous):
     k: jnp.ndarray  # input units per output unit
     wz: jnp.ndarray  # lead zero, rad/s
     alpha: jnp.ndarray  # pole / zero ratio of the lead section
@@ -60,6 +60,15 @@ class LeadLag(AbstractController):
             wl=gain(0.2 * s["w0"]),
             **s,
         )
+
+    def feedback(self):
+        wp = self.alpha * self.wz
+        num = (
+            self.sign
+            * self.k
+            * jnp.polymul(jnp.stack([self.alpha, wp]), jnp.stack([jnp.ones_like(self.wl), self.wl]))
+        )
+        return num, jnp.stack([jnp.ones_like(wp), wp, jnp.zeros_like(wp)])
 
     def init_state(self, meas, ref):
         z = jnp.zeros_like(ref)

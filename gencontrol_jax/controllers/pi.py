@@ -14,7 +14,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from gencontrol_jax.controllers.base import (
-    AbstractController,
+    AbstractContinuous,
     AbstractLTI,
     AbstractMotorDrive,
     Bound,
@@ -26,7 +26,7 @@ from gencontrol_jax.controllers.base import (
 )
 
 
-class PI(AbstractController):
+class PI(AbstractContinuous):
     kp: jnp.ndarray  # input units per output unit
     wi: jnp.ndarray  # integral corner frequency, rad/s
     k_scale: float = eqx.field(static=True, default=1.0)
@@ -51,6 +51,10 @@ class PI(AbstractController):
             wi=gain(0.2 * s["w0"]),
             **s,
         )
+
+    def feedback(self):
+        k = self.sign * self.kp
+        return jnp.stack([k, k * self.wi]), jnp.stack([jnp.ones_like(k), jnp.zeros_like(k)])
 
     def init_state(self, meas, ref):
         return {"z": jnp.zeros_like(ref), "e_prev": ref - meas["y"]}

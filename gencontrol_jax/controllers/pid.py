@@ -15,7 +15,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from gencontrol_jax.controllers.base import (
-    AbstractController,
+    AbstractContinuous,
     AbstractLTI,
     AbstractMotorDrive,
     Bound,
@@ -28,7 +28,7 @@ from gencontrol_jax.controllers.base import (
 )
 
 
-class PID(AbstractController):
+class PID(AbstractContinuous):
     kp: jnp.ndarray  # input units per output unit
     wi: jnp.ndarray  # integral corner, rad/s
     wd: jnp.ndarray  # derivative corner (Td = 1 / wd), rad/s
@@ -57,6 +57,20 @@ class PID(AbstractController):
             wd=gain(2.0 * s["w0"]),
             **s,
         )
+
+    def feedback(self):
+        # kp (1 + wi / s + N s / (s + N wd)) over the common denominator s (s + N wd)
+        n, nwd = self.n_filter, self.n_filter * self.wd
+        num = jnp.stack([(1.0 + n) * jnp.ones_like(self.wi), nwd + self.wi, self.wi * nwd])
+        return self.sign * self.kp * num, jnp.stack([jnp.ones_like(nwd), nwd, jnp.zeros_like(nwd)])
+
+    def prefilter(self):
+        # (derivative on the measurement) F = kp (1.0 + wi / s) / C
+        nwd = self.n_filter * self.wd
+        num = jnp.polymul(
+            jnp.stack([1.0 * jnp.ones_like(nwd), self.wi]), jnp.stack([jnp.ones_like(nwd), nwd])
+        )
+        return num, self.feedback()[0] / (self.sign * self.kp)
 
     def init_state(self, meas, ref):
         z = jnp.zeros_like(ref)

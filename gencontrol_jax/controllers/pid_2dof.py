@@ -14,7 +14,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from gencontrol_jax.controllers.base import (
-    AbstractController,
+    AbstractContinuous,
     AbstractLTI,
     AbstractMotorDrive,
     Bound,
@@ -27,7 +27,7 @@ from gencontrol_jax.controllers.base import (
 )
 
 
-class PID2DOF(AbstractController):
+class PID2DOF(AbstractContinuous):
     kp: jnp.ndarray  # input units per output unit
     wi: jnp.ndarray  # integral corner, rad/s
     wd: jnp.ndarray  # derivative corner (Td = 1 / wd), rad/s
@@ -59,6 +59,20 @@ class PID2DOF(AbstractController):
             b=gain(0.5),
             **s,
         )
+
+    def feedback(self):
+        # kp (1 + wi / s + N s / (s + N wd)) over the common denominator s (s + N wd)
+        n, nwd = self.n_filter, self.n_filter * self.wd
+        num = jnp.stack([(1.0 + n) * jnp.ones_like(self.wi), nwd + self.wi, self.wi * nwd])
+        return self.sign * self.kp * num, jnp.stack([jnp.ones_like(nwd), nwd, jnp.zeros_like(nwd)])
+
+    def prefilter(self):
+        # (derivative on the measurement) F = kp (self.b + wi / s) / C
+        nwd = self.n_filter * self.wd
+        num = jnp.polymul(
+            jnp.stack([self.b * jnp.ones_like(nwd), self.wi]), jnp.stack([jnp.ones_like(nwd), nwd])
+        )
+        return num, self.feedback()[0] / (self.sign * self.kp)
 
     def init_state(self, meas, ref):
         z = jnp.zeros_like(ref)

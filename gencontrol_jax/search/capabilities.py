@@ -132,6 +132,9 @@ JNP = (
     "identity",
     "stack",
     "concatenate",
+    "polymul",
+    "polyval",
+    "convolve",
     "hstack",
     "vstack",
     "reshape",
@@ -220,6 +223,7 @@ MATH = (
 )
 BASE = (
     "AbstractController",
+    "AbstractContinuous",
     "Bound",
     "gain",
     "sat",

@@ -1,0 +1,1 @@
+"""Continuous-time analysis and design of linear loops (exact LTI evaluation)."""
