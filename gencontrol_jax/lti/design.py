@@ -220,6 +220,9 @@ def cost(fig, lim: Limits, t_scale) -> jax.Array:
     return jnp.where(jnp.isfinite(out), out, 30.0)
 
 
+_figures = eqx.filter_jit(controller_figures)
+
+
 def _fitness(z_pop, args):
     space, template, data, lim, t_scale = args
 
@@ -387,6 +390,21 @@ class LinearSettings:
     seed: int = 0
     target_slack: float = 0.2
     period_ratio: float = 0.1  # wc dt of the discrete implementation
+    # JAX's persistent compilation cache (the workers' shared one, see
+    # gencontrol_jax.search.worker.compilation_cache_dir), unless this process set its own
+    compilation_cache: bool = True
+
+
+def _use_compilation_cache() -> None:
+    from ..search.worker import compilation_cache_dir
+
+    path = compilation_cache_dir()
+    if path is None or jax.config.jax_compilation_cache_dir:
+        return
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 @dataclass(frozen=True)
@@ -478,6 +496,8 @@ def design_linear(
 ) -> LinearDesign:
     """Design a linear controller for ``plant`` against ``spec`` (see the module doc)."""
     t_start = time.perf_counter()
+    if settings.compilation_cache:
+        _use_compilation_cache()
     nominal = plant.design_values()
     sign, w0 = float(nominal["plant_sign"]), float(nominal["w0"])
     with jax.enable_x64(True):
@@ -513,7 +533,7 @@ def design_linear(
                 generations=settings.generations,
             )
             ctrl = space.decode(jnp.asarray(res.best), real)
-            fig = controller_figures(data, space.decode(jnp.asarray(res.best), template))
+            fig = _figures(data, space.decode(jnp.asarray(res.best), template))
             s = float(jnp.min(slacks(fig, lim))) if bool(fig.stable) else -np.inf
             summ = fig.summary()
             met = all(c.passed for c in spec.checks(summ))
