@@ -38,7 +38,12 @@ def test_families_are_types():
     assert "smc" not in templates_for(PLANTS["buck"])  # a sliding-mode law written for boosts
     assert "cascaded_pi" in templates_for(PLANTS["buck_boost_switched"])
     assert templates_for(PLANTS["tf"]) == (
-        "pi", "pid", "lead_lag", "pid_2dof", "pid_rolloff", "double_lead"
+        "pi",
+        "pid",
+        "lead_lag",
+        "pid_2dof",
+        "pid_rolloff",
+        "double_lead",
     )
     for name, cls in TEMPLATES.items():
         assert isinstance(cls.family, type | tuple), name

@@ -120,11 +120,13 @@ def test_generated_cases_cover_every_category_and_kind():
 
 @pytest.mark.slow
 def test_tf_zoo_benchmark_runs_and_reports_per_category(tmp_path):
+    """The design loop mode of the benchmark (the older generated cases)."""
     out = tmp_path / "zoo.json"
     proc = subprocess.run(
         [
             sys.executable,
             str(ROOT / "benchmarks" / "tf_zoo.py"),
+            "--design-loop",
             "--per-category",
             "1",
             "--out",
@@ -144,6 +146,39 @@ def test_tf_zoo_benchmark_runs_and_reports_per_category(tmp_path):
     for line in ("first_order", "second_order", "higher_order", "all"):
         assert line in proc.stdout
     assert all(r["evaluations"] > 0 and r["wall_s"] > 0 for r in data["cases"])
+
+
+def test_tf_zoo_suite_grades_the_continuous_designer_and_the_grid(tmp_path):
+    """The linear suite: tasks drawn, designed, graded by python-control, beside the grid."""
+    out = tmp_path / "suite.json"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "tf_zoo.py"),
+            "--per-class",
+            "1",
+            "--classes",
+            "fo_unstable",
+            "so_moderate",
+            "--population",
+            "24",
+            "--generations",
+            "16",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    data = json.loads(out.read_text())
+    assert set(data["summary"]) == {"fo_unstable", "so_moderate"}
+    rows = data["tasks"]
+    assert len(rows) == 2 and all(r["passed"] for r in rows), rows
+    # the library's verdict is python-control's grade
+    assert all(r["passed"] == r["library_says_met"] for r in rows)
+    assert "grid search" in proc.stdout and data["design_s_per_task"] > 0
 
 
 def test_rule_policy_climbs_the_linear_ladder(tmp_path):
