@@ -1,4 +1,4 @@
-"""Command line: ``gencontrol design | report | simulate | bench | templates``.
+"""Command line: ``gencontrol design | linear | report | simulate | bench | templates``.
 
 ``gencontrol design`` runs the bi-level design loop on a TOML config (default: the
 paper's boost case, ``gencontrol_jax/configs/paper_case.toml``), offline with the rule
@@ -218,6 +218,40 @@ def cmd_doctor(args) -> int:
     return 0
 
 
+def cmd_linear(args) -> int:
+    """Continuous design of a linear controller (``gencontrol_jax.lti``)."""
+    import json
+
+    from .lti.config import load_linear
+    from .lti.design import design_linear
+
+    plant, members, spec, settings = load_linear(args.config)
+    if args.seed is not None:
+        import dataclasses
+
+        settings = dataclasses.replace(settings, seed=args.seed)
+    print(plant.describe())
+    if members:
+        print(f"uncertainty batch: {len(members)} plants (every limit must hold on each)")
+
+    def progress(a):
+        print(
+            f"  {a.structure:12s} worst slack {a.min_slack:+.3f} "
+            f"({'meets' if a.met else 'misses'} the spec)  {a.wall_s:.1f} s",
+            flush=True,
+        )
+
+    design = design_linear(plant, spec, settings, progress=progress, members=members)
+    print(design.report())
+    print(f"designed in {design.wall_s:.1f} s")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "linear_design.json").write_text(json.dumps(design.as_dict(), indent=1))
+        print(f"written: {out / 'linear_design.json'}")
+    return 0 if design.met else 1
+
+
 def cmd_templates(args) -> int:
     from .controllers import TEMPLATES, template_source
     from .search.llm import _first_line
@@ -271,6 +305,15 @@ def main(argv=None) -> int:
     b = sub.add_parser("bench", help="throughput benchmark (benchmarks/throughput.py)")
     b.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for throughput.py")
     b.set_defaults(func=cmd_bench)
+    lin = sub.add_parser(
+        "linear",
+        help="continuous design of a linear controller for a transfer-function plant "
+        "(margins and step response judged exactly; C(s) and C(z) printed)",
+    )
+    lin.add_argument("config", help="TOML with [plant] type = 'tf', [spec], [linear]")
+    lin.add_argument("--out", help="folder for linear_design.json")
+    lin.add_argument("--seed", type=int, default=None)
+    lin.set_defaults(func=cmd_linear)
     t = sub.add_parser("templates", help="list the controller template library")
     t.set_defaults(func=cmd_templates)
     dr = sub.add_parser("doctor", help="which candidate isolation runs here, JAX devices")

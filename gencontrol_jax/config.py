@@ -259,6 +259,8 @@ def _build_plant(kind: str, p: dict):
         for k, v in p.items():
             if k not in TF_KEYS:
                 raise ConfigError(f"unknown key plant.{k}; {kind} takes {sorted(TF_KEYS)}")
+            if k == "input_limits" and v == "none":
+                continue
             if TF_KEYS[k] is list:
                 if not (isinstance(v, list) and v and all(_num(x) for x in v)):
                     raise ConfigError(f"plant.{k} must be a list of numbers, got {v!r}")
@@ -267,7 +269,7 @@ def _build_plant(kind: str, p: dict):
         for k in ("num", "den"):
             if k not in p:
                 raise ConfigError(f"plant.{k} is required for plant.type = 'tf'")
-        if "input_limits" in p and len(p["input_limits"]) != 2:
+        if "input_limits" in p and p["input_limits"] != "none" and len(p["input_limits"]) != 2:
             raise ConfigError(f"plant.input_limits must be [low, high], got {p['input_limits']}")
         try:
             return cls(**p)

@@ -201,3 +201,96 @@ def test_an_infeasible_spec_is_reported_with_the_failing_check():
 def test_bad_spec_names_the_field(kwargs, word):
     with pytest.raises(ValueError, match=word):
         LinearSpec(**kwargs)
+
+
+def test_robust_over_the_uncertainty_batch_and_the_cli(tmp_path, capsys):
+    """``gencontrol linear`` on a config with a gain batch: every member meets the spec
+    (re-graded by python-control per member), the JSON keeps C(s) and the verdict."""
+    import json
+    import tomllib
+
+    from gencontrol_jax.cli import main
+    from gencontrol_jax.config import PAPER_CASE
+    from gencontrol_jax.lti.config import load_linear
+
+    raw = tomllib.loads((PAPER_CASE.parent / "tf_linear.toml").read_text())
+    raw["linear"] = {"population": 24, "generations": 16}
+    cfg = tmp_path / "lin.toml"
+    cfg.write_text(_toml(raw))
+    rc = main(["linear", str(cfg), "--out", str(tmp_path / "out")])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "spec met (continuous loop)" in out and "C(s) = " in out
+    data = json.loads((tmp_path / "out" / "linear_design.json").read_text())
+    assert data["met"] and data["transfer_functions"]["C"]
+    _, members, spec, _ = load_linear(cfg)
+    assert len(members) == 3
+    num, den = data["transfer_functions"]["C"]
+    for m in members:  # python-control alone, on each plant of the batch
+        g = float(np.ravel(m.gain)[0])
+        loop = control.feedback(control.tf(np.asarray(m.num) * g, m.den) * control.tf(num, den), 1)
+        assert np.all(np.real(loop.poles()) < 0)
+        info = control.step_info(loop, T=np.linspace(0, 6, 20001))
+        lo, hi = spec.settling_window
+        assert lo <= info["SettlingTime"] <= hi and info["Overshoot"] / 100 <= spec.overshoot
+
+
+def _toml(raw: dict) -> str:
+    lines = []
+    for table, body in raw.items():
+        lines.append(f"[{table}]")
+        for k, v in body.items():
+            lines.append(f"{k} = {v!r}".replace("'", '"').replace("(", "[").replace(")", "]"))
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize(
+    ("body", "word"),
+    [
+        ({"plant": {"type": "tf", "num": [1.0], "den": [1.0, 1.0]}}, "[spec] is empty"),
+        (
+            {"plant": {"type": "tf", "num": [1.0], "den": [1.0, 1.0]}, "spec": {"pm": 60}},
+            "spec.pm",
+        ),
+        (
+            {
+                "plant": {"type": "tf", "num": [1.0], "den": [1.0, 1.0]},
+                "spec": {"settling_time": [3.0, 1.0]},
+            },
+            "settling_time",
+        ),
+        (
+            {
+                "plant": {"type": "tf", "num": [1.0], "den": [1.0, 1.0]},
+                "spec": {"phase_margin": 60},
+                "linear": {"structures": ["smc"]},
+            },
+            "linear.structures",
+        ),
+        ({"plant": {"type": "boost"}, "spec": {"phase_margin": 60}}, "transfer function"),
+    ],
+)
+def test_linear_config_errors_name_the_key(tmp_path, body, word):
+    from gencontrol_jax.cli import main
+
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(_toml(body))
+    from gencontrol_jax.config import ConfigError
+    from gencontrol_jax.lti.config import load_linear
+
+    with pytest.raises(ConfigError, match=word.replace("[", r"\[").replace("]", r"\]")):
+        load_linear(cfg)
+    assert main(["linear", str(cfg)]) == 2
+
+
+def test_no_actuator_limit_and_a_refusal_with_a_suggestion():
+    plant = gc.TransferFunctionPlant(num=[0.001], den=[1.0, 1.0], input_limits="none")
+    assert plant.input_limits == (-np.inf, np.inf)
+    ctrl = TEMPLATES["pi"].default(plant.design_values())
+    res = gc.simulate(plant, ctrl, gc.step_scenario(plant, t_end=5.0), record=True)
+    assert np.all(np.isfinite(np.asarray(res.trajectory["command"])))
+    limited = gc.TransferFunctionPlant(num=[0.001], den=[1.0, 1.0])
+    with pytest.raises(ValueError, match='input_limits = "none"'):
+        limited.check_operating_point(jnp.asarray(1.0), {})
+    with pytest.raises(ValueError, match="input_limits"):
+        gc.TransferFunctionPlant(num=[1.0], den=[1.0, 1.0], input_limits="off")

@@ -156,10 +156,24 @@ class Check:
     value: float
     limit: str
     passed: bool
+    member: int = 0  # which plant of the batch (0: nominal) the value is from
 
     def text(self) -> str:
         mark = "ok  " if self.passed else "FAIL"
-        return f"{mark} {self.name} = {self.value:.4g} (limit {self.limit})"
+        where = f" [plant {self.member}]" if self.member else ""
+        return f"{mark} {self.name} = {self.value:.4g} (limit {self.limit}){where}"
+
+
+def worst_checks(per_member: list[list[Check]], slack_rows: np.ndarray) -> list[Check]:
+    """One check per limit over a batch: failed if any member fails, the value from
+    the member with the smallest slack (``slack_rows``: ``(checks, members)``)."""
+    out = []
+    for i in range(len(per_member[0])):
+        failing = [m for m, cs in enumerate(per_member) if not cs[i].passed]
+        m = failing[0] if failing else int(np.argmin(slack_rows[i]))
+        c = per_member[m][i]
+        out.append(Check(c.name, c.value, c.limit, c.passed, m))
+    return out
 
 
 class Limits(eqx.Module):
@@ -213,21 +227,26 @@ def slacks(fig, lim: Limits) -> jax.Array:
 def cost(fig, lim: Limits, t_scale) -> jax.Array:
     """``-(min slack + 0.1 mean slack)`` for a stable loop; unstable loops cost more
     than any stable one, the more the further their rightmost pole."""
-    s = slacks(fig, lim)
+    s = slacks(fig, lim)  # (limits, members) for a batch of plants: the worst counts
     stable_cost = -(jnp.min(s) + 0.1 * jnp.mean(s))
-    unstable = 12.0 + jnp.clip(fig.abscissa * t_scale, 0.0, 10.0)
-    out = jnp.where(fig.stable, stable_cost, unstable)
+    unstable = 12.0 + jnp.clip(jnp.max(fig.abscissa) * t_scale, 0.0, 10.0)
+    out = jnp.where(jnp.all(fig.stable), stable_cost, unstable)
     return jnp.where(jnp.isfinite(out), out, 30.0)
 
 
-_figures = eqx.filter_jit(controller_figures)
+def _member_figures(data, controller):
+    """Figures of ``controller`` on every plant of the stacked ``data``."""
+    return jax.vmap(lambda d: controller_figures(d, controller))(data)
+
+
+_figures = eqx.filter_jit(_member_figures)
 
 
 def _fitness(z_pop, args):
     space, template, data, lim, t_scale = args
 
     def one(z):
-        return cost(controller_figures(data, space.decode(z, template)), lim, t_scale)
+        return cost(_member_figures(data, space.decode(z, template)), lim, t_scale)
 
     return jax.vmap(one)(z_pop)
 
@@ -426,6 +445,7 @@ class LinearDesign:
     wall_s: float
     spec: LinearSpec
     plant: object = field(repr=False)
+    member_figures: list[dict] = field(default_factory=list, repr=False)
 
     @property
     def met(self) -> bool:
@@ -443,6 +463,38 @@ class LinearDesign:
         if not failed:
             return "spec met (continuous loop)"
         return "spec not met: " + "; ".join(c.text()[5:] for c in failed)
+
+    def as_dict(self) -> dict:
+        """Everything a user keeps: verdict, checks, figures, transfer functions."""
+
+        def clean(v):
+            if isinstance(v, float | np.floating):
+                return float(v) if np.isfinite(v) else str(v)
+            return v
+
+        return {
+            "plant": self.plant.describe(),
+            "spec": {k: clean(v) for k, v in self.spec.__dict__.items() if v is not None},
+            "structure": self.structure,
+            "met": self.met,
+            "verdict": self.verdict(),
+            "checks": [
+                {
+                    "name": c.name,
+                    "value": clean(c.value),
+                    "limit": c.limit,
+                    "passed": c.passed,
+                    "member": c.member,
+                }
+                for c in self.checks
+            ],
+            "figures": {k: clean(v) for k, v in self.figures.items()},
+            "gains": {k: float(v) for k, v in self.controller.gains().items()},
+            "transfer_functions": self.transfer_functions().as_dict(),
+            "discrete": {k: clean(v) for k, v in self.discrete.summary().items()},
+            "attempts": [a.__dict__ for a in self.attempts],
+            "wall_s": self.wall_s,
+        }
 
     def report(self) -> str:
         d = self.discrete
@@ -469,16 +521,40 @@ def _frequency_range(model: PlantModel, spec: LinearSpec, w0: float):
     return 1e-3 * min(mags), 1e3 * max(mags)
 
 
-def problem_data(plant, spec: LinearSpec, sign: float, w0: float):
-    """``(PlantModel, LoopData, t_end)`` for a plant and a spec (float64 if enabled)."""
+def split_batch(plant) -> list:
+    """The plants of a batched :class:`~gencontrol_jax.plants.TransferFunctionPlant`
+    (an uncertainty batch stacks its gain; nominal first), one plant per member."""
+    gains = np.ravel(np.asarray(plant.gain))
+    if gains.size == 1:
+        return [plant]
+    return [eqx.tree_at(lambda p: p.gain, plant, jnp.asarray(g)) for g in gains]
+
+
+SLACK_ROWS = (
+    "phase_margin",
+    "settling_time",
+    "overshoot",
+    "steady_state_error",
+    "gain_margin",
+    "ms",
+    "peak_input",
+)
+
+
+def problem_data(plant, spec: LinearSpec, sign: float, w0: float, members=None):
+    """``(models, LoopData stacked over the members, t_end)`` for a plant (and the
+    plants of its uncertainty batch, ``members``, nominal first) and a spec; grids from
+    the nominal plant. Float64 if enabled."""
+    members = list(members) if members else [plant]
     model0 = PlantModel.of(plant)
     w_min, w_max = _frequency_range(model0, spec, w0)
-    model = PlantModel.of(plant, w_max=min(w_max, 10.0 / max(plant.delay, 1e-30)))
+    pade_w = min(w_max, 10.0 / max(plant.delay, 1e-30))
+    models = [PlantModel.of(m, w_max=pade_w) for m in members]
     _, hi = spec.settling_window
-    slow = min((abs(p.real) for p in model.poles() if abs(p.real) > 1e-9), default=w0)
+    slow = min((abs(p.real) for p in models[0].poles() if abs(p.real) > 1e-9), default=w0)
     t_end = 2.5 * hi if hi is not None else 10.0 / slow
-    data = LoopData.build(model, t_end=t_end, w_min=w_min, w_max=w_max, sign=sign)
-    return model, data, t_end
+    datas = [LoopData.build(m, t_end=t_end, w_min=w_min, w_max=w_max, sign=sign) for m in models]
+    return models, jax.tree.map(lambda *v: jnp.stack(v), *datas), t_end
 
 
 def with_gains(controller, gains: dict):
@@ -492,16 +568,25 @@ def with_gains(controller, gains: dict):
 
 
 def design_linear(
-    plant, spec: LinearSpec, settings: LinearSettings = LinearSettings(), progress=None
+    plant,
+    spec: LinearSpec,
+    settings: LinearSettings = LinearSettings(),
+    progress=None,
+    members=None,
 ) -> LinearDesign:
-    """Design a linear controller for ``plant`` against ``spec`` (see the module doc)."""
+    """Design a linear controller for ``plant`` against ``spec`` (see the module doc).
+
+    ``members``: the plants of an uncertainty batch (nominal first, e.g.
+    :func:`split_batch` of a config's batch); every limit must then hold on each of
+    them, and the swarm maximises the worst slack over all of them.
+    """
     t_start = time.perf_counter()
     if settings.compilation_cache:
         _use_compilation_cache()
     nominal = plant.design_values()
     sign, w0 = float(nominal["plant_sign"]), float(nominal["w0"])
     with jax.enable_x64(True):
-        model, data, t_end = problem_data(plant, spec, sign, w0)
+        models, data, t_end = problem_data(plant, spec, sign, w0, members)
         lim = spec.limits()
         key = jax.random.PRNGKey(settings.seed)
         best, attempts = None, []
@@ -521,7 +606,7 @@ def design_linear(
                 }
             )
             space = ParameterSpace.of(real)
-            z0 = [space.encode(with_gains(real, g)) for g in seeds(cls, model, sign, spec, w0)]
+            z0 = [space.encode(with_gains(real, g)) for g in seeds(cls, models[0], sign, spec, w0)]
             z_first = jnp.stack(z0) if z0 else space.encode(real)[None]
             key, sub = jax.random.split(key)
             res = minimize(
@@ -533,30 +618,42 @@ def design_linear(
                 generations=settings.generations,
             )
             ctrl = space.decode(jnp.asarray(res.best), real)
-            fig = _figures(data, space.decode(jnp.asarray(res.best), template))
-            s = float(jnp.min(slacks(fig, lim))) if bool(fig.stable) else -np.inf
-            summ = fig.summary()
-            met = all(c.passed for c in spec.checks(summ))
+            figs = _figures(data, space.decode(jnp.asarray(res.best), template))
+            rows = np.asarray(slacks(figs, lim))
+            stable = bool(np.all(np.asarray(figs.stable)))
+            s = float(rows.min()) if stable else -np.inf
+            summaries = [
+                jax.tree.map(lambda v, i=i: v[i], figs).summary() for i in range(len(models))
+            ]
+            per_member = [spec.checks(f) for f in summaries]
+            by_name = dict(zip(SLACK_ROWS, rows, strict=True))
+            by_name["stability"] = -np.asarray(figs.abscissa)
+            check_rows = np.stack([by_name[c.name] for c in per_member[0]])
+            checks = worst_checks(per_member, check_rows)
+            met = all(c.passed for c in checks)
             attempts.append(Attempt(cls.__name__, res.cost, s, met, time.perf_counter() - t0))
             if progress:
                 progress(attempts[-1])
             if best is None or s > best[0]:
-                best = (s, ctrl, summ)
+                best = (s, ctrl, summaries, checks)
             if met and s >= settings.target_slack:
                 break
-        _, ctrl, summ = best
+        _, ctrl, summaries, checks = best
+        summ = summaries[0]
         wc = summ["crossover"] if np.isfinite(summ["crossover"]) else w0
         dt = control_period(wc, plant.delay, settings.period_ratio)
-        disc = discrete_check(model, ctrl, dt, t_end, spec.band)
+        discs = [discrete_check(m, ctrl, dt, t_end, spec.band) for m in models]
+        disc = min(discs, key=lambda d: (d.stable, d.phase_margin))
         ctrl = jax.tree.map(lambda v: np.asarray(v, np.float32) if eqx.is_array(v) else v, ctrl)
     ctrl = jax.tree.map(lambda v: jnp.asarray(v) if isinstance(v, np.ndarray) else v, ctrl)
     return LinearDesign(
         controller=ctrl,
         figures=summ,
-        checks=spec.checks(summ),
+        checks=checks,
         discrete=disc,
         attempts=attempts,
         wall_s=time.perf_counter() - t_start,
         spec=spec,
         plant=plant,
+        member_figures=summaries,
     )

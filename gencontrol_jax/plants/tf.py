@@ -125,11 +125,18 @@ class TransferFunctionPlant(AbstractLTI):
         delay = float(delay)
         if not (np.isfinite(delay) and delay >= 0):
             raise ValueError(f"TransferFunctionPlant: delay must be >= 0 s, got {delay}")
-        lo, hi = (float(v) for v in input_limits)
-        if not (np.isfinite(lo) and np.isfinite(hi) and lo < 0 < hi):
+        if input_limits is None or (isinstance(input_limits, str) and input_limits == "none"):
+            input_limits = (-np.inf, np.inf)  # a linear study: no actuator limit
+        elif isinstance(input_limits, str):
             raise ValueError(
-                "TransferFunctionPlant: input_limits must be finite with low < 0 < high, "
-                f"got {input_limits}"
+                'TransferFunctionPlant: input_limits must be [low, high] or "none", '
+                f"got {input_limits!r}"
+            )
+        lo, hi = (float(v) for v in input_limits)
+        if not (lo < 0 < hi) or np.isnan(lo) or np.isnan(hi):
+            raise ValueError(
+                "TransferFunctionPlant: input_limits must have low < 0 < high (or be "
+                f'"none" for no actuator limit), got {input_limits}'
             )
         check_finite("TransferFunctionPlant", "gain", gain)
         g = concrete(gain)
@@ -259,10 +266,13 @@ class TransferFunctionPlant(AbstractLTI):
             u_needed = ref / k0
             lo, hi = self.input_limits
             if np.any(u_needed <= lo) or np.any(u_needed >= hi):
+                need = float(np.max(np.abs(u_needed)))
                 raise ValueError(
                     f"TransferFunctionPlant: reaching the reference {np.max(np.abs(ref)):g} "
-                    f"needs a steady input {np.max(np.abs(u_needed)):g} (DC gain {k0:g}), "
-                    f"outside the input limits {self.input_limits}"
+                    f"needs a steady input {need:g} (DC gain {k0:g}), outside the input "
+                    f"limits {self.input_limits}; widen them (e.g. input_limits = "
+                    f'[{-3 * need:.3g}, {3 * need:.3g}]) or set input_limits = "none" for a '
+                    "linear study without an actuator limit"
                 )
 
     def design_values(self) -> dict[str, float]:
