@@ -120,7 +120,16 @@ def grade(plant: TransferFunctionPlant, c_num, c_den, t_end: float) -> dict:
     stable = bool(np.all(np.real(loop.poles()) < 0))
     if not stable:
         return {"stable": False, "phase_margin": float(pm)}
-    info = control.step_info(loop, T=np.linspace(0.0, t_end, 20001))
+    try:
+        info = control.step_info(loop, T=np.linspace(0.0, t_end, 20001))
+    except IndexError:  # python-control: the response never reaches 90 % in the horizon
+        return {
+            "stable": True,
+            "phase_margin": float(pm),
+            "settling_time": np.inf,
+            "overshoot": np.inf,
+            "steady_state_error": float(abs(1.0 - loop.dcgain())),
+        }
     return {
         "stable": True,
         "phase_margin": float(pm),
@@ -195,7 +204,7 @@ def grid_search(plant: TransferFunctionPlant, spec: LinearSpec):
     rhp = max([p.real for p in plant.poles() if p.real > 0], default=0.0)
     pn, pd = np.asarray(plant.num) * float(np.ravel(plant.gain)[0]), np.asarray(plant.den)
     dn, dd = control.pade(plant.delay, 6) if plant.delay else ([1.0], [1.0])
-    best = (-np.inf, None)
+    best, found = (-np.inf, None), []
     t = np.linspace(0.0, 2.5 * hi, 1500)
     w = np.logspace(-5, 5, 1500) * plant.characteristic_frequency()
     for wc in np.logspace(np.log10(1.0 / hi), np.log10(20.0 / lo), 16):
@@ -218,22 +227,25 @@ def grid_search(plant: TransferFunctionPlant, spec: LinearSpec):
                 if not cross.size:
                     continue
                 pm = min((np.degrees(np.angle(lw[i])) % 360 - 180 for i in cross), key=abs)
-                num = np.polymul(np.polymul(cn, pn), dn)
-                den = np.polyadd(np.polymul(np.polymul(cd, pd), dd), num)
-                if np.any(np.roots(den).real >= 0):
-                    continue
-                _, y = signal.step((num, den), T=t)
-                fin = y[-1]
-                out = np.flatnonzero(np.abs(y / fin - 1) >= spec.band)
-                ts = t[out[-1] + 1] if out.size and out[-1] + 1 < t.size else np.inf
-                os_ = max(np.max(y) - fin, 0) / fin
-                s = min(
-                    (pm - spec.phase_margin) / 15,
-                    min(np.log(ts / lo), np.log(hi / ts)) / np.log(hi / lo) * 2,
-                    (spec.overshoot - os_) / spec.overshoot,
-                )
-                if s > best[0]:
-                    best = (s, (cn, cd))
+                if pm >= spec.phase_margin:  # the frequency-domain check first
+                    found.append((pm, cn, cd))
+    for pm, cn, cd in found:  # then the time domain, for those that pass it
+        num = np.polymul(np.polymul(cn, pn), dn)
+        den = np.polyadd(np.polymul(np.polymul(cd, pd), dd), num)
+        if np.any(np.roots(den).real >= 0):
+            continue
+        _, y = signal.step((num, den), T=t)
+        fin = y[-1]
+        out = np.flatnonzero(np.abs(y / fin - 1) >= spec.band)
+        ts = t[out[-1] + 1] if out.size and out[-1] + 1 < t.size else np.inf
+        os_ = max(np.max(y) - fin, 0) / fin
+        s = min(
+            (pm - spec.phase_margin) / 15,
+            min(np.log(ts / lo), np.log(hi / ts)) / np.log(hi / lo) * 2,
+            (spec.overshoot - os_) / spec.overshoot,
+        )
+        if s > best[0]:
+            best = (s, (cn, cd))
     return best[1]
 
 

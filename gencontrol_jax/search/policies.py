@@ -70,12 +70,16 @@ class AbstractPolicy(abc.ABC):
 # the structure of each template, by the class name an attempt records
 STRUCTURE: dict[str, Structure] = {cls.__name__: cls.structure for cls in TEMPLATES.values()}
 SMC_LADDER = ["smc", "smc_boundary_layer", "adaptive_smc", "super_twisting"]
-LINEAR_LADDER = ["pi", "pid", "lead_lag"]
+LINEAR_LADDER = ["pi", "pid", "lead_lag", "pid_rolloff", "double_lead"]
 LINEAR_WHY = {
     "pid": "derivative action adds phase lead near crossover, so the loop can cross over "
     "faster with the same phase margin (and stabilise a second-order unstable plant)",
     "lead_lag": "a lead section places its phase maximum at the crossover independently "
     "of the integral lag (a PID's lead is tied to its integral and derivative corners)",
+    "pid_rolloff": "a PID on the error behind a double roll-off pole: derivative phase at "
+    "crossover with the high-frequency gain bounded (noise, unmodelled lags)",
+    "double_lead": "two lead sections give up to twice the phase of one (high phase-margin "
+    "specs, an unstable pole to cross over above)",
 }
 
 
