@@ -191,7 +191,7 @@ class Limits(eqx.Module):
 
 def slacks(fig, lim: Limits) -> jax.Array:
     """Normalised slack of every limit (``> 0``: met; 1 and above: comfortable)."""
-    ts = jnp.maximum(fig.settling_time, 1e-30)
+    ts = jnp.maximum(fig.settle_proxy, 1e-30)
     log_lo = jnp.log(jnp.maximum(lim.ts_lo, 1e-30))
     log_hi = jnp.log(lim.ts_hi)
     window = lim.ts_lo > 0
@@ -285,9 +285,10 @@ def seeds(cls, model: PlantModel, sign: float, spec: LinearSpec, w0: float) -> l
         if not (np.isfinite(mag) and mag > 0):
             continue
         if cls is PI:
-            wi = wc / 5.0
-            c = abs(1 + wi / (1j * wc))
-            out.append({"kp": 1.0 / (mag * c), "wi": wi})
+            for ratio in (0.2, 0.5, 1.0, 3.0):  # PI zero below crossover .. nearly pure I
+                wi = ratio * wc
+                c = abs(1 + wi / (1j * wc))
+                out.append({"kp": 1.0 / (mag * c), "wi": wi})
         elif cls in (LeadLag, DoubleLead):
             wl = wc / 6.0
             need = _wrap(-180.0 + pm - (ang - np.degrees(np.arctan(wl / wc))))

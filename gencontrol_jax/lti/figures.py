@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..analysis.linear import spectral_radius
-from .systems import PlantModel, closed_loop, realise
+from .systems import PlantModel, balance, closed_loop, realise
 
 PLANT_STATES = 16  # plant order + Pade order, padded
 N_FREQUENCIES = 1200
@@ -114,6 +114,7 @@ class Figures(eqx.Module):
     steady_state_error: jax.Array
     overshoot: jax.Array  # fraction of the final value
     settling_time: jax.Array  # s (inf: not settled within the grid)
+    settle_proxy: jax.Array  # settling_time, or beyond the grid how far from settled
     rise_time: jax.Array  # 10-90 %, s
     peak_input: jax.Array  # max |u(t)| over the step response
     y: jax.Array
@@ -231,6 +232,8 @@ def time_figures(data: LoopData, c, f, band: float = 0.02):
     """Exact unit-step response of the closed loop and its figures."""
     c_ss, f_ss = realise(*c), realise(*f)
     a, b, cy, dy, cu, du = closed_loop((data.a, data.b, data.c, data.d), c_ss, f_ss)
+    a, b, rows = balance(a, b, jnp.stack([cy, cu]))
+    cy, cu = rows[0], rows[1]
     n = a.shape[0]
     h = data.h
     aug = jnp.zeros((n + 1, n + 1), a.dtype).at[:n, :n].set(a * h).at[:n, n].set(b * h)
@@ -252,6 +255,13 @@ def time_figures(data: LoopData, c, f, band: float = 0.02):
     nxt = jnp.minimum(last + 1, N_TIMES - 1)
     frac = jnp.clip(dev[last] / jnp.where(dev[last] > dev[nxt], dev[last] - dev[nxt], 1.0), 0, 1)
     ts = jnp.where(never, 0.0, t[last] + frac * h)
+    # a loop still outside the band at the end of the grid: settling_time is inf, and
+    # the search reads how far it still is (t_end (1 + deviation / band), continuous
+    # with a loop that just settles at the end) instead of a flat inf
+    t_end = t[-1]
+    unsettled = t_end * (1.0 + jnp.maximum(dev[-1], 0.0) / band)
+    settle_proxy = jnp.where(outside[-1], unsettled, ts)
+    settle_proxy = jnp.where(ok, settle_proxy, jnp.inf)
     ts = jnp.where(outside[-1] | ~ok, jnp.inf, ts)
     overshoot = jnp.maximum(jnp.max(jnp.abs(y)) - jnp.abs(fin), 0.0) / jnp.abs(fin)
     overshoot = jnp.where(ok, overshoot, jnp.inf)
@@ -267,6 +277,7 @@ def time_figures(data: LoopData, c, f, band: float = 0.02):
         steady_state_error=sse,
         overshoot=overshoot,
         settling_time=ts,
+        settle_proxy=settle_proxy,
         rise_time=rise,
         peak_input=jnp.max(jnp.abs(u)),
         y=y,

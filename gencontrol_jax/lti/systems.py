@@ -106,17 +106,23 @@ class PlantModel:
     @property
     def ss(self):
         """``(A, B, C, D)``, balanced (a diagonal similarity: companion forms of a
-        high-order Pade section span many decades, which ``expm`` in float32 cannot)."""
+        high-order Pade section span many decades)."""
         from scipy.linalg import matrix_balance
 
         g = realise(self.num, self.den, xp=np)
         if self.pade_order:
             g = series(realise(*pade(self.delay, self.pade_order), xp=np), g)
         a, b, c, d = g
-        if a.shape[0] == 0:
+        n = a.shape[0]
+        if n == 0:
             return g
-        a_bal, (scale, _) = matrix_balance(a, permute=False, separate=True)
-        return a_bal, b / scale, c * scale, d
+        # balance the system matrix [[A, B], [C, 0]] (as MATLAB's ssbal): a state scaling
+        # that evens A, B and C out together (balancing A alone left C at 1e9 beside B
+        # at 1e-5, and the closed loop built from them overflowed expm)
+        m = np.block([[a, b[:, None]], [c[None, :], np.zeros((1, 1))]])
+        _, (scale, _) = matrix_balance(m, permute=False, separate=True)
+        sc = scale[:n] / scale[n]
+        return a * sc[None, :] / sc[:, None], b / sc, c * sc, d
 
     def response(self, w) -> np.ndarray:
         s = 1j * np.asarray(w, float)
@@ -127,6 +133,22 @@ class PlantModel:
 
     def poles(self) -> np.ndarray:
         return np.roots(self.den)
+
+
+def balance(a, b, c_rows, iterations: int = 8):
+    """A diagonal similarity ``D^-1 a D`` that evens out row and column norms
+    (Osborne's iteration, vectorised; jittable), with ``D^-1 b`` and ``c_rows D``: the
+    closed loop's exponential and outputs are unchanged, ``expm`` sees a tame matrix."""
+    n = a.shape[0]
+    off = 1.0 - jnp.eye(n, dtype=a.dtype)
+    d = jnp.ones(n, a.dtype)
+    for _ in range(iterations):
+        m = jnp.abs(a * d[None, :] / d[:, None]) * off
+        r, c = jnp.sum(m, axis=1), jnp.sum(m, axis=0)
+        ok = (r > 0) & (c > 0)
+        f = jnp.where(ok, jnp.sqrt(jnp.where(ok, c, 1.0) / jnp.where(ok, r, 1.0)), 1.0)
+        d = d / f
+    return a * d[None, :] / d[:, None], b / d, c_rows * d[None, :]
 
 
 def closed_loop(plant_ss, c_ss, f_ss, xp=jnp):
