@@ -213,7 +213,7 @@ def test_robust_over_the_uncertainty_batch_and_the_cli(tmp_path, capsys):
     from gencontrol_jax.config import PAPER_CASE
     from gencontrol_jax.lti.config import load_linear
 
-    raw = tomllib.loads((PAPER_CASE.parent / "tf_linear.toml").read_text())
+    raw = tomllib.loads((PAPER_CASE.parent / "linear" / "unstable_first_order.toml").read_text())
     raw["linear"] = {"population": 24, "generations": 16}
     cfg = tmp_path / "lin.toml"
     cfg.write_text(_toml(raw))

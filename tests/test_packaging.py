@@ -74,6 +74,7 @@ def test_wheel_carries_prompts_and_configs(installed):
     for f in ("system.md", "propose.md", "modify.md", "repair.md", "guidance/chattering.md"):
         assert f"gencontrol_jax/prompts/{f}" in names, f
     assert "gencontrol_jax/configs/paper_case.toml" in names
+    assert "gencontrol_jax/configs/linear/unstable_first_order.toml" in names
 
 
 def test_llm_design_runs_from_the_installed_package(installed, tmp_path):
