@@ -279,7 +279,7 @@ def run_suite(args) -> dict:
             "structure": d.structure,
             "graded": g,
             "design_s": t_design,
-            "discrete_pm_lost": d.figures["phase_margin"] - d.discrete.phase_margin,
+            "discrete_pm_lost": d.phase_margin_lost,
             "grid_passed": passes(gg, spec) if gg["stable"] else False,
             "grid_s": t_grid,
             "C": [list(map(float, v)) for v in tfs.c],

@@ -7,6 +7,8 @@ every linear template's discrete law is checked to be the Tustin discretisation 
 exported transfer function.
 """
 
+import dataclasses
+
 import control
 import jax
 import jax.numpy as jnp
@@ -175,6 +177,13 @@ def test_design_meets_spec_and_the_export_regrades(plant, spec):
     d = design.discrete
     assert d.stable and abs(design.figures["phase_margin"] - d.phase_margin) < 6.0
     assert "C(s) = " in design.report() and "C(z) = " in design.report()
+    # a discrete implementation that misses a limit is part of the verdict, not left out
+    assert not design.discrete_failures
+    broken = dataclasses.replace(
+        design, discrete=dataclasses.replace(d, stable=False, phase_margin=-5.0)
+    )
+    text = broken.verdict()
+    assert "does not" in text and "stability" in text and "phase_margin" in text
 
 
 def test_an_infeasible_spec_is_reported_with_the_failing_check():

@@ -447,6 +447,7 @@ class LinearDesign:
     spec: LinearSpec
     plant: object = field(repr=False)
     member_figures: list[dict] = field(default_factory=list, repr=False)
+    discrete_member: int = 0  # the batch plant the (worst) discrete check is from
 
     @property
     def met(self) -> bool:
@@ -459,11 +460,46 @@ class LinearDesign:
     def transfer_functions(self):
         return self.controller.transfer_functions(self.discrete.dt)
 
+    @property
+    def discrete_failures(self) -> list[Check]:
+        """The spec's limits the discrete implementation misses (those it computes)."""
+        d = self.discrete
+        fig = {
+            "abscissa": np.nan if d.stable else np.inf,
+            "stable": d.stable,
+            "phase_margin": d.phase_margin,
+            "settling_time": d.settling_time,
+            "overshoot": d.overshoot,
+            "steady_state_error": d.steady_state_error,
+            "gain_margin": d.gain_margin,
+        }
+        names = {"stability", *fig}
+        return [
+            c
+            for c in self.spec.checks({**fig, "ms": np.nan, "peak_input": np.nan})
+            if c.name in names and not c.passed
+        ]
+
+    @property
+    def phase_margin_lost(self) -> float:
+        """Continuous minus discrete phase margin, on the same plant of the batch."""
+        figs = self.member_figures or [self.figures]
+        return figs[self.discrete_member]["phase_margin"] - self.discrete.phase_margin
+
     def verdict(self) -> str:
+        """ "spec met" only when the continuous loop meets every limit on every plant;
+        a discrete implementation that misses a limit is said, never left out."""
         failed = [c for c in self.checks if not c.passed]
-        if not failed:
-            return "spec met (continuous loop)"
-        return "spec not met: " + "; ".join(c.text()[5:] for c in failed)
+        if failed:
+            return "spec not met: " + "; ".join(c.text()[5:] for c in failed)
+        text = "spec met (continuous loop)"
+        missed = self.discrete_failures
+        if missed:
+            text += (
+                f"; its Tustin implementation at dt = {self.discrete.dt:.4g} s does not: "
+                + "; ".join(c.text()[5:] for c in missed)
+            )
+        return text
 
     def as_dict(self) -> dict:
         """Everything a user keeps: verdict, checks, figures, transfer functions."""
@@ -493,6 +529,7 @@ class LinearDesign:
             "gains": {k: float(v) for k, v in self.controller.gains().items()},
             "transfer_functions": self.transfer_functions().as_dict(),
             "discrete": {k: clean(v) for k, v in self.discrete.summary().items()},
+            "discrete_failures": [c.name for c in self.discrete_failures],
             "attempts": [a.__dict__ for a in self.attempts],
             "wall_s": self.wall_s,
         }
@@ -504,7 +541,7 @@ class LinearDesign:
             *("  " + c.text() for c in self.checks),
             self.transfer_functions().text(),
             f"discrete implementation at dt = {d.dt:.4g} s: phase margin {d.phase_margin:.1f} deg "
-            f"({self.figures['phase_margin'] - d.phase_margin:+.1f} deg lost), settling "
+            f"({self.phase_margin_lost:+.1f} deg lost), settling "
             f"{d.settling_time:.4g} s, overshoot {100 * d.overshoot:.2f} %, "
             f"{'stable' if d.stable else 'UNSTABLE'}",
         ]
@@ -644,14 +681,17 @@ def design_linear(
         wc = summ["crossover"] if np.isfinite(summ["crossover"]) else w0
         dt = control_period(wc, plant.delay, settings.period_ratio)
         discs = [discrete_check(m, ctrl, dt, t_end, spec.band) for m in models]
-        disc = min(discs, key=lambda d: (d.stable, d.phase_margin))
-        ctrl = jax.tree.map(lambda v: np.asarray(v, np.float32) if eqx.is_array(v) else v, ctrl)
-    ctrl = jax.tree.map(lambda v: jnp.asarray(v) if isinstance(v, np.ndarray) else v, ctrl)
+        worst = min(range(len(discs)), key=lambda i: (discs[i].stable, discs[i].phase_margin))
+    # the gains in the default precision, as every other controller of the library
+    ctrl = jax.tree.map(
+        lambda v: jnp.asarray(v, jnp.result_type(float)) if eqx.is_array(v) else v, ctrl
+    )
     return LinearDesign(
         controller=ctrl,
         figures=summ,
         checks=checks,
-        discrete=disc,
+        discrete=discs[worst],
+        discrete_member=worst,
         attempts=attempts,
         wall_s=time.perf_counter() - t_start,
         spec=spec,

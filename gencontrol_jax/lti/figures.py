@@ -61,7 +61,6 @@ class LoopData(eqx.Module):
         w_max: float,
         n_states: int = PLANT_STATES,
         n_frequencies: int = N_FREQUENCIES,
-        n_times: int = N_TIMES,
         sign: float = 1.0,
     ) -> "LoopData":
         """``sign`` multiplies the plant (the feedback sign folded into the plant)."""
@@ -71,7 +70,7 @@ class LoopData(eqx.Module):
             raise ValueError(
                 f"LoopData: plant order plus Pade order {n} exceeds the padded size {n_states}"
             )
-        h = t_end / (n_times - 1)
+        h = t_end / (N_TIMES - 1)  # the scan of time_figures has N_TIMES samples
         pad = n_states - n
         a_full = np.zeros((n_states, n_states))
         a_full[:n, :n] = a
@@ -91,10 +90,6 @@ class LoopData(eqx.Module):
             num0=jnp.asarray(sign * plant.num[-1], f),
             den0=jnp.asarray(plant.den[-1], f),
         )
-
-    @property
-    def n_times(self) -> int:
-        return N_TIMES
 
     def times(self) -> np.ndarray:
         return np.arange(N_TIMES) * float(self.h)
