@@ -260,6 +260,19 @@ def freeze_if_pushing(z_new, z, u_unclipped, direction, lo, hi):
     return jnp.where(frozen, z, z_new)
 
 
+def pid_transfer_functions(k, wi, wd, n_filter, b=1.0):
+    """``(C, F)`` of a PID with a filtered derivative on the measurement,
+    ``u = k (b r - y + wi / s (r - y) - N s / (s + N wd) y)``, as coefficient arrays:
+    ``C = k (1 + wi / s + N s / (s + N wd))`` over ``s (s + N wd)`` and the setpoint
+    filter ``F = (b s + wi)(s + N wd) / (C's numerator / k)``."""
+    nwd = n_filter * wd
+    one = jnp.ones_like(nwd)
+    num = jnp.stack([(1.0 + n_filter) * one, nwd + wi, wi * nwd])
+    c = (k * num, jnp.stack([one, nwd, jnp.zeros_like(nwd)]))
+    f = (jnp.polymul(jnp.stack([b * one, wi * one]), jnp.stack([one, nwd])), num)
+    return c, f
+
+
 def linear_design_scales(nominal: dict, owner: str) -> dict[str, float]:
     """The static fields a plant-scaled linear template needs, from the nominal values.
 

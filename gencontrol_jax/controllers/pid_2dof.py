@@ -22,6 +22,7 @@ from gencontrol_jax.controllers.base import (
     freeze_if_pushing,
     gain,
     linear_design_scales,
+    pid_transfer_functions,
     tustin_integral,
     tustin_section,
 )
@@ -60,19 +61,14 @@ class PID2DOF(AbstractContinuous):
             **s,
         )
 
-    def feedback(self):
-        # kp (1 + wi / s + N s / (s + N wd)) over the common denominator s (s + N wd)
-        n, nwd = self.n_filter, self.n_filter * self.wd
-        num = jnp.stack([(1.0 + n) * jnp.ones_like(self.wi), nwd + self.wi, self.wi * nwd])
-        return self.sign * self.kp * num, jnp.stack([jnp.ones_like(nwd), nwd, jnp.zeros_like(nwd)])
+    def pid_sections(self):
+        return pid_transfer_functions(self.sign * self.kp, self.wi, self.wd, self.n_filter, self.b)
 
-    def prefilter(self):
-        # (derivative on the measurement) F = kp (self.b + wi / s) / C
-        nwd = self.n_filter * self.wd
-        num = jnp.polymul(
-            jnp.stack([self.b * jnp.ones_like(nwd), self.wi]), jnp.stack([jnp.ones_like(nwd), nwd])
-        )
-        return num, self.feedback()[0] / (self.sign * self.kp)
+    def feedback(self):
+        return self.pid_sections()[0]
+
+    def prefilter(self):  # the derivative acts on the measurement only
+        return self.pid_sections()[1]
 
     def init_state(self, meas, ref):
         z = jnp.zeros_like(ref)

@@ -250,6 +250,7 @@ BASE = (
     "tustin_integral",
     "freeze_if_pushing",
     "linear_design_scales",
+    "pid_transfer_functions",
 )
 
 # import path -> (namespace key, what the module's members are)
