@@ -14,6 +14,7 @@ from pathlib import Path
 from .metrics import Band
 from .objective import Objective, Spec, Weights
 from .plants import PLANTS, TransferFunctionPlant
+from .plants.tf import auto_input_limits
 from .scenario import Scenario, uncertainty_batch
 from .tracking import scale_free_weights, tracking_scenario
 
@@ -120,7 +121,8 @@ def build_config(raw: dict) -> DesignConfig:
     kind = p.pop("type", "boost")
     if kind not in PLANTS:
         raise ConfigError(f"plant.type must be one of {sorted(PLANTS)}, got {kind!r}")
-    plant = _build_plant(kind, p)
+    reference = raw.get("scenario", {}).get("reference", 1.0)
+    plant = _build_plant(kind, p, reference if _num(reference) else 1.0)
     case = type(plant).default_case
     tracking = isinstance(plant, TransferFunctionPlant)
 
@@ -249,9 +251,10 @@ def build_config(raw: dict) -> DesignConfig:
 TF_KEYS = {"num": list, "den": list, "delay": float, "gain": float, "input_limits": list}
 
 
-def _build_plant(kind: str, p: dict):
+def _build_plant(kind: str, p: dict, reference: float = 1.0):
     """The plant of ``[plant]``: the class's default case with the table's keys over it
-    (a partial table keeps the other defaults; a TF plant takes num and den together)."""
+    (a partial table keeps the other defaults; a TF plant takes num and den together;
+    its input limits, unless given, derived for the scenario's ``reference``)."""
     cls = PLANTS[kind]
     if cls is TransferFunctionPlant:
         if "num" not in p and "den" not in p:
@@ -259,7 +262,7 @@ def _build_plant(kind: str, p: dict):
         for k, v in p.items():
             if k not in TF_KEYS:
                 raise ConfigError(f"unknown key plant.{k}; {kind} takes {sorted(TF_KEYS)}")
-            if k == "input_limits" and v == "none":
+            if k == "input_limits" and v in ("none", "auto"):
                 continue
             if TF_KEYS[k] is list:
                 if not (isinstance(v, list) and v and all(_num(x) for x in v)):
@@ -269,9 +272,19 @@ def _build_plant(kind: str, p: dict):
         for k in ("num", "den"):
             if k not in p:
                 raise ConfigError(f"plant.{k} is required for plant.type = 'tf'")
-        if "input_limits" in p and p["input_limits"] != "none" and len(p["input_limits"]) != 2:
-            raise ConfigError(f"plant.input_limits must be [low, high], got {p['input_limits']}")
+        limits = p.get("input_limits", "auto")
+        if limits not in ("none", "auto") and len(limits) != 2:
+            raise ConfigError(
+                f'plant.input_limits must be [low, high], "auto" or "none", got {limits!r}'
+            )
         try:
+            if limits == "auto":
+                p = {
+                    **p,
+                    "input_limits": auto_input_limits(
+                        p["num"], p["den"], p.get("gain", 1.0), reference
+                    ),
+                }
             return cls(**p)
         except ValueError as e:
             raise ConfigError("plant: " + str(e).partition(": ")[2]) from None

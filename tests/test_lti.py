@@ -186,6 +186,46 @@ def test_design_meets_spec_and_the_export_regrades(plant, spec):
     assert "does not" in text and "stability" in text and "phase_margin" in text
 
 
+def test_a_resonance_calls_for_the_notch():
+    """A lag with a lightly damped mode (zeta 0.02 at 10 rad/s): the PI alone cannot meet
+    the gain margin over the resonant peak; the ladder adds the PI-notch and meets it,
+    re-graded by python-control, and samples the notch finely enough to keep it."""
+    from gencontrol_jax.lti.design import ladder_for, resonances
+    from gencontrol_jax.lti.systems import PlantModel
+
+    wn, zeta = 10.0, 0.02
+    den = np.polymul([1.0, 1.0], [1.0, 2 * zeta * wn, wn**2])
+    plant = gc.TransferFunctionPlant(num=[wn**2], den=list(den), input_limits="none")
+    model = PlantModel.of(plant)
+    (w_r, z_r), *_ = resonances(model)
+    assert w_r == pytest.approx(wn) and z_r == pytest.approx(zeta)
+    assert ladder_for(model)[:2] == (gc.controllers.PI, gc.controllers.PINotch)
+    assert gc.controllers.PINotch not in ladder_for(
+        PlantModel.of(gc.TransferFunctionPlant(num=[1.0], den=[1.0, 3.0, 2.0]))
+    )
+    spec = LinearSpec(phase_margin=55, gain_margin=8.0, settling_time=(0.6, 1.2), overshoot=0.05)
+    design = design_linear(plant, spec, LinearSettings(population=24, generations=20))
+    assert [a.structure for a in design.attempts] == ["PI", "PINotch"]
+    assert not design.attempts[0].met
+    assert design.met and design.structure == "PINotch", design.report()
+    assert not design.discrete_failures, design.report()
+    pm, stable, info = _regrade(plant, design, spec)
+    tfs = design.transfer_functions()
+    w = np.logspace(-2, 3, 20000)
+    loop = (
+        np.polyval(plant.num, 1j * w)
+        / np.polyval(den, 1j * w)
+        * np.polyval(tfs.c[0], 1j * w)
+        / np.polyval(tfs.c[1], 1j * w)
+    )
+    above = w > 2.0  # every crossing of -180 deg beyond crossover has |L| below -8 dB
+    phase = np.unwrap(np.angle(loop))
+    cross = np.nonzero(above[1:] & (np.diff(np.sign(phase + np.pi)) != 0))[0]
+    assert all(20 * np.log10(abs(loop[i])) <= -spec.gain_margin for i in cross)
+    assert stable and pm >= spec.phase_margin
+    assert 0.6 <= info["SettlingTime"] <= 1.2 and info["Overshoot"] <= 5.0
+
+
 def test_an_infeasible_spec_is_reported_with_the_failing_check():
     plant = gc.TransferFunctionPlant(num=[1.0], den=[1.0, 1.0], delay=1.0)
     spec = LinearSpec(phase_margin=60, settling_time=(0.2, 0.3))  # faster than the delay
@@ -298,8 +338,24 @@ def test_no_actuator_limit_and_a_refusal_with_a_suggestion():
     ctrl = TEMPLATES["pi"].default(plant.design_values())
     res = gc.simulate(plant, ctrl, gc.step_scenario(plant, t_end=5.0), record=True)
     assert np.all(np.isfinite(np.asarray(res.trajectory["command"])))
-    limited = gc.TransferFunctionPlant(num=[0.001], den=[1.0, 1.0])
+    limited = gc.TransferFunctionPlant(num=[0.001], den=[1.0, 1.0], input_limits=(-100, 100))
     with pytest.raises(ValueError, match='input_limits = "none"'):
         limited.check_operating_point(jnp.asarray(1.0), {})
+    # the default derives the range from the DC gain: 10x the steady input (1000), at
+    # least +-100; a config derives it for its own reference
+    auto = gc.TransferFunctionPlant(num=[0.001], den=[1.0, 1.0])
+    assert auto.input_limits == (-1e4, 1e4)
+    auto.check_operating_point(jnp.asarray(1.0), {})
+    assert gc.TransferFunctionPlant(num=[2.0], den=[1.0, 3.0, 2.0]).input_limits == (-100, 100)
+    from gencontrol_jax.config import build_config
+
+    cfg = build_config(
+        {"plant": {"type": "tf", "num": [0.001], "den": [1.0, 1.0]}, "scenario": {"reference": 5}}
+    )
+    assert cfg.plant.input_limits == (-5e4, 5e4)
+    explicit = build_config(
+        {"plant": {"type": "tf", "num": [1.0], "den": [1.0, 1.0], "input_limits": [-3, 3]}}
+    )
+    assert explicit.plant.input_limits == (-3, 3)
     with pytest.raises(ValueError, match="input_limits"):
         gc.TransferFunctionPlant(num=[1.0], den=[1.0, 1.0], input_limits="off")

@@ -44,6 +44,7 @@ def test_families_are_types():
         "pid_2dof",
         "pid_rolloff",
         "double_lead",
+        "pi_notch",
     )
     for name, cls in TEMPLATES.items():
         assert isinstance(cls.family, type | tuple), name

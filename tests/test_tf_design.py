@@ -99,6 +99,10 @@ def test_cli_solves_the_shipped_tf_config(tmp_path):
     ctrl = gc.search.load_best(out)
     a = analyse(cfg.plant, ctrl, cfg.scenario)
     assert a.phase_margin == pytest.approx(specs["phase_margin"]["nominal"], abs=1.0)
+    # the report prints the final controller's C(s) and C(z) (computed in the worker)
+    assert "## Controller transfer functions" in report
+    tfs = ctrl.transfer_functions(cfg.scenario.control_period)
+    assert tfs.text() in report
 
 
 def test_generated_cases_cover_every_category_and_kind():

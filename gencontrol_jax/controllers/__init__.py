@@ -20,6 +20,7 @@ from .lead_lag import LeadLag as LeadLag
 from .motor_cascade import MotorCascade as MotorCascade
 from .open_loop import OpenLoop as OpenLoop
 from .pi import PI as PI
+from .pi_notch import PINotch as PINotch
 from .pi_voltage import PIVoltage as PIVoltage
 from .pid import PID as PID
 from .pid_2dof import PID2DOF as PID2DOF
@@ -44,6 +45,7 @@ TEMPLATES: dict[str, type[AbstractController]] = {
     "pid_2dof": PID2DOF,
     "pid_rolloff": PIDRolloff,
     "double_lead": DoubleLead,
+    "pi_notch": PINotch,
     "motor_cascade": MotorCascade,
 }
 

@@ -3,16 +3,18 @@
 :func:`design_linear` designs ``u = C(s) (r - y)`` for a
 :class:`~gencontrol_jax.plants.TransferFunctionPlant` against a :class:`LinearSpec`
 (phase and gain margin, a settling-time window, overshoot, steady-state error, ``Ms``,
-peak input): for each structure of a ladder (PI, PI-lead, PID with roll-off, double
-lead), analytic starting points from the spec (a crossover from the settling window, at
-least twice any unstable pole; PI zero and lead placement for the required phase) seed
+peak input): for each structure of a ladder (PI, PI with a notch where the plant has a
+lightly damped resonance, PI-lead, PID with roll-off, double lead), analytic starting
+points from the spec (a crossover from the settling window, at least twice any unstable
+pole; PI zero and lead placement for the required phase, a notch on the resonance) seed
 an evosax PSO whose whole swarm is scored in one jitted call by the exact continuous
 figures of :mod:`gencontrol_jax.lti.figures` (float64). The target is robust: the swarm
 maximises the smallest normalised slack over all limits (the middle of a settling
 window, not its edge). The ladder stops at the first structure whose smallest slack
 reaches ``settings.target_slack``; otherwise the best over the ladder is returned.
 
-The discrete implementation (Tustin ``C(z)`` at a period with ``wc dt <= 0.1``, the
+The discrete implementation (Tustin ``C(z)`` at a period with ``w dt <= 0.1`` for the
+crossover and any notch frequency ``w``, the
 plant with a zero-order hold and its dead time as whole samples) is verified
 separately and reported with the phase margin it loses.
 """
@@ -26,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..controllers import PI, DoubleLead, LeadLag, PIDRolloff
+from ..controllers import PI, DoubleLead, LeadLag, PIDRolloff, PINotch
 from ..controllers.base import AbstractContinuous
 from ..tuning.pso import minimize
 from ..tuning.space import ParameterSpace
@@ -34,6 +36,27 @@ from .figures import LoopData, controller_figures
 from .systems import PlantModel, closed_loop, realise, series
 
 LADDER: tuple[type[AbstractContinuous], ...] = (PI, LeadLag, PIDRolloff, DoubleLead)
+# a pole pair with less damping than this is a resonance the notch structure is for
+RESONANCE_DAMPING = 0.3
+
+
+def resonances(model: PlantModel, damping: float = RESONANCE_DAMPING) -> list[tuple[float, float]]:
+    """``(wn, zeta)`` of the plant's stable, lightly damped pole pairs (``zeta < damping``),
+    most lightly damped first."""
+    out = []
+    for p in model.poles():
+        if p.imag > 0 and p.real < 0:
+            wn = abs(p)
+            out.append((float(wn), float(-p.real / wn)))
+    return sorted((r for r in out if r[1] < damping), key=lambda r: r[1])
+
+
+def ladder_for(model: PlantModel) -> tuple[type[AbstractContinuous], ...]:
+    """The default ladder for a plant: :data:`LADDER`, with the PI-notch after the PI
+    when the plant has a resonance (:func:`resonances`)."""
+    if not resonances(model):
+        return LADDER
+    return (PI, PINotch, *LADDER[1:])
 
 
 def _positive(name, value, allow_zero=False):
@@ -289,6 +312,26 @@ def seeds(cls, model: PlantModel, sign: float, spec: LinearSpec, w0: float) -> l
                 wi = ratio * wc
                 c = abs(1 + wi / (1j * wc))
                 out.append({"kp": 1.0 / (mag * c), "wi": wi})
+        elif cls is PINotch:
+            # the notch's zeros on the resonance (its damping), poles well damped
+            for wn, zeta in resonances(model)[:1]:
+                for ratio in (0.2, 0.5, 1.0):
+                    wi = ratio * wc
+                    for zp in (0.5, 1.0):
+                        jw = 1j * wc
+                        notch = (jw**2 + 2 * zeta * wn * jw + wn**2) / (
+                            jw**2 + 2 * zp * wn * jw + wn**2
+                        )
+                        c = abs((1 + wi / jw) * notch)
+                        out.append(
+                            {
+                                "kp": 1.0 / (mag * c),
+                                "wi": wi,
+                                "wn": wn,
+                                "zeta_z": max(zeta, 1e-3),
+                                "zeta_p": zp,
+                            }
+                        )
         elif cls in (LeadLag, DoubleLead):
             wl = wc / 6.0
             need = _wrap(-180.0 + pm - (ang - np.degrees(np.arctan(wl / wc))))
@@ -311,6 +354,16 @@ def seeds(cls, model: PlantModel, sign: float, spec: LinearSpec, w0: float) -> l
 
 
 # --- the discrete implementation -------------------------------------------------------------
+
+
+def _light_pairs(controller, damping: float = RESONANCE_DAMPING) -> list[tuple[float, float]]:
+    """``(wn, zeta)`` of the lightly damped zero and pole pairs of ``C(s)``."""
+    out = []
+    for coeffs in controller.feedback():
+        for r in np.roots(np.trim_zeros(np.asarray(coeffs, float), "f")):
+            if r.imag > 0 and abs(r) > 0 and -r.real / abs(r) < damping:
+                out.append((float(abs(r)), float(-r.real / abs(r))))
+    return out
 
 
 def control_period(wc: float, delay: float, ratio: float = 0.1) -> float:
@@ -404,7 +457,8 @@ def _margins_np(w, lj):
 
 @dataclass(frozen=True)
 class LinearSettings:
-    structures: tuple[type[AbstractContinuous], ...] = LADDER
+    # None: the plant's default ladder (ladder_for: LADDER, a PI-notch if it resonates)
+    structures: tuple[type[AbstractContinuous], ...] | None = None
     population: int = 48
     generations: int = 40
     seed: int = 0
@@ -628,7 +682,7 @@ def design_linear(
         lim = spec.limits()
         key = jax.random.PRNGKey(settings.seed)
         best, attempts = None, []
-        for cls in settings.structures:
+        for cls in settings.structures or ladder_for(models[0]):
             t0 = time.perf_counter()
             real = cls.default(nominal)
             # scored with the sign folded into the plant and unit static fields: one
@@ -679,7 +733,10 @@ def design_linear(
         _, ctrl, summaries, checks = best
         summ = summaries[0]
         wc = summ["crossover"] if np.isfinite(summ["crossover"]) else w0
-        dt = control_period(wc, plant.delay, settings.period_ratio)
+        # a lightly damped controller pair (a notch) must be sampled as finely as the
+        # crossover, or Tustin's frequency warping moves it off the resonance
+        w_fast = max([wc, *(w for w, _ in _light_pairs(ctrl))])
+        dt = control_period(w_fast, plant.delay, settings.period_ratio)
         discs = [discrete_check(m, ctrl, dt, t_end, spec.band) for m in models]
         worst = min(range(len(discs)), key=lambda i: (discs[i].stable, discs[i].phase_margin))
     # the gains in the default precision, as every other controller of the library

@@ -26,6 +26,23 @@ from ._base import Exogenous, Measurement, PlantCase, array_field
 from ._families import AbstractLTI
 
 MAX_ORDER = 6
+# the default actuator range: this many times the steady input the reference needs,
+# and never narrower than +-AUTO_FLOOR
+AUTO_HEADROOM = 10.0
+AUTO_FLOOR = 100.0
+
+
+def auto_input_limits(num, den, gain=1.0, reference=1.0) -> tuple[float, float]:
+    """The default input limits of a transfer-function plant for a reference:
+    ``+-max(AUTO_FLOOR, AUTO_HEADROOM |reference / G(0)|)`` (``+-AUTO_FLOOR`` for an
+    integrating plant, whose steady input is 0), so the steady input the reference
+    needs always lies well inside them."""
+    num_c, den_c = _coefficients("num", num), _coefficients("den", den)
+    g = float(np.max(np.abs(np.ravel(np.asarray(gain, float)))))
+    k0 = np.inf if den_c[-1] == 0 else g * num_c[-1] / den_c[-1]
+    need = abs(float(np.max(np.abs(reference))) / k0) if k0 != 0 else 0.0
+    half = max(AUTO_FLOOR, AUTO_HEADROOM * need)
+    return (-half, half)
 
 
 def _coefficients(name: str, coeffs) -> tuple[float, ...]:
@@ -80,7 +97,10 @@ class TransferFunctionPlant(AbstractLTI):
     - ``delay``: input dead time in seconds (``>= 0``).
     - ``gain``: a scalar multiplier (a tunable/batchable array, so an uncertainty
       batch can scale it).
-    - ``input_limits``: actuator limits ``(low, high)`` on the control input.
+    - ``input_limits``: actuator limits ``(low, high)`` on the control input;
+      ``"none"`` for a linear study without an actuator limit; ``"auto"`` (default)
+      derives them from the DC gain for a unit reference, :func:`auto_input_limits`
+      (a config derives them for its own reference).
 
     Example::
 
@@ -109,7 +129,7 @@ class TransferFunctionPlant(AbstractLTI):
     output_name = "output"
     current_label = "held input (feedthrough plants; else 0)"
 
-    def __init__(self, num, den, delay: float = 0.0, gain=1.0, input_limits=(-100.0, 100.0)):
+    def __init__(self, num, den, delay: float = 0.0, gain=1.0, input_limits="auto"):
         num_c, den_c = _coefficients("num", num), _coefficients("den", den)
         order = len(den_c) - 1
         if not 1 <= order <= MAX_ORDER:
@@ -127,9 +147,13 @@ class TransferFunctionPlant(AbstractLTI):
             raise ValueError(f"TransferFunctionPlant: delay must be >= 0 s, got {delay}")
         if input_limits is None or (isinstance(input_limits, str) and input_limits == "none"):
             input_limits = (-np.inf, np.inf)  # a linear study: no actuator limit
+        elif isinstance(input_limits, str) and input_limits == "auto":
+            input_limits = auto_input_limits(
+                num_c, den_c, concrete(gain) if concrete(gain) is not None else 1.0
+            )
         elif isinstance(input_limits, str):
             raise ValueError(
-                'TransferFunctionPlant: input_limits must be [low, high] or "none", '
+                'TransferFunctionPlant: input_limits must be [low, high], "auto" or "none", '
                 f"got {input_limits!r}"
             )
         lo, hi = (float(v) for v in input_limits)

@@ -124,6 +124,22 @@ def _envelope(plant, env: dict, reference) -> bytes:
     return _png(fig)
 
 
+def _transfer_text(data: dict | None) -> str | None:
+    """The transfer functions a worker computed, printed here from their numbers."""
+    from ..lti.export import TransferFunctions
+
+    if not data:
+        return None
+    if "error" in data:
+        return str(data["error"])
+
+    def pair(key):
+        num, den = data[key]
+        return np.asarray(num, float), np.asarray(den, float)
+
+    return TransferFunctions.of(pair("C"), pair("F"), float(data["dt"])).text()
+
+
 def _linear(data: dict | None):
     """Bode + Nyquist PNG and the figures of the final loop (computed in a worker), or a
     one-line reason."""
@@ -385,6 +401,20 @@ def build_report(run_dir: Path | str) -> dict:
         ]
     else:
         md += [loop_note, ""]
+    tf_text = _transfer_text(data.get("transfer_functions"))
+    if tf_text:
+        md += [
+            "## Controller transfer functions",
+            "",
+            "The final controller as `u = C(s) (F(s) r - y)`, and the Tustin `C(z)`, `F(z)` "
+            "its discrete law runs at the control period "
+            "(`controller.transfer_functions(dt)`, `.to_control()` for python-control).",
+            "",
+            "```",
+            tf_text,
+            "```",
+            "",
+        ]
     spec_head, spec_rows = _spec_rows(best, spec)
     md += [
         "## Verdict (final controller)",

@@ -136,7 +136,22 @@ def task_report(task, setup, emit):
         out["envelope"] = {"time": _npy(traj["time"][0]), "output": _npy(traj["output"])}
     if final is not None:
         out["linear"] = _linear(problems["nominal"], final)
+        out["transfer_functions"] = _transfer_functions(problems["nominal"], final)
     return out
+
+
+def _transfer_functions(problem, controller) -> dict | None:
+    """C(s), F(s) and the Tustin C(z), F(z) at the run's control period, as numbers, for
+    a continuous linear controller (None for any other law)."""
+    from ..controllers.base import AbstractContinuous
+
+    if not isinstance(controller, AbstractContinuous):
+        return None
+    _, scenario = problem.member(0)
+    try:
+        return controller.transfer_functions(scenario.control_period).as_dict()
+    except Exception as e:
+        return {"error": f"transfer functions unavailable{describe_error(e)}"}
 
 
 def _linear(problem, controller) -> dict:
