@@ -29,7 +29,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import gencontrol_jax as gc  # noqa: F401  (host devices before JAX starts)
+import gencontrol_jax as gc
 from gencontrol_jax.config import load_config
 from gencontrol_jax.search import DesignSettings, design
 
@@ -128,4 +128,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    gc.use_host_devices()  # every core a JAX device (GENCONTROL_HOST_DEVICES=n to choose)
     main()

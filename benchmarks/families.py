@@ -80,4 +80,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    gc.use_host_devices()  # every core a JAX device (GENCONTROL_HOST_DEVICES=n to choose)
     main()

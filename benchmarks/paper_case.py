@@ -18,7 +18,7 @@ from pathlib import Path
 
 import jax
 
-import gencontrol_jax as gc  # before any JAX computation: sets up host devices
+import gencontrol_jax as gc
 from gencontrol_jax.tuning import Problem, evaluate, tune
 
 RESULTS = Path(__file__).parent / "results"
@@ -43,8 +43,8 @@ def run(templates, population, generations, polish_steps, seed, progress=print):
                 jax.random.key(seed), zlib.crc32(f"{name}/{tuned_on}".encode())
             )
             res = tune(
-                template,
                 problem,
+                template,
                 key=key,
                 population=population,
                 generations=generations,
@@ -133,4 +133,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    gc.use_host_devices()  # every core a JAX device (GENCONTROL_HOST_DEVICES=n to choose)
     main()

@@ -16,7 +16,7 @@ import shutil
 import time
 from pathlib import Path
 
-import gencontrol_jax as gc  # noqa: F401  (host devices before JAX starts)
+import gencontrol_jax as gc
 from gencontrol_jax.config import PAPER_CASE, load_config
 from gencontrol_jax.search import DesignSettings, design
 
@@ -89,4 +89,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    gc.use_host_devices()  # every core a JAX device (GENCONTROL_HOST_DEVICES=n to choose)
     main()

@@ -35,7 +35,7 @@ import control
 import jax
 import numpy as np
 
-import gencontrol_jax as gc  # noqa: F401  (host devices first)
+import gencontrol_jax as gc
 from gencontrol_jax.lti.design import LinearSettings, LinearSpec, design_linear
 from gencontrol_jax.plants import TransferFunctionPlant
 from gencontrol_jax.search.loop import DesignSettings, design
@@ -470,4 +470,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    gc.use_host_devices()  # every core a JAX device (GENCONTROL_HOST_DEVICES=n to choose)
     main()

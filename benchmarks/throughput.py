@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import gencontrol_jax as gc  # before any JAX computation: sets up host devices
+import gencontrol_jax as gc
 from gencontrol_jax.integrators import RK4
 from gencontrol_jax.simulate import advance
 from gencontrol_jax.tuning import ParameterSpace, Problem, swarm_cost
@@ -204,4 +204,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    gc.use_host_devices()  # every core a JAX device (GENCONTROL_HOST_DEVICES=n to choose)
     main()

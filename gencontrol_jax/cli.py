@@ -4,7 +4,8 @@
 paper's boost case, ``gencontrol_jax/configs/paper_case.toml``), offline with the rule
 policy unless ``--llm MODEL`` (or ``[llm] model``) is given, writes a run folder that
 ``--resume`` continues, and builds its report. Bad input exits with status 2 and one
-line naming the problem.
+line naming the problem. Every CPU core is a JAX device (``GENCONTROL_HOST_DEVICES=n``
+sets the count).
 """
 
 import argparse
@@ -320,6 +321,9 @@ def main(argv=None) -> int:
     dr.set_defaults(func=cmd_doctor)
     args = ap.parse_args(argv)
     try:
+        from ._devices import use_host_devices
+
+        use_host_devices()  # every core a JAX device (GENCONTROL_HOST_DEVICES=n to choose)
         return args.func(args)
     except (ValueError, FileNotFoundError, FileExistsError, ImportError, RuntimeError) as e:
         print(f"gencontrol: error: {e}", file=sys.stderr)

@@ -598,8 +598,8 @@ class Aggregate(enum.StrEnum):
 class Objective(eqx.Module):
     """Spec + weights -> J; ``aggregate`` is ``"mean"`` or ``"worst"`` over a batch."""
 
-    spec: Spec = Spec()
-    weights: Weights = Weights()
+    spec: Spec
+    weights: Weights
     aggregate: Aggregate = eqx.field(static=True, default=Aggregate.MEAN)
 
     def __init__(self, spec: Spec | None = None, weights: Weights | None = None, aggregate="mean"):

@@ -1,9 +1,12 @@
-"""Shared fixtures: import the library first (host devices), fixed keys, the paper case."""
-
-import jax
-import pytest
+"""Shared fixtures: every core a JAX device (before any test computes), fixed keys,
+the paper case."""
 
 import gencontrol_jax as gc
+
+gc.use_host_devices()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 
 @pytest.fixture

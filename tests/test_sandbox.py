@@ -319,8 +319,8 @@ def test_design_run_contains_hostile_candidates(tmp_path, monkeypatch):
     # the same swarm in this process: identical J (nothing leaked from the hostile ones)
     template = gc.get_template("smc_boundary_layer").default(nominal)
     clean = gc.tune(
-        template,
         gc.Problem.build(plant, scenario),
+        template,
         key=jax.random.fold_in(jax.random.key(0), good.id),
         population=8,
         generations=3,

@@ -71,7 +71,7 @@ def test_template_is_stable_somewhere_in_its_bounds(name, problem, nominal):
     assert [n.name for n in tree.body if isinstance(n, ast.ClassDef)] == [cls.__name__]
     assert ast.get_docstring(tree), f"{name}: the template file documents its control law"
     start = evaluate(problem, ctrl).cost
-    res = tune(ctrl, problem, key=jax.random.key(0), population=16, generations=8)
+    res = tune(problem, ctrl, key=jax.random.key(0), population=16, generations=8)
     assert res.cost <= start + 1e-6  # the default gains seed the swarm
     ev = evaluate(problem, res.controller)
     assert not ev.metrics.summary()["diverged"], name
@@ -81,7 +81,7 @@ def test_template_is_stable_somewhere_in_its_bounds(name, problem, nominal):
 @pytest.mark.parametrize("name", ["cascaded_pi", "smc_boundary_layer"])
 def test_small_swarm_meets_paper_spec(name, problem, nominal):
     ctrl = gc.get_template(name).default(nominal)
-    res = tune(ctrl, problem, key=jax.random.key(0), population=24, generations=12)
+    res = tune(problem, ctrl, key=jax.random.key(0), population=24, generations=12)
     ev = evaluate(problem, res.controller)
     assert ev.spec["overshoot"]["value"] < 0.05
     assert ev.spec["steady_state_error"]["value"] < 0.02

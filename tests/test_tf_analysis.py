@@ -275,7 +275,7 @@ def test_phase_margin_spec_drives_the_tuning(key):
     ev0 = gc.evaluate(problem, template)
     assert not ev0.passed and 30.0 < ev0.spec["phase_margin"]["value"] < 65.0
     assert ev0.terms["penalty"] > 0
-    res = gc.tune(template, problem, key=key, population=24, generations=12)
+    res = gc.tune(problem, template, key=key, population=24, generations=12)
     ev = gc.evaluate(problem, res.controller)
     a = analyse(plant, res.controller, sc)
     assert ev.passed, ev.spec

@@ -86,16 +86,16 @@ def nominal_problem(paper):
 def test_tune_is_reproducible_and_sharding_matches_one_device(nominal_problem, nominal):
     ctrl = gc.get_template("smc_boundary_layer").default(nominal)
     kw = dict(population=16, generations=6, chunk=3)
-    a = tune(ctrl, nominal_problem, key=jax.random.key(3), **kw)
-    b = tune(ctrl, nominal_problem, key=jax.random.key(3), **kw)
-    one = tune(ctrl, nominal_problem, key=jax.random.key(3), devices=jax.devices()[:1], **kw)
+    a = tune(nominal_problem, ctrl, key=jax.random.key(3), **kw)
+    b = tune(nominal_problem, ctrl, key=jax.random.key(3), **kw)
+    one = tune(nominal_problem, ctrl, key=jax.random.key(3), devices=jax.devices()[:1], **kw)
     assert a.devices == len(jax.local_devices())
     assert one.devices == 1
     np.testing.assert_array_equal(a.unit_point, b.unit_point)
     np.testing.assert_array_equal(a.best_history, b.best_history)
     np.testing.assert_allclose(a.best_history, one.best_history, rtol=1e-6)
     np.testing.assert_allclose(a.unit_point, one.unit_point, rtol=1e-6)
-    c = tune(ctrl, nominal_problem, key=jax.random.key(4), **kw)
+    c = tune(nominal_problem, ctrl, key=jax.random.key(4), **kw)
     assert not np.array_equal(a.unit_point, c.unit_point)
     # the tuned gains are inside the bounds and the result is what evaluate() reports
     for name, b_ in ctrl.bounds().items():
@@ -108,20 +108,84 @@ def test_a_seed_gives_the_same_swarm_on_any_device_count(nominal_problem, nomina
     J history (the sharded evaluation pads the swarm, the optimiser never sees it)."""
     ctrl = gc.get_template("cascaded_pi").default(nominal)
     kw = dict(population=5, generations=3, chunk=3)
-    a = tune(ctrl, nominal_problem, key=jax.random.key(7), **kw)
-    one = tune(ctrl, nominal_problem, key=jax.random.key(7), devices=jax.devices()[:1], **kw)
+    a = tune(nominal_problem, ctrl, key=jax.random.key(7), **kw)
+    one = tune(nominal_problem, ctrl, key=jax.random.key(7), devices=jax.devices()[:1], **kw)
     assert a.population == one.population == 5
     np.testing.assert_allclose(a.best_history, one.best_history, rtol=1e-6)
     np.testing.assert_allclose(a.unit_point, one.unit_point, rtol=1e-6)
 
 
+_EIGHT_DEVICES = """
+import json, sys
+import jax
+import gencontrol_jax as gc
+from gencontrol_jax.tuning import Problem, tune
+assert gc.use_host_devices(8) == 8
+problem = Problem.build(*gc.paper_case())
+ctrl = gc.get_template("cascaded_pi").default(gc.nominal_values(*gc.paper_case()))
+res = tune(problem, ctrl, key=jax.random.key(7), population=5, generations=3, chunk=3)
+print(json.dumps({"devices": res.devices, "n": len(jax.devices()),
+                  "point": [float(v) for v in res.unit_point],
+                  "history": [float(v) for v in res.best_history]}))
+"""
+
+
+def test_eight_devices_give_the_same_swarm_and_import_sets_no_devices(nominal_problem, nominal):
+    """In a fresh process: ``import gencontrol_jax`` starts nothing and sets no flag;
+    ``gc.use_host_devices(8)`` gives 8 CPU devices and the same tuned point as one device
+    here; a second count once JAX has started is refused with an explanation."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    env.pop("GENCONTROL_HOST_DEVICES", None)
+    probe = (
+        "import os, gencontrol_jax\n"
+        "from jax._src import xla_bridge\n"
+        "assert not xla_bridge.backends_are_initialized()\n"
+        "assert 'XLA_FLAGS' not in os.environ and 'JAX_NUM_CPU_DEVICES' not in os.environ\n"
+        "import jax; jax.numpy.zeros(1)\n"
+        "try:\n    gencontrol_jax.use_host_devices(len(jax.devices()) + 1)\n"
+        "except RuntimeError as e:\n    print('refused:', e)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "refused:" in out.stdout and "before the process's first JAX" in out.stdout
+    run = subprocess.run(
+        [sys.executable, "-c", _EIGHT_DEVICES],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    eight = json.loads(run.stdout.strip().splitlines()[-1])
+    assert eight["devices"] == 8 and eight["n"] == 8
+    ctrl = gc.get_template("cascaded_pi").default(nominal)
+    one = tune(
+        nominal_problem,
+        ctrl,
+        key=jax.random.key(7),
+        population=5,
+        generations=3,
+        chunk=3,
+        devices=jax.devices()[:1],
+    )
+    np.testing.assert_allclose(eight["history"], one.best_history, rtol=1e-6)
+    np.testing.assert_allclose(eight["point"], one.unit_point, rtol=1e-6)
+
+
 def test_swarm_cost_compiles_once_per_structure(nominal_problem, nominal):
     ctrl = gc.get_template("super_twisting").default(nominal)
-    tune(ctrl, nominal_problem, key=jax.random.key(0), population=8, generations=4, chunk=2)
+    tune(nominal_problem, ctrl, key=jax.random.key(0), population=8, generations=4, chunk=2)
     traces = pso_mod.TRACE_COUNTS["swarm_cost"]
     # more generations, more chunks, other gains, other key: no new trace
     other = gc.get_template("super_twisting").default(nominal)
-    tune(other, nominal_problem, key=jax.random.key(1), population=8, generations=10, chunk=2)
+    tune(nominal_problem, other, key=jax.random.key(1), population=8, generations=10, chunk=2)
     assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
 
 
@@ -130,7 +194,7 @@ def test_new_weights_and_limits_do_not_retrace(nominal_problem, nominal):
     reuses the compiled swarm cost (and changes J as it should)."""
     ctrl = gc.get_template("super_twisting").default(nominal)
     kw = dict(key=jax.random.key(0), population=8, generations=2, chunk=2)
-    first = tune(ctrl, nominal_problem, **kw)
+    first = tune(nominal_problem, ctrl, **kw)
     traces = pso_mod.TRACE_COUNTS["swarm_cost"]
     obj = nominal_problem.objective
     heavier = gc.Objective(
@@ -138,20 +202,20 @@ def test_new_weights_and_limits_do_not_retrace(nominal_problem, nominal):
         weights=gc.Weights(itae=5.0, chattering=0.1, penalty=20.0),
         aggregate=obj.aggregate,
     )
-    second = tune(ctrl, nominal_problem.replace(objective=heavier), **kw)
+    second = tune(nominal_problem.replace(objective=heavier), ctrl, **kw)
     assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
     assert second.cost != pytest.approx(first.cost, rel=1e-3)
     # a new limit *structure* (another quantity limited) is a new program
     structured = gc.Objective(spec=gc.Spec(undershoot=0.02))
-    tune(ctrl, nominal_problem.replace(objective=structured), **kw)
+    tune(nominal_problem.replace(objective=structured), ctrl, **kw)
     assert pso_mod.TRACE_COUNTS["swarm_cost"] > traces
 
 
 def test_polish_only_kept_when_it_helps(nominal_problem, nominal):
     ctrl = gc.get_template("cascaded_pi").default(nominal)
     res = tune(
-        ctrl,
         nominal_problem,
+        ctrl,
         key=jax.random.key(0),
         population=8,
         generations=3,

@@ -224,8 +224,8 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
     try:
         key = jax.random.fold_in(jax.random.key(job.seed), job.aid)
         res = tune(
-            template,
             tune_problem,
+            template,
             key=key,
             seeds=_seeded(template, job.parent_gains),
             population=job.population,
@@ -252,8 +252,8 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
             # the structure nearly meets the spec: a second, longer swarm seeded with the
             # first one's best (a new key), kept only if it is better
             res2 = tune(
-                template,
                 tune_problem,
+                template,
                 key=jax.random.fold_in(key, 1),
                 seeds=(res.controller,),
                 population=job.population,

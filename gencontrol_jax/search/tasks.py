@@ -98,8 +98,8 @@ def task_baseline(task, setup, emit):
     tune_problem = problems["batch"] or problems["nominal"]
     template = get_template(task["template"]).default(nominal)
     res = tune(
-        template,
         tune_problem,
+        template,
         key=jax.random.fold_in(jax.random.key(task["seed"]), task["offset"]),
         population=task["population"],
         generations=task["generations"],

@@ -148,7 +148,15 @@ def isolation(prefer: str = "auto") -> Isolation:
 def scrubbed_environment(scratch: Path) -> dict:
     """What a worker sees of the environment: nothing secret."""
     keep = {}
-    names = ("PATH", "LANG", "LC_ALL", "PYTHONPATH", "VIRTUAL_ENV", "XLA_FLAGS")
+    names = (
+        "PATH",
+        "LANG",
+        "LC_ALL",
+        "PYTHONPATH",
+        "VIRTUAL_ENV",
+        "XLA_FLAGS",
+        "JAX_NUM_CPU_DEVICES",
+    )
     for name in (*names, "GENCONTROL_HOST_DEVICES", "GENCONTROL_ISOLATION"):
         if name in os.environ:
             keep[name] = os.environ[name]

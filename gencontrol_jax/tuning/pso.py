@@ -19,7 +19,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from evosax.algorithms import PSO
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ..controllers import AbstractController
@@ -109,11 +108,15 @@ def swarm_cost(z_pop, space, template, problem, mesh: Mesh | None):
 
 
 @functools.lru_cache(maxsize=64)
-def _strategy(population: int, dim: int) -> PSO:
+def _strategy(population: int, dim: int):
+    # evosax builds arrays when imported, which would start JAX's backend on
+    # `import gencontrol_jax` (before the user can choose host devices)
+    from evosax.algorithms import PSO
+
     return PSO(population_size=population, solution=jnp.zeros((dim,)))
 
 
-def _params(strategy: PSO, settings: PSOSettings):
+def _params(strategy, settings: PSOSettings):
     return strategy.default_params.replace(
         inertia_coeff=settings.inertia,
         cognitive_coeff=settings.cognitive,
@@ -258,8 +261,8 @@ def _controller_fitness(z_pop, args):
 
 
 def tune(
-    controller: AbstractController,
     problem: Problem,
+    controller: AbstractController,
     *,
     key: jax.Array,
     population: int = 64,
@@ -276,9 +279,10 @@ def tune(
 
     **Arguments:**
 
-    - ``controller``: a template instance; its gains seed one particle, the rest are
-      uniform in the bounds (log-uniform where declared).
     - ``problem``: a :class:`Problem` (nominal or batch).
+    - ``controller``: a template instance; its gains seed one particle, the rest are
+      uniform in the bounds (log-uniform where declared). The order is that of
+      :func:`evaluate`: ``(problem, controller)``.
     - ``key``: PRNG key (keyword-only; same key, same result).
     - ``population``, ``generations``: swarm size (exactly; the sharded evaluation pads
       it) and number of generations.
@@ -296,8 +300,14 @@ def tune(
 
         problem = Problem.build(*paper_case())
         template = get_template("cascaded_pi").default(nominal_values(*paper_case()))
-        result = tune(template, problem, key=jax.random.key(0), population=32, generations=20)
+        result = tune(problem, template, key=jax.random.key(0), population=32, generations=20)
     """
+    if isinstance(problem, AbstractController) or not isinstance(problem, Problem):
+        raise TypeError(
+            "tune(problem, controller, *, key=...): the first argument must be a Problem "
+            f"and the second a controller, got {type(problem).__name__} and "
+            f"{type(controller).__name__}"
+        )
     t0 = time.perf_counter()
     mesh = device_mesh(devices)
     space = ParameterSpace.of(controller)
