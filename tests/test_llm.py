@@ -113,6 +113,16 @@ def test_design_loop_with_llm_replies(server, tmp_path):
     assert users[0].startswith("The current best controller")
     assert "rejected before it could be tuned" in users[1] and "no Python code" in users[1]
     assert "rejected before it could be tuned" in users[2]
+    # the prompts carry the case: equations, initial state, per-term J, waveform features;
+    # the repair prompts the current best and the history, not only the failure
+    system = server.requests[0]["body"]["messages"][0]["content"]
+    assert "L di_L/dt = v_in - i_L (r_L + d r_on) - d2 (v_D + v_out)" in system
+    assert "Initial state: i_L = 0 A, v_C = 50 V" in system
+    assert "J by term" in users[0] and "Waveform features:" in users[0]
+    assert "nominal, startup at t = 0 s: overshoot" in users[0]
+    assert "Your previous reply was rejected" in users[1]
+    assert "For context, the design so far" in users[1] and "#0 SMC: J = " in users[1]
+    assert "#1 (no class): rejected" in users[2] and "Your previous candidate (`" in users[2]
     events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
     calls = [e for e in events if e["type"] == "llm_call"]
     assert len(calls) == 3 and all(c["prompt_tokens"] == 1200 for c in calls)
@@ -178,3 +188,50 @@ def test_accounting_splits_calls_and_never_prices_the_unknown_at_zero():
         {"type": "finished", "time": 1005.0},
     ]
     assert active_time(events) == 15.0
+
+
+def test_the_prompt_carries_the_physics_the_batch_and_the_checkers_rules():
+    """The paper case with its batch (L, C +-30 %, V_in 40-60 V): the system prompt states
+    the model equations with units, the batch's ranges, and the rules generated from the
+    checker's own allow-list (so they cannot disagree)."""
+    from gencontrol_jax.search.capabilities import rules_text
+
+    plant, sc = gc.paper_case()
+    batch = Problem.build(
+        *gc.uncertainty_batch(
+            plant, sc, {"inductance": 0.3, "capacitance": 0.3, "input_voltage": (40, 60)}
+        )
+    )
+    ctx = context_of(Problem.build(plant, sc), gc.nominal_values(plant, sc), gc.Objective(), batch)
+    text = LLMPolicy("openai/x", api_key="test").system_prompt(ctx)
+    assert "C dv_C/dt = i_D - v_out / R" in text and "v_out (V): output voltage" in text
+    assert "inductance 0.0007 .. 0.0013 (nominal 0.001)" in text
+    assert "input_voltage 40 .. 60 (nominal 50)" in text
+    assert "9 members (member 0 the nominal plant)" in text
+    assert rules_text() in text
+
+
+def test_a_gain_at_its_bound_asks_to_widen_it_not_that_retuning_cannot_help(context):
+    from gencontrol_jax.search.diagnosis import Diagnosis, Fact, Finding
+    from gencontrol_jax.search.history import Attempt, Candidate
+
+    def attempt(facts):
+        d = Diagnosis(passed=False, nominal_passed=False, cost=2.0, specs={}, facts=facts)
+        cand = Candidate(gc.template_source("smc"), "start", "start")
+        return Attempt(0, 0, cand, "SMC", True, cost=2.0, gains={"kv": 10.0}, diagnosis=d)
+
+    policy = LLMPolicy("openai/x", api_key="test")
+    at_bound = Fact(Finding.GAIN_AT_BOUND, "tuned gains at a search bound: kv", 1.0)
+    text = policy.user_prompt(History([attempt((at_bound,))]), context)
+    assert "Widen that `Bound`" in text and "retuning alone will not fix" not in text
+    plain = policy.user_prompt(History([attempt(())]), context)
+    assert "retuning alone will not fix" in plain and "Widen that" not in plain
+    # a rejected candidate: its class name in the history, its failing line quoted
+    bad = Attempt(
+        1,
+        1,
+        Candidate("import os\nclass Evil(AbstractController):\n    pass\n", "x", "llm", 0),
+        failure="check (static): line 1: import of 'os' is not allowed",
+    )
+    repair = policy.user_prompt(History([attempt(()), bad]), context)
+    assert "Failing line 1: `import os`" in repair and "#1 Evil: rejected" in repair

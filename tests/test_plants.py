@@ -217,3 +217,81 @@ def test_unreachable_reference():
         boost(inductor_resistance=0.1).check_operating_point(2000.0, sc.signals(0)[1]) or sc.check(
             boost(inductor_resistance=0.1)
         )
+
+
+def test_the_documented_equations_are_the_models_derivative():
+    """``plant.physics()`` states each averaged model's CCM equations (what the prompt and
+    a reader see): the same equations written here in numpy give the model's derivative."""
+    par = dict(
+        inductance=1e-3,
+        capacitance=1100e-6,
+        switching_frequency=20e3,
+        inductor_resistance=0.1,
+        capacitor_esr=0.01,
+        switch_resistance=0.05,
+        diode_drop=0.7,
+    )
+    L, C, rl, rc, ron, vd = 1e-3, 1100e-6, 0.1, 0.01, 0.05, 0.7
+    R = 50.0
+
+    def check(plant, x, d, w, expected):
+        got = np.asarray(plant.derivative(jnp.asarray(x), jnp.asarray(d), w))
+        np.testing.assert_allclose(got, expected, rtol=1e-5)
+        assert plant.physics().equations and "i_L" in plant.physics().states
+
+    w = {"input_voltage": jnp.asarray(50.0), "load_resistance": jnp.asarray(R)}
+    i, vc, d = 5.0, 90.0, 0.5
+    i_d = (1 - d) * i
+    v_off = R * (vc + rc * i) / (R + rc)  # the output while the diode conducts
+    boost = gc.BoostAveraged(**par)
+    check(
+        boost,
+        [i, vc],
+        d,
+        w,
+        [
+            (50 - i * (rl + d * ron) - (1 - d) * (vd + v_off)) / L,
+            (i_d - (vc + rc * i_d) / (R + rc)) / C,
+        ],
+    )
+    assert "L di_L/dt = v_in - i_L (r_L + d r_on) - d2 (v_D + R (v_C" in boost.physics().text()
+
+    w = {"input_voltage": jnp.asarray(48.0), "load_resistance": jnp.asarray(R)}
+    i, vc, d = 5.0, 12.0, 0.3
+    vo = R * (vc + rc * i) / (R + rc)
+    check(
+        gc.BuckAveraged(**par),
+        [i, vc],
+        d,
+        w,
+        [(d * 48 - i * (rl + d * ron) - (1 - d) * vd - vo) / L, (i - vo / R) / C],
+    )
+
+    w = {"input_voltage": jnp.asarray(24.0), "load_resistance": jnp.asarray(R)}
+    i, vc, d = 4.0, -30.0, 0.55
+    check(
+        gc.BuckBoostAveraged(**{k: v for k, v in par.items() if k != "capacitor_esr"}),
+        [i, vc],
+        d,
+        w,
+        [
+            (d * (24 - i * (rl + ron)) + (1 - d) * (vc - i * rl - vd)) / L,
+            (-(1 - d) * i - vc / R) / C,
+        ],
+    )
+
+    motor = gc.DCMotor(**gc.DCMotor.default_case.parameters)
+    x = [2.0, 100.0]
+    wt = {"load_torque": jnp.asarray(0.05)}
+    m = motor
+    check_ = np.asarray(motor.derivative(jnp.asarray(x), jnp.asarray(12.0), wt))
+    np.testing.assert_allclose(
+        check_,
+        [
+            (12.0 - float(m.resistance) * 2.0 - float(m.torque_constant) * 100.0)
+            / float(m.inductance),
+            (float(m.torque_constant) * 2.0 - float(m.friction) * 100.0 - 0.05) / float(m.inertia),
+        ],
+        rtol=1e-5,
+    )
+    assert "L di/dt = u - R i - K omega" in motor.physics().text()

@@ -3,6 +3,7 @@
 from ._base import AbstractPlant as AbstractPlant
 from ._base import Exogenous as Exogenous
 from ._base import Measurement as Measurement
+from ._base import Physics as Physics
 from ._families import AbstractConverter as AbstractConverter
 from ._families import AbstractLTI as AbstractLTI
 from ._families import AbstractMotorDrive as AbstractMotorDrive

@@ -15,6 +15,38 @@ Exogenous = dict[str, jax.Array]
 
 
 @dataclasses.dataclass(frozen=True)
+class Physics:
+    """What a plant is, for a person or a language model designing its controller: its
+    model equations as the plant documents them, and every signal with its unit.
+
+    ``states``, ``measurements``, ``exogenous``: ``{name: (unit, meaning)}``; ``input``:
+    ``(name, unit, meaning)``.
+    """
+
+    equations: tuple[str, ...]
+    states: Mapping[str, tuple[str, str]]
+    measurements: Mapping[str, tuple[str, str]]
+    input: tuple[str, str, str]
+    exogenous: Mapping[str, tuple[str, str]]
+    notes: tuple[str, ...] = ()
+
+    def text(self) -> str:
+        def rows(d):
+            return "; ".join(f"{k} ({u or '-'}): {m}" for k, (u, m) in d.items())
+
+        lines = ["Model equations:", *(f"    {e}" for e in self.equations)]
+        lines.append(f"States: {rows(self.states)}")
+        if self.measurements:
+            lines.append(f"Measurements (dict `meas`): {rows(self.measurements)}")
+        name, unit, meaning = self.input
+        lines.append(f"Input: {name} ({unit or '-'}): {meaning}")
+        if self.exogenous:
+            lines.append(f"Exogenous signals (from the scenario): {rows(self.exogenous)}")
+        lines += list(self.notes)
+        return "\n".join(lines)
+
+
+@dataclasses.dataclass(frozen=True)
 class PlantCase:
     """A registered plant's default case, in the config's own terms: the constructor's
     ``parameters`` and the ``scenario`` (``t_end``, ``reference``, optional
@@ -83,6 +115,17 @@ class AbstractPlant(eqx.Module):
     @abc.abstractmethod
     def describe(self) -> str:
         """A short human-readable description with parameter values (for reports/prompts)."""
+
+    def physics(self) -> Physics:
+        """The model's equations and signals with units (:class:`Physics`); the plants of
+        the library document theirs, a plant that does not gets its signal names."""
+        return Physics(
+            equations=("(not documented by this plant)",),
+            states={n: ("", "") for n in self.state_names},
+            measurements={},
+            input=(self.input_name, "", "the control input"),
+            exogenous={n: ("", "") for n in self.exogenous_names},
+        )
 
     def integrate_segment(self, integrator, x: jax.Array, v, h, w: Exogenous):
         """``(state, ok)`` after one segment of duration ``h`` at segment input ``v``

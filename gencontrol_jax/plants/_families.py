@@ -15,7 +15,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax.numpy as jnp
 
-from ._base import AbstractPlant
+from ._base import AbstractPlant, Physics, PWMSwitched
 
 
 class Topology(enum.StrEnum):
@@ -102,6 +102,53 @@ class AbstractConverter(AbstractPlant):
 
     def _twin(self, cls: type["AbstractConverter"]) -> "AbstractConverter":
         return cls(**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+
+    # the averaged model's equations, as the topology's module documents them
+    averaged_equations: ClassVar[tuple[str, ...]] = ()
+
+    def physics(self) -> Physics:
+        switched = isinstance(self, PWMSwitched)
+        load = "load_power" in self.exogenous_names
+        notes = [
+            "Averaged over each switching period; in CCM d2 = 1 - d (the diode conducts for "
+            "the rest of the period). In DCM the inductor current reaches zero inside the "
+            "period (d2 < 1 - d) and relaxes within one period to its volt-second "
+            "balance value; i_L never goes negative (the diode blocks)."
+        ]
+        if switched:
+            notes = [
+                "Switched model: the switch is closed for d T and open for (1 - d) T in every "
+                "period (trailing-edge PWM synchronised to the sampling), the diode turning off "
+                "where the current reaches zero; the equations below are their average."
+            ]
+        if load:
+            notes.append(
+                "Constant-power load: the load resistance R is R_eq(v) = 1 / (P / max(v, "
+                "v_uvlo)^2 + 1 / R_p) at each instant (negative incremental resistance)."
+            )
+        return Physics(
+            equations=self.averaged_equations,
+            states={"i_L": ("A", "inductor current"), "v_C": ("V", "capacitor voltage")},
+            measurements={
+                "v_out": ("V", "output voltage (the controlled output, also meas['y'])"),
+                "i_L": ("A", "inductor current"),
+                "v_in": ("V", "input voltage (sensor)"),
+            },
+            input=(
+                "duty",
+                "-",
+                f"switch duty ratio, saturated to [{self.duty_min:g}, {self.duty_max:g}]",
+            ),
+            exogenous={
+                "input_voltage": ("V", "source voltage v_in"),
+                **(
+                    {"load_power": ("W", "constant-power load P")}
+                    if load
+                    else {"load_resistance": ("ohm", "load R")}
+                ),
+            },
+            notes=tuple(notes),
+        )
 
 
 class AbstractMotorDrive(AbstractPlant):

@@ -41,6 +41,13 @@ _EPS = 1e-9
 class AbstractBoost(AbstractConverter):
     """Parameters and shared physics of the boost converter models."""
 
+    averaged_equations: ClassVar[tuple[str, ...]] = (
+        "L di_L/dt = v_in - i_L (r_L + d r_on) - d2 (v_D + R (v_C + r_C i_L) / (R + r_C))",
+        "C dv_C/dt = i_D - (v_C + r_C i_D) / (R + r_C),   i_D = d2 i_L (mean diode current)",
+        "v_out = R v_C / (R + r_C) as sampled (switch turning on, diode blocking); ideal CCM "
+        "steady state v_out = v_in / (1 - d)",
+    )
+
     topology: ClassVar[Topology] = Topology.BOOST
     default_case: ClassVar[PlantCase] = PlantCase(
         parameters={"inductance": 1e-3, "capacitance": 1100e-6, "switching_frequency": 20e3},

@@ -33,6 +33,12 @@ _EPS = 1e-9
 class AbstractBuck(AbstractConverter):
     """Parameters and shared physics of the buck converter models."""
 
+    averaged_equations: ClassVar[tuple[str, ...]] = (
+        "L di_L/dt = d v_in - i_L (r_L + d r_on) - d2 v_D - v_out",
+        "C dv_C/dt = i_L - v_out / R",
+        "v_out = R (v_C + r_C i_L) / (R + r_C);   ideal CCM steady state v_out = d v_in",
+    )
+
     topology: ClassVar[Topology] = Topology.BUCK
     default_case: ClassVar[PlantCase] = PlantCase(
         parameters={

@@ -32,6 +32,13 @@ _EPS = 1e-9
 class AbstractBuckBoost(AbstractConverter):
     """Parameters and shared physics of the inverting buck-boost models."""
 
+    averaged_equations: ClassVar[tuple[str, ...]] = (
+        "L di_L/dt = d (v_in - i_L (r_L + r_on)) + d2 (v_C - i_L r_L - v_D)",
+        "C dv_C/dt = -d2 i_L - v_C / R   (v_C < 0: the output is inverted)",
+        "v_out = v_C;   ideal CCM steady state v_out = -d / (1 - d) v_in (right-half-plane "
+        "zero: the output first moves the wrong way when d rises)",
+    )
+
     topology: ClassVar[Topology] = Topology.BUCK_BOOST
     default_case: ClassVar[PlantCase] = PlantCase(
         parameters={

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validation import check_nonnegative, check_positive, concrete
-from ._base import Exogenous, Measurement, PlantCase, array_field
+from ._base import Exogenous, Measurement, Physics, PlantCase, array_field
 from ._families import AbstractMotorDrive
 
 
@@ -105,6 +105,26 @@ class DCMotor(AbstractMotorDrive):
 
     def measure(self, x: jax.Array, w: Exogenous) -> Measurement:
         return {"y": x[1], "omega": x[1], "i": x[0]}
+
+    def physics(self) -> Physics:
+        return Physics(
+            equations=(
+                "L di/dt = u - R i - K omega",
+                "J domega/dt = K i - B omega - T_L",
+            ),
+            states={"i": ("A", "armature current"), "omega": ("rad/s", "shaft speed")},
+            measurements={
+                "omega": ("rad/s", "shaft speed (the controlled output, also meas['y'])"),
+                "i": ("A", "armature current"),
+            },
+            input=(
+                "armature_voltage",
+                "V",
+                f"saturated to [{-self.voltage_limit:g}, {self.voltage_limit:g}]",
+            ),
+            exogenous={"load_torque": ("N m", "load torque T_L")},
+            notes=(f"Keep |i| <= {self.current_limit:g} A (the drive's current limit).",),
+        )
 
     def current(self, x):
         return x[0]
@@ -264,6 +284,31 @@ class PMSM(AbstractMotorDrive):
 
     def measure(self, x: jax.Array, w: Exogenous) -> Measurement:
         return {"y": x[2], "omega": x[2], "i_d": x[0], "i_q": x[1]}
+
+    def physics(self) -> Physics:
+        return Physics(
+            equations=(
+                "L_d di_d/dt = v_d - R i_d + p omega L_q i_q",
+                "L_q di_q/dt = v_q - R i_q - p omega (L_d i_d + psi)",
+                "J domega/dt = 1.5 p (psi i_q + (L_d - L_q) i_d i_q) - B omega - T_L",
+                "v_d, v_q: PI current loops inside the plant (bandwidth "
+                f"{self.current_bandwidth:g} rad/s, i_d* = 0), limited to V_dc / sqrt(3)",
+            ),
+            states={
+                "i_d": ("A", "d-axis current"),
+                "i_q": ("A", "q-axis current"),
+                "omega": ("rad/s", "mechanical speed"),
+                "z_d": ("A s", "d current-loop integrator"),
+                "z_q": ("A s", "q current-loop integrator"),
+            },
+            measurements={
+                "omega": ("rad/s", "speed (the controlled output, also meas['y'])"),
+                "i_d": ("A", "d-axis current"),
+                "i_q": ("A", "q-axis current"),
+            },
+            input=("i_q_reference", "A", "the q-axis current command of the speed loop"),
+            exogenous={"load_torque": ("N m", "load torque T_L")},
+        )
 
     def current(self, x):
         return jnp.sqrt(x[0] * x[0] + x[1] * x[1])

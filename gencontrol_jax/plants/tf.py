@@ -22,7 +22,7 @@ import numpy as np
 import scipy.linalg
 
 from .._validation import check_finite, concrete
-from ._base import Exogenous, Measurement, PlantCase, array_field
+from ._base import Exogenous, Measurement, Physics, PlantCase, array_field
 from ._families import AbstractLTI
 
 MAX_ORDER = 6
@@ -314,6 +314,25 @@ class TransferFunctionPlant(AbstractLTI):
             "input_min": self.input_limits[0],
             "input_max": self.input_limits[1],
         }
+
+    def physics(self) -> Physics:
+        delay = f" exp(-{self.delay:g} s)" if self.delay else ""
+        return Physics(
+            equations=(
+                f"Y(s) = G(s){delay} (U(s) + D(s)),   {self.describe()}",
+                "realised in controllable canonical form: dx/dt = A x + B (u + d), "
+                "y = k (C x + D (u + d))",
+            ),
+            states={f"x{i + 1}": ("", "canonical state") for i in range(self.order)},
+            measurements={"y": ("", "the plant output")},
+            input=(
+                "input",
+                "",
+                f"saturated to [{self.input_limits[0]:g}, {self.input_limits[1]:g}]",
+            ),
+            exogenous={"input_disturbance": ("", "d, added to the input")},
+            notes=("The dead time, if any, delays the input exactly (a buffer).",),
+        )
 
     def describe(self) -> str:
         def poly(c):

@@ -95,6 +95,7 @@ class Diagnosis:
     facts: tuple[Fact, ...] = field(default_factory=tuple)
     terms: tuple[dict, ...] = field(default_factory=tuple)
     verdict: Verdict = field(default_factory=Verdict)
+    features: tuple[str, ...] = ()  # compact waveform features (waveform_features)
 
     def has(self, name: Finding | str) -> bool:
         return any(f.name == Finding(name) for f in self.facts)
@@ -123,6 +124,7 @@ class Diagnosis:
             ],
             "terms": list(self.terms),
             "verdict": self.verdict.to_dict(),
+            "features": list(self.features),
         }
 
     @classmethod
@@ -135,6 +137,7 @@ class Diagnosis:
             facts=tuple(Fact(**f) for f in d["facts"]),
             terms=tuple(d.get("terms", ())),
             verdict=Verdict.from_dict(d.get("verdict")),
+            features=tuple(d.get("features", ())),
         )
 
     def term_lines(self) -> list[str]:
@@ -161,6 +164,9 @@ class Diagnosis:
         if self.terms:
             lines.append("J by term (the terms sum to J):")
             lines += self.term_lines()
+        if self.features:
+            lines.append("Waveform features:")
+            lines += list(self.features)
         if self.facts:
             lines.append("Findings:")
             lines += [f"- {f.name.value}: {f.detail}" for f in self.facts]
@@ -352,6 +358,11 @@ def diagnose(
                 )
             )
     verdict = averaged_verdict(nominal, batch, finalist_checks=finalist_checks)
+    features = waveform_features(nominal, 0, "nominal")
+    if batch is not None and batch.member_costs.size > 1:
+        i = int(np.argmax(batch.member_costs))
+        if i != 0:
+            features += waveform_features(batch, i, f"worst batch member #{i}")
     return Diagnosis(
         passed=verdict.passed,
         nominal_passed=bool(nominal.passed),
@@ -360,4 +371,55 @@ def diagnose(
         facts=tuple(facts),
         terms=terms,
         verdict=verdict,
+        features=tuple(features),
     )
+
+
+def waveform_features(ev: Evaluation, member: int, label: str) -> list[str]:
+    """Compact figures of one member's waveform, segment by segment (what a designer
+    reads off the plot): the excursions and settling of each start-up, reference step
+    and disturbance, then the run's input activity, saturation and peak current."""
+    from ..metrics import SegmentKind
+
+    m = ev.metrics
+
+    def at(name):
+        return np.asarray(getattr(m, name))[member]
+
+    over, under, dev = at("overshoot"), at("undershoot"), at("peak_deviation")
+    ess, settle, settled, rise = (
+        at("steady_state_error"),
+        at("settling_time"),
+        at("settled"),
+        at("rise_time"),
+    )
+    band = m.bands[0].describe() if m.bands else "band"
+    starts = np.concatenate([[0.0], np.cumsum(m.durations)[:-1]])
+    out = []
+    for j, kind in enumerate(m.segment_kinds):
+        t_set = f"{1e3 * float(settle[j, 0]):.3g} ms" if bool(settled[j, 0]) else "never"
+        if kind is SegmentKind.DISTURBANCE:
+            back = (
+                f"stays within {band}"
+                if bool(settled[j, 0]) and float(settle[j, 0]) == 0.0
+                else f"recovery to {band} {t_set}"
+            )
+            body = f"peak deviation {100 * float(dev[j]):.3g} %, {back}"
+        else:
+            body = (
+                f"overshoot {100 * float(over[j]):.3g} %, undershoot {100 * float(under[j]):.3g} "
+                f"%, rise {1e3 * float(rise[j]):.3g} ms, settling to {band} {t_set}"
+            )
+        out.append(
+            f"- {label}, {kind.value} at t = {float(starts[j]):.4g} s: {body}, "
+            f"steady-state error {100 * float(ess[j]):.3g} %"
+        )
+    activity = float(np.asarray(m.duty_variation)[member]) / max(m.t_end, 1e-30)
+    sat = float(np.asarray(m.saturation_time)[member])
+    out.append(
+        f"- {label}, whole run: input activity {activity:.4g} per s (total variation), "
+        f"at an input limit {1e3 * sat:.3g} ms ({100 * sat / max(m.t_end, 1e-30):.2g} % of "
+        f"the run), peak of the plant's current {float(np.asarray(m.peak_current)[member]):.4g}"
+        + ("; DIVERGED" if bool(np.asarray(m.diverged)[member]) else "")
+    )
+    return out

@@ -94,6 +94,7 @@ GUIDANCE = {  # diagnosis finding -> guidance snippet in prompts/guidance/
     Finding.FAILS_SWITCHED_MODEL: "verification",
     Finding.FAILS_REFERENCE_SOLVER: "verification",
     Finding.SOLVER_MISMATCH: "verification",
+    Finding.GAIN_AT_BOUND: "gain_at_bound",
 }
 _FENCE = re.compile(r"```(?:python|py)?[ \t]*\n(.*?)```", re.DOTALL)
 
@@ -200,16 +201,48 @@ class LLMPolicy(AbstractPolicy):
             input_max=f"{ctx.input_bounds[1]:g}",
             control_period=f"{ctx.control_period:g}",
             scenario=ctx.scenario_description,
+            physics=ctx.physics or "(no model equations documented for this plant)",
+            initial=ctx.initial or "the plant's rest state",
+            batch=ctx.batch or "none (the nominal plant only)",
             nominal=nominal,
             spec=ctx.spec_text,
             rules=rules_text(),
         )
 
+    def _history_rows(self, history: History) -> str:
+        rows = [
+            f"- #{a.id} {a.class_name or _class_of(a.candidate.source)}: "
+            + (
+                f"J = {a.cost:.4g}, spec {'met' if a.diagnosis.passed else 'not met'}"
+                if a.ok
+                else f"rejected ({a.failure[:120]})"
+            )
+            for a in history.attempts[-self.max_history :]
+        ]
+        return "\n".join(rows) or "- (none yet)"
+
     def user_prompt(self, history: History, ctx: DesignContext) -> str:
         last = history.last
-        if last is not None and not last.ok:
-            return prompt("repair", reason=last.failure, source=last.candidate.source.strip())
         best = history.best
+        if last is not None and not last.ok:
+            source = last.candidate.source.strip()
+            if best is not None:
+                context = (
+                    f"The current best controller is `{best.class_name}` (J = {best.cost:.4g}); "
+                    f"its performance:\n{best.diagnosis.to_text()}"
+                )
+            else:
+                context = "No candidate has been tuned yet."
+            name = last.class_name or _class_of(source)
+            return prompt(
+                "repair",
+                what=(f"Your previous candidate (`{name}`)" if source else "Your previous reply"),
+                reason=last.failure,
+                failing_line=_failing_line(last.failure, source),
+                source_block=f"```python\n{source}\n```\n" if source else "",
+                best=context,
+                history=self._history_rows(history),
+            )
         if best is None:
             n = ctx.nominal
             library = "\n".join(
@@ -233,16 +266,10 @@ class LLMPolicy(AbstractPolicy):
                 prompt(f"guidance/{GUIDANCE[f.name]}") for f in d.facts if f.name in GUIDANCE
             )
         )
-        rows = [
-            f"- #{a.id} {a.class_name or '?'}: "
-            + (
-                f"J = {a.cost:.4g}, spec {'met' if a.diagnosis.passed else 'not met'}"
-                if a.ok
-                else f"rejected ({a.failure[:120]})"
-            )
-            for a in history.attempts[-self.max_history :]
-        ]
         gains = ", ".join(f"{k} = {v}" for k, v in best.gains.items())
+        closing = prompt(
+            "closing_at_bound" if d.has(Finding.GAIN_AT_BOUND) else "closing_retune"
+        ).strip()
         return prompt(
             "modify",
             class_name=best.class_name,
@@ -251,7 +278,8 @@ class LLMPolicy(AbstractPolicy):
             gains=gains,
             diagnosis=d.to_text(),
             guidance=guidance or "",
-            history="\n".join(rows),
+            history=self._history_rows(history),
+            closing=closing,
         )
 
     # -- calls ---------------------------------------------------------------------
@@ -407,6 +435,22 @@ def _retryable(e: Exception, litellm) -> bool:
             e, getattr(litellm, "BadRequestError", ())
         )
     return isinstance(e, TimeoutError | ConnectionError)
+
+
+def _class_of(source: str) -> str:
+    """The class a candidate's source defines (for a candidate rejected before loading)."""
+    m = re.search(r"^class\s+([A-Za-z]\w*)", source or "", re.MULTILINE)
+    return m.group(1) if m else "(no class)"
+
+
+def _failing_line(failure: str, source: str) -> str:
+    """``Failing line N: <text>`` when the failure names a line of the source."""
+    m = re.search(r"\bline (\d+)", failure or "")
+    lines = (source or "").splitlines()
+    if not m or not 1 <= int(m.group(1)) <= len(lines):
+        return ""
+    n = int(m.group(1))
+    return f"Failing line {n}: `{lines[n - 1].strip()}`\n"
 
 
 def _first_line(source: str) -> str:

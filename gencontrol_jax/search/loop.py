@@ -13,11 +13,12 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
 from ..controllers import TEMPLATES, template_source, templates_for
 from ..objective import Objective
-from ..scenario import nominal_values
+from ..scenario import InitialCondition, nominal_values
 from ..tuning import Problem
 from ..verdict import Check, CheckKind, planned_checks
 from .attempt import AttemptJob
@@ -97,12 +98,47 @@ class DesignResult:
         return chain[::-1]
 
 
-def context_of(nominal_problem: Problem, nominal: dict, objective: Objective) -> DesignContext:
+def batch_description(batch_problem: Problem | None) -> str:
+    """Which nominal values vary over the uncertainty batch and over what ranges."""
+    if batch_problem is None or batch_problem.batch_size <= 1:
+        return "none (the nominal plant only)"
+    members = [nominal_values(*batch_problem.member(i)) for i in range(batch_problem.batch_size)]
+    rows = []
+    for k, v0 in members[0].items():
+        if not isinstance(v0, float):
+            continue
+        vals = np.array([m[k] for m in members], float)
+        if np.ptp(vals) > 1e-9 * max(abs(v0), 1e-30):
+            rows.append(f"{k} {vals.min():.4g} .. {vals.max():.4g} (nominal {v0:.4g})")
+    return (
+        f"{len(members)} members (member 0 the nominal plant), every one simulated for every "
+        "candidate; J aggregates them and every limit must hold on each: " + "; ".join(rows)
+    )
+
+
+def context_of(
+    nominal_problem: Problem,
+    nominal: dict,
+    objective: Objective,
+    batch_problem: Problem | None = None,
+) -> DesignContext:
     plant, scenario = nominal_problem.member(0)
     from ..simulate import initial_state
 
     r0, w0 = scenario.signals(0)
-    meas = plant.measure(initial_state(plant, scenario), w0)
+    x0 = np.asarray(initial_state(plant, scenario))
+    meas = plant.measure(jnp.asarray(x0), w0)
+    physics = plant.physics()
+    units = [u for u, _ in physics.states.values()]
+    names = list(physics.states) or list(plant.state_names)
+    initial = ", ".join(
+        f"{n} = {float(v):.4g}{(' ' + u) if u else ''}"
+        for n, v, u in zip(names, x0, units + [""] * len(x0), strict=False)
+    ) + (
+        " (the steady state at the first reference)"
+        if scenario.initial is InitialCondition.STEADY_STATE
+        else " (rest: the plant before the controller starts)"
+    )
     steps = ", ".join(
         f"{name} "
         + " -> ".join(f"{float(v):g}" for v in np.atleast_1d(s.values))
@@ -128,6 +164,9 @@ def context_of(nominal_problem: Problem, nominal: dict, objective: Objective) ->
         nominal=nominal,
         spec_text=spec_text,
         templates=templates_for(plant),
+        physics=physics.text(),
+        initial=initial,
+        batch=batch_description(batch_problem),
     )
 
 
@@ -152,7 +191,7 @@ class _Runner:
         if isinstance(policy, LLMPolicy):
             policy.on_call = lambda rec: self.emit("llm_call", **rec)
         self.context = context_of(
-            self.nominal_problem, self.nominal, self.nominal_problem.objective
+            self.nominal_problem, self.nominal, self.nominal_problem.objective, self.batch_problem
         )
         self.leaves: dict[int, str] = {}  # attempt id -> serialised gains (base64)
         self.pool = WorkerPool(

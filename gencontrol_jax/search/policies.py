@@ -39,6 +39,9 @@ class DesignContext:
     nominal: dict
     spec_text: str
     templates: tuple[str, ...]
+    physics: str = ""  # the plant's equations and signals with units
+    initial: str = ""  # the initial state of the runs
+    batch: str = ""  # the uncertainty batch: which values vary, over what ranges
 
 
 class AbstractPolicy(abc.ABC):
