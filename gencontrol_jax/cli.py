@@ -132,6 +132,15 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_prompt(args) -> int:
+    from .search.loop import next_prompts
+
+    for m in next_prompts(args.run_dir):
+        print(f"===== {m['role']}")
+        print(m["content"])
+    return 0
+
+
 def cmd_simulate(args) -> int:
     """One closed-loop run of a controller file (or template) on a config, with plots."""
     import equinox as eqx
@@ -294,6 +303,11 @@ def main(argv=None) -> int:
     r = sub.add_parser("report", help="(re)build the Markdown + HTML report of a run folder")
     r.add_argument("run_dir")
     r.set_defaults(func=cmd_report)
+    pr = sub.add_parser(
+        "prompt", help="print the prompts a language model would get next in a run folder"
+    )
+    pr.add_argument("run_dir")
+    pr.set_defaults(func=cmd_prompt)
     m = sub.add_parser("simulate", help="one closed-loop run of a controller, with plots")
     m.add_argument("config", nargs="?", help="TOML config (default: the paper case)")
     m.add_argument(

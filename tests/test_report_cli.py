@@ -56,6 +56,17 @@ def test_cli_report_and_templates(small_run, capsys):
     assert "adaptive_smc" in out and "AdaptiveSMC" in out
 
 
+def test_cli_prompt_shows_what_a_model_would_get_next(small_run, capsys):
+    """`gencontrol prompt RUN`: the next system and user prompts of a run, offline, with
+    the batch's ranges and the current best's diagnosis."""
+    assert main(["prompt", str(small_run)]) == 0
+    out = capsys.readouterr().out
+    system, user = out.split("===== user")
+    assert "===== system" in system and "Model equations:" in system
+    assert "Uncertainty batch: 3 members" in system and "inductance 0.0007 .. 0.0013" in system
+    assert "The current best controller" in user and "Waveform features:" in user
+
+
 def test_cli_bad_input_is_one_line(tmp_path):
     res = subprocess.run(
         [sys.executable, "-m", "gencontrol_jax.cli", "report", str(tmp_path / "missing")],

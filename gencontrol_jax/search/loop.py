@@ -170,6 +170,40 @@ def context_of(
     )
 
 
+def history_of(store: RunStore) -> History:
+    """The attempts of a run folder's finished rounds (with their finalist checks)."""
+    done = {e["round"] for e in store.events("round_done")}
+    history = History(
+        [
+            Attempt.from_dict(e["attempt"])
+            for e in store.events("attempt")
+            if e["attempt"]["round"] in done
+        ]
+    )
+    for e in store.events("attempt_verified"):
+        a = Attempt.from_dict(e["attempt"])
+        if a.id < len(history.attempts):
+            history.attempts[a.id] = a
+    return history
+
+
+def next_prompts(run_dir: Path | str) -> list[dict]:
+    """The messages a language model would get next in the run at ``run_dir`` (its
+    system prompt and the propose, modify or repair prompt its history calls for):
+    what a model sees, inspectable without one."""
+    store = RunStore(run_dir)
+    probs = store.problem()
+    ctx = context_of(
+        probs["nominal"], store.config["nominal"], probs["nominal"].objective, probs["batch"]
+    )
+    policy = LLMPolicy("(inspection)", api_key="none")
+    history = history_of(store)
+    return [
+        {"role": "system", "content": policy.system_prompt(ctx)},
+        {"role": "user", "content": policy.user_prompt(history, ctx)},
+    ]
+
+
 def _start_candidate(start: str) -> Candidate:
     if start in TEMPLATES:
         return Candidate(
