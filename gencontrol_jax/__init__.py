@@ -11,6 +11,9 @@ configure_host_devices()
 
 from . import controllers as controllers  # noqa: E402
 from . import plants as plants  # noqa: E402
+from .codegen import controller_cost as controller_cost  # noqa: E402
+from .codegen import export_c as export_c  # noqa: E402
+from .codegen import generate_c as generate_c  # noqa: E402
 from .controllers import TEMPLATES as TEMPLATES  # noqa: E402
 from .controllers import AbstractController as AbstractController  # noqa: E402
 from .controllers import Bound as Bound  # noqa: E402
