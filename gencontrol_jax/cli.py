@@ -1,4 +1,4 @@
-"""Command line: ``gencontrol design | linear | report | simulate | bench | templates``.
+"""Command line: ``gencontrol design | linear | report | simulate | export | bench | templates``.
 
 ``gencontrol design`` runs the bi-level design loop on a TOML config (default: the
 paper's boost case, ``gencontrol_jax/configs/paper_case.toml``), offline with the rule
@@ -252,6 +252,25 @@ def cmd_linear(args) -> int:
     return 0 if design.met else 1
 
 
+def cmd_export(args) -> int:
+    """The best design of a run folder as C99 (traced in a worker)."""
+    from .codegen.run import export_run_c
+
+    code = export_run_c(
+        args.run_dir,
+        args.c,
+        name=args.name,
+        precision="double" if args.double else "float",
+    )
+    out = Path(args.c)
+    print(
+        f"wrote {out / (code.name + '.h')} and {out / (code.name + '.c')}: {code.class_name}, "
+        f"{code.ops_per_step} operations per step, {code.state_size} state values, "
+        f"{code.precision}"
+    )
+    return 0
+
+
 def cmd_templates(args) -> int:
     from .controllers import TEMPLATES, template_source
     from .search.llm import _first_line
@@ -314,6 +333,14 @@ def main(argv=None) -> int:
     lin.add_argument("--out", help="folder for linear_design.json")
     lin.add_argument("--seed", type=int, default=None)
     lin.set_defaults(func=cmd_linear)
+    e = sub.add_parser(
+        "export", help="the best controller of a run folder as dependency-free C99 (.h/.c)"
+    )
+    e.add_argument("run_dir")
+    e.add_argument("--c", required=True, metavar="DIR", help="folder for NAME.h and NAME.c")
+    e.add_argument("--name", default="controller", help="file, type and function prefix")
+    e.add_argument("--double", action="store_true", help="double arithmetic (default float)")
+    e.set_defaults(func=cmd_export)
     t = sub.add_parser("templates", help="list the controller template library")
     t.set_defaults(func=cmd_templates)
     dr = sub.add_parser("doctor", help="which candidate isolation runs here, JAX devices")

@@ -7,6 +7,7 @@ every template in the registry and for a tuned paper-case design, and the closed
 with the C step in place of the JAX one gives the same metrics.
 """
 
+import ast
 import ctypes
 import json
 import re
@@ -376,3 +377,46 @@ def test_cost_of_every_template_is_reported(nominal):
     assert costs["super_twisting"].op_counts["math function"] == 1  # its sqrt
     # the adaptive law costs more than the plain boundary layer it extends
     assert costs["adaptive_smc"].ops_per_step > costs["smc"].ops_per_step > 0
+
+
+@needs_cc
+def test_cli_exports_the_best_design_of_a_run(paper, tmp_path, capsys):
+    from gencontrol_jax.cli import main
+    from gencontrol_jax.search import DesignSettings, design, load_best
+
+    plant, scenario = paper
+    short = truncated(scenario, 2000)
+    run = tmp_path / "run"
+    design(
+        plant,
+        short,
+        run_dir=run,
+        settings=DesignSettings(
+            start="adaptive_smc",
+            population=4,
+            generations=2,
+            max_attempts=1,
+            verify=False,
+            baselines=(),
+        ),
+    )
+    out = tmp_path / "out"
+    assert main(["export", str(run), "--c", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "controller.h" in printed and "operations per step" in printed
+    header, source = (out / "controller.h").read_text(), (out / "controller.c").read_text()
+    assert "typedef struct {\n    float y;\n    float v_out;\n    float i_L;" in header
+    # the worker's export is the in-process export of the run's best controller
+    best = load_best(run)
+    doc = ast.get_docstring(ast.parse((run / "best" / "controller.py").read_text()))
+    code = generate_c(
+        best,
+        gc.nominal_values(plant, short),
+        measurements=measurement_names(plant, short),
+        description=doc.strip().split("\n")[0],
+    )
+    assert (code.header, code.source) == (header, source)
+    driver = CDriver(code, compile_c(code, tmp_path / "build"))
+    _, meas, ref, u_jax = recorded_run(plant, best, short)
+    assert_commands_match(driver.run(meas, ref), u_jax)
+    assert main(["export", str(tmp_path / "nothing"), "--c", str(out)]) == 2

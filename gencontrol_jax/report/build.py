@@ -276,10 +276,7 @@ def build_report(run_dir: Path | str) -> dict:
     store = RunStore(run_dir)
     config = store.config
     events = store.events()
-    attempts = [Attempt.from_dict(e["attempt"]) for e in events if e["type"] == "attempt"]
-    for e in events:  # finalist checks run after the rounds
-        if e["type"] == "attempt_verified" and e["attempt"]["id"] < len(attempts):
-            attempts[e["attempt"]["id"]] = Attempt.from_dict(e["attempt"])
+    attempts = store.attempts()  # finalist checks run after the rounds folded in
     if not any(a.ok for a in attempts):
         raise ValueError(f"{run_dir}: no tuned attempt to report on yet")
     problems = store.problem()

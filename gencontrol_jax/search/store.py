@@ -85,6 +85,18 @@ class RunStore:
                 out.append(e)
         return out
 
+    def attempts(self) -> list:
+        """Every design attempt (:class:`~.history.Attempt`), with the finalist checks
+        that ran after the rounds folded in."""
+        from .history import Attempt
+
+        events = self.events()
+        attempts = [Attempt.from_dict(e["attempt"]) for e in events if e["type"] == "attempt"]
+        for e in events:
+            if e["type"] == "attempt_verified" and e["attempt"]["id"] < len(attempts):
+                attempts[e["attempt"]["id"]] = Attempt.from_dict(e["attempt"])
+        return attempts
+
     def save_best(self, source: str, leaves: str, summary: dict) -> None:
         """Write the best controller: its source, its serialised gains (``leaves``: the
         base64 text a worker produced with ``eqx.tree_serialise_leaves``; the design

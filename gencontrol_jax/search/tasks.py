@@ -139,6 +139,32 @@ def task_report(task, setup, emit):
     return out
 
 
+def task_export_c(task, setup, emit):
+    """The C99 export of a controller (traced here: its source may be untrusted)."""
+    import ast
+
+    from ..codegen import UnsupportedPrimitive, generate_c, measurement_names
+
+    spec = task["controller"]
+    ctrl = _controller(spec, setup["nominal"])
+    plant, scenario = setup["problems"]["nominal"].member(0)
+    doc = ""
+    if "source" in spec:
+        doc = (ast.get_docstring(ast.parse(spec["source"])) or "").strip().split("\n")[0]
+    try:
+        code = generate_c(
+            ctrl,
+            setup["nominal"],
+            name=task["name"],
+            precision=task["precision"],
+            measurements=measurement_names(plant, scenario),
+            description=doc,
+        )
+    except UnsupportedPrimitive as e:
+        return {"ok": False, "stage": "export", "reason": str(e)}
+    return {"ok": True, "code": code.to_dict()}
+
+
 def _linear(problem, controller) -> dict:
     from ..analysis import analyse
 
@@ -173,6 +199,7 @@ TASKS = {
     "leaves": task_leaves,
     "baseline": task_baseline,
     "report": task_report,
+    "export_c": task_export_c,
 }
 
 
