@@ -382,7 +382,7 @@ def test_cost_of_every_template_is_reported(nominal):
 @needs_cc
 def test_cli_exports_the_best_design_of_a_run(paper, tmp_path, capsys):
     from gencontrol_jax.cli import main
-    from gencontrol_jax.search import DesignSettings, design, load_best
+    from gencontrol_jax.search import DesignSettings, RunStore, design, load_best
 
     plant, scenario = paper
     short = truncated(scenario, 2000)
@@ -419,4 +419,8 @@ def test_cli_exports_the_best_design_of_a_run(paper, tmp_path, capsys):
     driver = CDriver(code, compile_c(code, tmp_path / "build"))
     _, meas, ref, u_jax = recorded_run(plant, best, short)
     assert_commands_match(driver.run(meas, ref), u_jax)
+    # the design loop recorded the cost of the candidate
+    (attempt,) = RunStore(run).attempts()
+    assert attempt.summary["controller_cost"]["ops_per_step"] == code.ops_per_step
+    assert attempt.summary["controller_cost"]["state_size"] == 2
     assert main(["export", str(tmp_path / "nothing"), "--c", str(out)]) == 2

@@ -305,6 +305,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
         "evaluations": res.evaluations + extra_evals,
         "best_history": res.best_history.tolist(),
         "polish_gain": res.polish.gain if res.polish else None,
+        "controller_cost": _controller_cost(res.controller, nominal),
     }
     emit(
         "tuned",
@@ -324,6 +325,17 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
         "summary": summary,
         "leaves": leaves,
     }
+
+
+def _controller_cost(controller, nominal: dict) -> dict:
+    """Operations per step and state size (:func:`~gencontrol_jax.codegen.controller_cost`),
+    or ``{"error": ...}`` for a structure the count does not cover."""
+    from ..codegen import controller_cost
+
+    try:
+        return controller_cost(controller, nominal).to_dict()
+    except Exception as e:  # an uncovered primitive, or anything the candidate does
+        return {"error": f"not counted{describe_error(e)}"}
 
 
 def verification_checks(job, problems: dict, controller, ev_nom, emit) -> list:
