@@ -48,7 +48,10 @@ def export_run_c(
         pool.close()
     if not data.get("ok"):
         raise ValueError(f"{run_dir}: C export of {best.class_name} failed: {data.get('reason')}")
-    code = CCode.from_dict(data["code"])
+    try:
+        code = CCode.from_dict(data["code"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{run_dir}: the worker's C export is malformed ({e})") from None
     if code.name != name or code.precision != precision:
         raise ValueError(f"{run_dir}: the worker returned C code for another name or precision")
     code.write(directory)

@@ -304,7 +304,7 @@ def _integer_pow(prog, x, y, dtype):
     return prog.emit("div", (np.ones((), dtype)[()], acc), dtype) if y < 0 else acc
 
 
-def _element(prog, eqn, items, in_dtypes, dtype):
+def _element(prog, eqn, items, dtype):
     name, p = eqn.primitive.name, eqn.params
     if name in _UNARY:
         return prog.emit(_UNARY[name], items, dtype)
@@ -355,7 +355,7 @@ def _elementwise(prog, eqn, vals):
             out[idx] = folded[idx]
     for idx in np.ndindex(shape):
         if out[idx] is None:
-            out[idx] = _element(prog, eqn, [a[idx] for a in ins], in_dtypes, dtype)
+            out[idx] = _element(prog, eqn, [a[idx] for a in ins], dtype)
     return [out]
 
 
