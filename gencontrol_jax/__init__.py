@@ -8,6 +8,9 @@ candidate. See README.md for the tour.
 from . import controllers as controllers
 from . import plants as plants
 from ._devices import use_host_devices as use_host_devices
+from .codegen import controller_cost as controller_cost
+from .codegen import export_c as export_c
+from .codegen import generate_c as generate_c
 from .controllers import TEMPLATES as TEMPLATES
 from .controllers import AbstractController as AbstractController
 from .controllers import Bound as Bound
