@@ -10,8 +10,8 @@ with the C step in place of the JAX one gives the same metrics.
 import ast
 import ctypes
 import json
-import re
 import os
+import re
 import shutil
 import subprocess
 from pathlib import Path
