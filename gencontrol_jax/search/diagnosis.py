@@ -362,7 +362,7 @@ def diagnose(
     if batch is not None and batch.member_costs.size > 1:
         i = int(np.argmax(batch.member_costs))
         if i != 0:
-            features += waveform_features(batch, i, f"worst batch member #{i}")
+            features += waveform_features(batch, i, f"batch member #{i} (highest J)")
     return Diagnosis(
         passed=verdict.passed,
         nominal_passed=bool(nominal.passed),

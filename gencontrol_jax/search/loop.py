@@ -196,7 +196,7 @@ def next_prompts(run_dir: Path | str) -> list[dict]:
     ctx = context_of(
         probs["nominal"], store.config["nominal"], probs["nominal"].objective, probs["batch"]
     )
-    policy = LLMPolicy("(inspection)", api_key="none")
+    policy = LLMPolicy("openai/inspection-only", api_key="none")  # builds text, never calls
     history = history_of(store)
     return [
         {"role": "system", "content": policy.system_prompt(ctx)},
