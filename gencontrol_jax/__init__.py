@@ -23,6 +23,8 @@ from .metrics import Metrics as Metrics
 from .metrics import MetricsConfig as MetricsConfig
 from .metrics import SegmentKind as SegmentKind
 from .metrics import metrics_from_trajectory as metrics_from_trajectory
+from .montecarlo import DrawVerification as DrawVerification
+from .montecarlo import verify_draws as verify_draws
 from .objective import Limit as Limit
 from .objective import Objective as Objective
 from .objective import Quantity as Quantity

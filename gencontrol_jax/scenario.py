@@ -293,10 +293,62 @@ def _scaled(plant: AbstractPlant, scenario: Scenario, factors: Mapping[str, floa
     return plant, scenario
 
 
-def _nominal_of(plant: AbstractPlant, scenario: Scenario, name: str) -> float:
+def nominal_of(plant: AbstractPlant, scenario: Scenario, name: str) -> float:
     if name in scenario.exogenous:
         return float(np.asarray(scenario.exogenous[name].values)[..., 0])
     return float(np.asarray(getattr(plant, name)))
+
+
+def factor_bounds(
+    plant: AbstractPlant, scenario: Scenario, ranges: Mapping[str, float | Sequence[float]]
+) -> dict[str, tuple[float, float]]:
+    """``{name: (low factor, high factor)}`` relative to the nominal value, from
+    :func:`uncertainty_batch`'s ``ranges`` (validated; errors name the entry)."""
+    bounds = {}  # name -> (low factor, high factor)
+    for n in ranges:
+        if n not in scenario.exogenous and not isinstance(getattr(plant, n, None), jax.Array):
+            raise ValueError(
+                f"uncertainty_batch: '{n}' is neither a parameter of {type(plant).__name__} "
+                f"nor an exogenous schedule {sorted(scenario.exogenous)}"
+            )
+        r = ranges[n]
+        if isinstance(r, int | float | np.floating) and not isinstance(r, bool):
+            if not 0 <= r < 1:
+                raise ValueError(
+                    f"uncertainty_batch: relative range of '{n}' must be in [0, 1), got {r}"
+                )
+            bounds[n] = (1.0 - float(r), 1.0 + float(r))
+            continue
+        try:
+            lo, hi = (float(v) for v in r)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"uncertainty_batch: range of '{n}' must be a relative half-range (0.2) or "
+                f"[low, high], got {r!r}"
+            ) from None
+        v0 = nominal_of(plant, scenario, n)
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise ValueError(f"uncertainty_batch: range of '{n}' needs low < high, got {r!r}")
+        if v0 == 0:
+            raise ValueError(
+                f"uncertainty_batch: '{n}' is 0 at nominal; give it an absolute range only "
+                "where the nominal value is nonzero"
+            )
+        bounds[n] = tuple(sorted((lo / v0, hi / v0)))
+    return bounds
+
+
+def members_of(plant: AbstractPlant, scenario: Scenario, factors: Sequence[Mapping[str, float]]):
+    """``(plant, scenario)`` pairs scaled by each factor set (checked; a steady-state start
+    resolved per member)."""
+    pairs = []
+    for f in factors:
+        p, s = _scaled(plant, scenario, f)
+        s.check(p)
+        if s.initial is InitialCondition.STEADY_STATE:
+            s = dataclasses.replace(s, initial_state=None).resolved(p)
+        pairs.append((p, s))
+    return pairs
 
 
 def uncertainty_batch(
@@ -328,38 +380,8 @@ def uncertainty_batch(
         plants, scenarios = uncertainty_batch(
             plant, scenario, {"inductance": 0.3, "capacitance": 0.3, "input_voltage": (40, 60)})
     """
-    names = list(ranges)
-    bounds = {}  # name -> (low factor, high factor)
-    for n in names:
-        if n not in scenario.exogenous and not isinstance(getattr(plant, n, None), jax.Array):
-            raise ValueError(
-                f"uncertainty_batch: '{n}' is neither a parameter of {type(plant).__name__} "
-                f"nor an exogenous schedule {sorted(scenario.exogenous)}"
-            )
-        r = ranges[n]
-        if isinstance(r, int | float | np.floating) and not isinstance(r, bool):
-            if not 0 <= r < 1:
-                raise ValueError(
-                    f"uncertainty_batch: relative range of '{n}' must be in [0, 1), got {r}"
-                )
-            bounds[n] = (1.0 - float(r), 1.0 + float(r))
-            continue
-        try:
-            lo, hi = (float(v) for v in r)
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"uncertainty_batch: range of '{n}' must be a relative half-range (0.2) or "
-                f"[low, high], got {r!r}"
-            ) from None
-        v0 = _nominal_of(plant, scenario, n)
-        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
-            raise ValueError(f"uncertainty_batch: range of '{n}' needs low < high, got {r!r}")
-        if v0 == 0:
-            raise ValueError(
-                f"uncertainty_batch: '{n}' is 0 at nominal; give it an absolute range only "
-                "where the nominal value is nonzero"
-            )
-        bounds[n] = tuple(sorted((lo / v0, hi / v0)))
+    bounds = factor_bounds(plant, scenario, ranges)
+    names = list(bounds)
     if mode == "corners":
         combos = list(itertools.product(*[(0, 1)] * len(names)))
         factors = [{n: bounds[n][c] for n, c in zip(names, combo)} for combo in combos]
@@ -377,13 +399,7 @@ def uncertainty_batch(
         )
     if include_nominal:
         factors = [dict.fromkeys(names, 1.0), *factors]
-    pairs = []
-    for f in factors:
-        p, s = _scaled(plant, scenario, f)
-        s.check(p)
-        if s.initial is InitialCondition.STEADY_STATE:
-            s = dataclasses.replace(s, initial_state=None).resolved(p)
-        pairs.append((p, s))
+    pairs = members_of(plant, scenario, factors)
     return stack([p for p, _ in pairs]), stack([s for _, s in pairs])
 
 
