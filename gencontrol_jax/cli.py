@@ -20,23 +20,12 @@ def _policy(args, llm: dict):
     model = args.llm or llm.get("model")
     if not model:
         return RulePolicy()
+    from .config import _llm_keys
     from .search.llm import LLMPolicy
 
     cache = Path(args.out or args.resume or ".") / "llm_cache"
-    opts = {
-        k: v
-        for k, v in llm.items()
-        if k
-        in (
-            "api_base",
-            "n_candidates",
-            "temperature",
-            "timeout",
-            "max_retries",
-            "backoff",
-            "max_history",
-        )
-    }
+    keys = set(_llm_keys()) - {"model"}  # the policy's own arguments, never a hand-kept list
+    opts = {k: v for k, v in llm.items() if k in keys}
     if args.api_base:
         opts["api_base"] = args.api_base
     if args.candidates:

@@ -116,7 +116,7 @@ def test_design_loop_with_llm_replies(server, tmp_path):
     # the prompts carry the case: equations, initial state, per-term J, waveform features;
     # the repair prompts the current best and the history, not only the failure
     system = server.requests[0]["body"]["messages"][0]["content"]
-    assert "L di_L/dt = v_in - i_L (r_L + d r_on) - d2 (v_D + v_out)" in system
+    assert "L di_L/dt = v_in - i_L (r_L + d r_on) - d2 (v_D + R (v_C + r_C i_L)" in system
     assert "Initial state: i_L = 0 A, v_C = 50 V" in system
     assert "J by term" in users[0] and "Waveform features:" in users[0]
     assert "nominal, startup at t = 0 s: overshoot" in users[0]
@@ -204,7 +204,8 @@ def test_the_prompt_carries_the_physics_the_batch_and_the_checkers_rules():
     )
     ctx = context_of(Problem.build(plant, sc), gc.nominal_values(plant, sc), gc.Objective(), batch)
     text = LLMPolicy("openai/x", api_key="test").system_prompt(ctx)
-    assert "C dv_C/dt = i_D - v_out / R" in text and "v_out (V): output voltage" in text
+    assert "C dv_C/dt = i_D - (v_C + r_C i_D) / (R + r_C)" in text
+    assert "v_out (V): output voltage" in text
     assert "inductance 0.0007 .. 0.0013 (nominal 0.001)" in text
     assert "input_voltage 40 .. 60 (nominal 50)" in text
     assert "9 members (member 0 the nominal plant)" in text
@@ -235,3 +236,71 @@ def test_a_gain_at_its_bound_asks_to_widen_it_not_that_retuning_cannot_help(cont
     )
     repair = policy.user_prompt(History([attempt(()), bad]), context)
     assert "Failing line 1: `import os`" in repair and "#1 Evil: rejected" in repair
+
+
+def test_the_pool_repairs_then_grows_several_branches_and_explores_when_stale(context):
+    """A round's requests: a repair of each rejected candidate of the last round, a new
+    structure once the best is stale, then modifications of the pool's branches (the
+    best of each distinct structure) in turn."""
+    from gencontrol_jax.search.diagnosis import Diagnosis
+    from gencontrol_jax.search.history import Attempt, Candidate
+
+    def tuned(i, rnd, name, cost, parent=None):
+        d = Diagnosis(passed=True, nominal_passed=True, cost=cost, specs={})
+        cand = Candidate(f"class {name}(AbstractController):\n    pass\n", "", "llm", parent)
+        return Attempt(i, rnd, cand, name, True, cost=cost, gains={}, diagnosis=d)
+
+    rejected = Attempt(4, 3, Candidate("", "x", "llm", 2), failure="reply: no code")
+    attempts = [
+        tuned(0, 0, "SMC", 10.0),
+        tuned(1, 1, "SMCBoundaryLayer", 2.0, 0),
+        tuned(2, 2, "AdaptiveSMC", 1.0, 1),
+        tuned(3, 3, "SMCBoundaryLayer", 1.5, 1),
+        rejected,
+    ]
+    history = History(attempts)
+    assert [a.class_name for a in history.pool(3)] == ["AdaptiveSMC", "SMCBoundaryLayer", "SMC"]
+    assert history.stale_rounds() == 1
+    policy = LLMPolicy("openai/x", api_key="test", n_candidates=4, explore_after=2)
+    plan = policy.plan(history)
+    assert [(k, t.id if t else None) for k, t in plan] == [
+        ("repair", 4),
+        ("modify", 2),
+        ("modify", 3),
+        ("modify", 0),
+    ]
+    # two rounds without a better design: one request asks for a new structure
+    history.attempts.append(tuned(5, 4, "SuperTwisting", 3.0, 2))
+    assert history.stale_rounds() == 2
+    kinds = [k for k, _ in policy.plan(history)]
+    assert kinds == ["propose", "modify", "modify", "modify"]
+    fresh = policy.user_prompt(history, context, fresh=True)
+    assert "have stalled" in fresh and "#2 AdaptiveSMC: J = 1" in fresh
+    branch = policy.user_prompt(history, context, parent=attempts[3])
+    assert "structure `SMCBoundaryLayer`, J = 1.5" in branch
+
+
+def test_a_round_of_parallel_proposals_grows_a_tree(server, tmp_path):
+    """Two candidates per round through the loopback server: both are tuned, each
+    records the branch it modifies, and the second round repairs the broken one."""
+    server.queue += ["good", "no_code", "fails_to_trace", "good"]
+    plant, scenario = gc.paper_case()
+    policy = LLMPolicy(
+        "openai/fake-model",
+        api_base=server.url,
+        api_key="test",
+        cache_dir=tmp_path / "cache",
+        n_candidates=2,
+    )
+    settings = DesignSettings(
+        population=8, generations=3, max_attempts=5, extra_rounds=5, verify=False
+    )
+    res = design(plant, scenario, run_dir=tmp_path / "run", policy=policy, settings=settings)
+    attempts = res.history.attempts
+    assert [a.round for a in attempts] == [0, 1, 1, 2, 2]
+    assert [a.candidate.move for a in attempts[1:]] == ["modify", "modify", "repair", "modify"]
+    assert attempts[1].candidate.parent == 0 and attempts[2].candidate.parent == 0
+    assert attempts[3].candidate.parent == 0  # the repair keeps the broken one's branch
+    users = [r["body"]["messages"][1]["content"] for r in server.requests]
+    assert "Your previous reply was rejected" in users[2]
+    assert res.history.best.class_name == "AdaptiveSMC"

@@ -79,3 +79,16 @@ class History:
 
     def tried_classes(self) -> set[str]:
         return {a.class_name for a in self.attempts if a.class_name}
+
+    def pool(self, size: int = 3) -> list[Attempt]:
+        """The best attempt of each of the ``size`` best distinct structures (by class
+        name), best first: the branches a policy may grow."""
+        out: dict[str, Attempt] = {}
+        for a in sorted(self.successful, key=rank):
+            out.setdefault(a.class_name, a)
+        return list(out.values())[:size]
+
+    def stale_rounds(self) -> int:
+        """Rounds since the best design was found (0 in the round that found it)."""
+        best, last = self.best, self.last
+        return 0 if best is None or last is None else last.round - best.round

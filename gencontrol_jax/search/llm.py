@@ -22,7 +22,7 @@ from string import Template
 from ..controllers import template_source
 from .capabilities import rules_text
 from .diagnosis import Finding
-from .history import Candidate, History
+from .history import Attempt, Candidate, History
 from .policies import AbstractPolicy, DesignContext
 
 
@@ -158,6 +158,8 @@ class LLMPolicy(AbstractPolicy):
         cache_dir: Path | str | None = None,
         mock_response=None,
         max_history: int = 8,
+        pool_size: int = 3,
+        explore_after: int = 2,
         on_call=None,
     ):
         if not model or ("/" not in model and not model.startswith(("gpt", "claude"))):
@@ -167,6 +169,9 @@ class LLMPolicy(AbstractPolicy):
             )
         if n_candidates < 1 or max_retries < 0 or timeout <= 0:
             raise ValueError("LLMPolicy: n_candidates >= 1, max_retries >= 0, timeout > 0")
+        if pool_size < 1 or explore_after < 1:
+            raise ValueError("LLMPolicy: pool_size >= 1 and explore_after >= 1")
+        self.pool_size, self.explore_after = pool_size, explore_after
         self.model, self.api_base, self.api_key = model, api_base, api_key
         self.n_candidates, self.temperature, self.timeout = n_candidates, temperature, timeout
         self.max_retries, self.backoff = max_retries, backoff
@@ -187,6 +192,8 @@ class LLMPolicy(AbstractPolicy):
             "max_retries": self.max_retries,
             "backoff": self.backoff,
             "max_history": self.max_history,
+            "pool_size": self.pool_size,
+            "explore_after": self.explore_after,
         }
 
     # -- prompts -------------------------------------------------------------------
@@ -221,8 +228,21 @@ class LLMPolicy(AbstractPolicy):
         ]
         return "\n".join(rows) or "- (none yet)"
 
-    def user_prompt(self, history: History, ctx: DesignContext) -> str:
-        last = history.last
+    def user_prompt(
+        self,
+        history: History,
+        ctx: DesignContext,
+        *,
+        parent: Attempt | None = None,
+        repair: Attempt | None = None,
+        fresh: bool = False,
+    ) -> str:
+        """The user message: a repair of ``repair`` (default: the last attempt if it was
+        rejected), a new structure (``fresh``, or nothing tuned yet), or a modification of
+        ``parent`` (default: the best attempt)."""
+        last = repair
+        if last is None and parent is None and not fresh:
+            last = history.last
         best = history.best
         if last is not None and not last.ok:
             source = last.candidate.source.strip()
@@ -243,11 +263,17 @@ class LLMPolicy(AbstractPolicy):
                 best=context,
                 history=self._history_rows(history),
             )
-        if best is None:
+        if best is None or fresh:
             n = ctx.nominal
             library = "\n".join(
                 f"- {name}: {_first_line(template_source(name))}" for name in ctx.templates
             )
+            tried = ""
+            if best is not None:
+                tried = (
+                    "The structures tried so far have stalled (best first); propose a "
+                    "structure different from all of them:\n" + self._history_rows(history)
+                )
             return prompt(
                 "propose",
                 device=ctx.plant_class,
@@ -259,7 +285,9 @@ class LLMPolicy(AbstractPolicy):
                     if k not in ("reference", "control_period")
                 ),
                 operating=f"reference = {n.get('reference', 0):g}",
+                tried=tried,
             )
+        best = parent or best
         d = best.diagnosis
         guidance = "\n\n".join(
             dict.fromkeys(
@@ -283,20 +311,45 @@ class LLMPolicy(AbstractPolicy):
         )
 
     # -- calls ---------------------------------------------------------------------
-    def propose(self, history: History, context: DesignContext) -> list[Candidate]:
-        messages = [
-            {"role": "system", "content": self.system_prompt(context)},
-            {"role": "user", "content": self.user_prompt(history, context)},
-        ]
-        parent = history.best.id if history.best else None
+    def plan(self, history: History) -> list[tuple[str, Attempt | None]]:
+        """What each of this round's ``n_candidates`` requests asks for: first a repair of
+        each candidate the last round had rejected, then, once the best has not improved
+        for ``explore_after`` rounds, one new structure, and the rest modifications of the
+        pool's branches in turn (the best of each of the ``pool_size`` best structures)."""
+        n = self.n_candidates
         last = history.last
-        if last is not None and not last.ok:
-            parent = last.candidate.parent
+        last_round = [a for a in history.attempts if last is not None and a.round == last.round]
+        plans: list[tuple[str, Attempt | None]] = [("repair", a) for a in last_round if not a.ok][
+            :n
+        ]
+        pool = history.pool(self.pool_size)
+        if not pool:
+            return plans + [("propose", None)] * (n - len(plans))
+        if len(plans) < n and history.stale_rounds() >= self.explore_after:
+            plans.append(("propose", None))
+        i = 0
+        while len(plans) < n:
+            plans.append(("modify", pool[i % len(pool)]))
+            i += 1
+        return plans
+
+    def propose(self, history: History, context: DesignContext) -> list[Candidate]:
+        system = {"role": "system", "content": self.system_prompt(context)}
         out = []
-        for i in range(self.n_candidates):
-            reply = self.complete(messages, index=i)
+        for i, (kind, target) in enumerate(self.plan(history)):
+            if kind == "repair":
+                text = self.user_prompt(history, context, repair=target)
+                parent = target.candidate.parent
+            elif kind == "propose":
+                text = self.user_prompt(history, context, fresh=True)
+                parent = None
+            else:
+                text = self.user_prompt(history, context, parent=target)
+                parent = target.id
+            reply = self.complete([system, {"role": "user", "content": text}], index=i)
             code = extract_code(reply["text"])
             rationale = _explanation(reply["text"]) or "(no explanation)"
+            move = {"repair": "repair", "propose": "new structure"}.get(kind, "modify")
             if code is None:
                 out.append(
                     Candidate(
@@ -304,12 +357,12 @@ class LLMPolicy(AbstractPolicy):
                         rationale,
                         self.name,
                         parent,
-                        "llm",
+                        move,
                         reply_error="the reply contained no Python code block defining a class",
                     )
                 )
             else:
-                out.append(Candidate(code, rationale, self.name, parent, "llm"))
+                out.append(Candidate(code, rationale, self.name, parent, move))
         return out
 
     def complete(self, messages: list[dict], *, index: int = 0) -> dict:
