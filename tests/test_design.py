@@ -146,3 +146,30 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, paper):
     assert resumed.best.cost == pytest.approx(fresh.best.cost, rel=1e-6)
     assert resumed.best.gains == pytest.approx(fresh.best.gains, rel=1e-6)
     assert resumed.stop_reason == fresh.stop_reason
+
+
+def test_rule_policy_grows_the_next_branch_when_the_best_has_no_move_left(paper_run):
+    """The rule policy works on the same pool as the LLM policy: once every move from
+    the best structure has been tried, it moves from the next-best structure."""
+    from gencontrol_jax.search import History, RulePolicy
+    from gencontrol_jax.search.history import Attempt, Candidate
+    from gencontrol_jax.search.loop import context_of
+    from gencontrol_jax.tuning import Problem
+
+    plant, scenario = gc.paper_case()
+    ctx = context_of(Problem.build(plant, scenario), gc.nominal_values(plant, scenario),
+                     gc.Objective())  # fmt: skip
+    history = History(list(paper_run.history.attempts))
+    policy = RulePolicy()
+    best = history.best
+    first = policy.propose(history, ctx)
+    assert first and first[0].parent == best.id
+    # every move from the best tried (as rejected attempts): the next branch is grown
+    n = len(history.attempts)
+    for i, (_, source, _) in enumerate(policy._moves(best, ctx)):
+        cand = Candidate(source, "tried", "rules", best.id)
+        history.attempts.append(Attempt(n + i, 99, cand, failure="tried"))
+    nxt = policy.propose(history, ctx)
+    others = {a.id for a in history.pool(3)[1:]}
+    assert nxt and nxt[0].parent in others
+    assert RulePolicy(pool_size=1).propose(history, ctx) == []

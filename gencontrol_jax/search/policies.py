@@ -126,7 +126,9 @@ def _current_loop_why(kind: type[AbstractPlant]) -> str:
 class RulePolicy(AbstractPolicy):
     """Offline structural search driven by the diagnosis (no network, deterministic).
 
-    From the current best attempt it picks the first applicable move not tried yet:
+    From the current best attempt it picks the first applicable move not tried yet (and
+    when the best has none left, from the best of the next-best structures, up to
+    ``pool_size`` branches):
 
     1. ``unstable`` -> cascaded PI (inner current loop: the voltage path of a boost is
        non-minimum phase);
@@ -142,18 +144,28 @@ class RulePolicy(AbstractPolicy):
 
     name = "rules"
 
+    def __init__(self, pool_size: int = 3):
+        if pool_size < 1:
+            raise ValueError("RulePolicy: pool_size >= 1")
+        self.pool_size = pool_size
+
     def propose(self, history: History, context: DesignContext) -> list[Candidate]:
-        best = history.best
-        if best is None:
+        if history.best is None:
             return self._fallback(history, context)
         tried = history.tried_sources()
-        for move, source, why in self._moves(best, context):
-            if source not in tried:
-                return [
-                    Candidate(
-                        source=source, rationale=why, origin="rules", parent=best.id, move=move
-                    )
-                ]
+        # the best branch first; when it has no untried move, the next-best structures
+        for branch in history.pool(self.pool_size):
+            for move, source, why in self._moves(branch, context):
+                if source not in tried:
+                    return [
+                        Candidate(
+                            source=source,
+                            rationale=why,
+                            origin="rules",
+                            parent=branch.id,
+                            move=move,
+                        )
+                    ]
         return []
 
     def _fallback(self, history: History, context: DesignContext) -> list[Candidate]:
