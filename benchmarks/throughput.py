@@ -9,11 +9,23 @@ Measures, in one run on this machine:
 - a per-particle numpy RK4 loop and a per-particle ``scipy.integrate.solve_ivp``
   loop of the same closed loop (``benchmarks/baselines.py``);
 - the achieved arithmetic rate against the CPU's fp32 peak (XLA's own flop count
-  of one control period, times periods and particles, over the run time).
+  of one control period, times periods and particles, over the run time);
+- the design shapes (``--design-shapes``, particles x uncertainty-batch members: the
+  tuner at the design loop's shape evaluates 32 particles x the paper's 9 members,
+  L and C +-30 %, V_in 40-60 V corners and the nominal case), each beside a numba
+  ``prange`` loop of the same closed loop over the same lanes and gains
+  (``benchmarks/numba_baseline.py``, float32 and float64; skipped without numba, the
+  optional ``bench`` extra) with the ratio JAX / numba;
+- compile time per structure at the design shape for a few templates
+  (``--compile-templates``: the first call minus the steady-state call);
+- with ``--loop-overhead``: the time of one control period on one device for a scan
+  with a trivial body against the full body at the same lane count, the fixed cost of
+  XLA's CPU while loop per iteration.
 
-Prints a table and writes ``benchmarks/results/throughput.json``.
+Prints tables and writes ``benchmarks/results/throughput.json``.
 
     python benchmarks/throughput.py [--sizes 16 64 256 1024 4096] [--repeats 3]
+        [--design-shapes 32x1 32x9 1024x1] [--no-numba] [--loop-overhead]
 """
 
 import argparse
@@ -38,7 +50,14 @@ from gencontrol_jax.tuning.pso import device_mesh
 sys.path.insert(0, str(Path(__file__).parent))
 from baselines import numpy_loop, paper_case_inputs, scipy_loop
 
+try:
+    import numba_baseline
+except ImportError:  # numba is the optional 'bench' extra
+    numba_baseline = None
+
 RESULTS = Path(__file__).parent / "results"
+#: the paper's uncertainty batch (gencontrol_jax/configs/paper_case.toml): 2^3 corners + nominal
+PAPER_BATCH = {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2}
 
 
 def best_time(fn, repeats):
@@ -50,23 +69,128 @@ def best_time(fn, repeats):
     return min(times)
 
 
-def jax_throughput(problem, template, sizes, repeats, mesh):
+def swarm(template, n, mesh):
+    """``n`` particles (padded to the device count) in the unit cube, seeded by ``n``."""
     space = ParameterSpace.of(template)
+    n_pad = int(np.ceil(n / mesh.size) * mesh.size)
+    return space, jax.random.uniform(jax.random.key(n), (n_pad, space.dim))
+
+
+def jax_throughput(problem, template, sizes, repeats, mesh):
+    """The swarm cost of ``n`` particles x every member of ``problem``, per size."""
     f = eqx.filter_jit(lambda z, sp, c, pr: swarm_cost(z, sp, c, pr, mesh))
     rows = []
     for n in sizes:
-        n_pad = int(np.ceil(n / mesh.size) * mesh.size)
-        z = jax.random.uniform(jax.random.key(n), (n_pad, space.dim))
+        space, z = swarm(template, n, mesh)
         t = time.perf_counter()
         jax.block_until_ready(f(z, space, template, problem))
         first = time.perf_counter() - t
-        run = best_time(lambda z=z: f(z, space, template, problem), repeats)
+        run = best_time(lambda z=z, sp=space: f(z, sp, template, problem), repeats)
+        n_pad, members = z.shape[0], problem.batch_size
         rows.append(
             {
                 "particles": n_pad,
+                "members": members,
+                "lanes": n_pad * members,
                 "compile_s": max(first - run, 0.0),
                 "run_s": run,
-                "sims_per_s": n_pad / run,
+                "sims_per_s": n_pad * members / run,
+            }
+        )
+    return rows
+
+
+def numba_throughput(problem, template, n, mesh, repeats):
+    """sims/s of the numba loop on the lanes (and gains) ``jax_throughput`` runs for ``n``,
+    float32 and float64 (the first call, numba's compile, is not timed)."""
+    space, z = swarm(template, n, mesh)
+    args = numba_baseline.lane_inputs(problem, jax.vmap(lambda z: space.decode(z, template))(z))
+    lanes = args[0].shape[0]
+    rates = {}
+    for name, dtype in (("float32", np.float32), ("float64", np.float64)):
+        numba_baseline.closed_loop(*args, dtype=dtype)
+        run = best_time(lambda dtype=dtype: numba_baseline.closed_loop(*args, dtype=dtype), repeats)
+        rates[name] = lanes / run
+    return rates
+
+
+def parse_shape(text):
+    """``"32x9"`` -> ``(32, 9)`` (particles, uncertainty-batch members: 1 or 9)."""
+    try:
+        particles, members = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"a design shape is PARTICLESxMEMBERS, got {text!r}"
+        ) from None
+    if members not in (1, 9):
+        raise argparse.ArgumentTypeError(
+            f"members must be 1 (nominal) or 9 (the paper's batch), got {members}"
+        )
+    return particles, members
+
+
+def design_shapes(plant, scenario, template, shapes, repeats, mesh, numba):
+    """JAX and (with ``numba``) numba sims/s at each (particles, members) shape."""
+    problems = {
+        1: Problem.build(plant, scenario),
+        9: Problem.build(*gc.uncertainty_batch(plant, scenario, PAPER_BATCH)),
+    }
+    rows = []
+    for particles, members in shapes:
+        (row,) = jax_throughput(problems[members], template, [particles], repeats, mesh)
+        if numba:
+            rates = numba_throughput(problems[members], template, particles, mesh, repeats)
+            row["numba_float32_sims_per_s"] = rates["float32"]
+            row["numba_float64_sims_per_s"] = rates["float64"]
+            row["jax_over_numba_float32"] = row["sims_per_s"] / rates["float32"]
+            row["jax_over_numba_float64"] = row["sims_per_s"] / rates["float64"]
+        rows.append(row)
+    return rows
+
+
+def compile_times(plant, scenario, nominal, names, shape, repeats, mesh):
+    """Compile time (first call minus steady state) and sims/s per template at ``shape``."""
+    particles, members = shape
+    problem = Problem.build(
+        *(gc.uncertainty_batch(plant, scenario, PAPER_BATCH) if members == 9 else (plant, scenario))
+    )
+    rows = []
+    for name in names:
+        template = gc.get_template(name).default(nominal)
+        (row,) = jax_throughput(problem, template, [particles], repeats, mesh)
+        rows.append({"template": name, **row})
+    return rows
+
+
+def loop_overhead(problem, template, lane_counts, repeats, n_periods):
+    """Seconds per control period on one device: a scan with a trivial body (two state
+    components per lane, one multiply-add each) against the full swarm cost."""
+    f_full = eqx.filter_jit(lambda z, sp, c, pr: swarm_cost(z, sp, c, pr, None))
+
+    @jax.jit
+    def trivial(x):
+        def body(carry, _):
+            a, b = carry
+            return (a * 0.999 + 1e-3 * b, b * 0.999 + 1e-3 * a), None
+
+        return jax.lax.scan(body, (x, 2.0 * x), None, length=n_periods)[0]
+
+    rows = []
+    for n in lane_counts:
+        particles = n // problem.batch_size
+        space = ParameterSpace.of(template)
+        z = jax.random.uniform(jax.random.key(n), (particles, space.dim))
+        x = jnp.ones((particles * problem.batch_size,))
+        jax.block_until_ready(trivial(x))
+        jax.block_until_ready(f_full(z, space, template, problem))
+        t_trivial = best_time(lambda x=x: trivial(x), repeats)
+        t_full = best_time(lambda z=z, sp=space: f_full(z, sp, template, problem), repeats)
+        rows.append(
+            {
+                "lanes": particles * problem.batch_size,
+                "trivial_us_per_period": 1e6 * t_trivial / n_periods,
+                "full_us_per_period": 1e6 * t_full / n_periods,
+                "trivial_fraction": t_trivial / t_full,
             }
         )
     return rows
@@ -115,6 +239,30 @@ def main(argv=None):
     ap.add_argument("--switched-sizes", type=int, nargs="+", default=[64, 1024])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--numpy-sims", type=int, default=2)
+    ap.add_argument(
+        "--design-shapes",
+        type=parse_shape,
+        nargs="*",
+        default=[(32, 1), (32, 9), (1024, 1)],
+        help="PARTICLESxMEMBERS shapes (members 1 or 9) timed with JAX and numba",
+    )
+    ap.add_argument("--no-numba", action="store_true", help="skip the numba baseline")
+    ap.add_argument(
+        "--compile-templates",
+        nargs="*",
+        default=["smc", "adaptive_smc", "cascaded_pi"],
+        help="templates whose compile time is measured at --compile-shape",
+    )
+    ap.add_argument("--compile-shape", type=parse_shape, default=(32, 9))
+    ap.add_argument(
+        "--loop-overhead",
+        type=int,
+        nargs="*",
+        default=None,
+        metavar="LANES",
+        help="time a trivial scan body against the full one at these lane counts "
+        "(multiples of 9, the paper batch; e.g. 36 288)",
+    )
     ap.add_argument("--out", type=Path, default=RESULTS / "throughput.json")
     args = ap.parse_args(argv)
 
@@ -151,6 +299,20 @@ def main(argv=None):
     scipy_loop(p, g, sched, n, dt, x0)
     scipy_rate = 1.0 / (time.perf_counter() - t)
 
+    use_numba = numba_baseline is not None and not args.no_numba
+    if numba_baseline is None and not args.no_numba:
+        print("numba is not installed (pip install .[bench]): no numba rows")
+    design = design_shapes(
+        plant, scenario, template, args.design_shapes, args.repeats, mesh, use_numba
+    )
+    compiles = compile_times(
+        plant, scenario, nominal, args.compile_templates, args.compile_shape, args.repeats, mesh
+    )
+    overhead = []
+    if args.loop_overhead:
+        batch = Problem.build(*gc.uncertainty_batch(plant, scenario, PAPER_BATCH))
+        overhead = loop_overhead(batch, template, args.loop_overhead, args.repeats, n)
+
     flops = flops_per_period(plant, template, scenario)
     peak, mhz = cpu_peak_gflops()
 
@@ -171,6 +333,45 @@ def main(argv=None):
             )
     print(f"{'numpy':9s} {1:9d} {'':>10s} {1 / numpy_rate:8.3f} {numpy_rate:10.2f}")
     print(f"{'scipy':9s} {1:9d} {'':>10s} {1 / scipy_rate:8.3f} {scipy_rate:10.2f}")
+    if design:
+        dtype = np.dtype(jnp.result_type(float)).name
+        print(
+            f"\ndesign shape (particles x batch members), JAX {dtype} swarm cost beside "
+            "numba prange over the same lanes and gains"
+        )
+        print(
+            f"{'shape':>8s} {'lanes':>6s} {'JAX sims/s':>11s} {'numba f32':>10s} "
+            f"{'JAX/numba':>10s} {'numba f64':>10s} {'JAX/numba':>10s} {'compile s':>10s}"
+        )
+        for r in design:
+            shape = f"{r['particles']}x{r['members']}"
+            numba_cols = (
+                f"{r['numba_float32_sims_per_s']:10.0f} {r['jax_over_numba_float32']:9.2f}x "
+                f"{r['numba_float64_sims_per_s']:10.0f} {r['jax_over_numba_float64']:9.2f}x"
+                if "numba_float32_sims_per_s" in r
+                else f"{'-':>10s} {'-':>10s} {'-':>10s} {'-':>10s}"
+            )
+            print(
+                f"{shape:>8s} {r['lanes']:6d} {r['sims_per_s']:11.0f} {numba_cols} "
+                f"{r['compile_s']:10.2f}"
+            )
+    if compiles:
+        particles, members = args.compile_shape
+        print(f"\ncompile time per structure at {particles}x{members} (first call - steady state)")
+        print(f"{'template':>14s} {'compile s':>10s} {'run s':>8s} {'sims/s':>9s}")
+        for r in compiles:
+            print(
+                f"{r['template']:>14s} {r['compile_s']:10.2f} {r['run_s']:8.3f} "
+                f"{r['sims_per_s']:9.0f}"
+            )
+    if overhead:
+        print("\none control period on one device: trivial scan body vs the full swarm cost")
+        print(f"{'lanes':>6s} {'trivial us':>11s} {'full us':>9s} {'trivial/full':>13s}")
+        for r in overhead:
+            print(
+                f"{r['lanes']:6d} {r['trivial_us_per_period']:11.2f} "
+                f"{r['full_us_per_period']:9.2f} {r['trivial_fraction']:13.2f}"
+            )
     best = max(r.get("gflops", 0.0) for r in averaged)
     if peak:
         print(
@@ -197,6 +398,12 @@ def main(argv=None):
         "numpy_sims_per_s": numpy_rate,
         "scipy_sims_per_s": scipy_rate,
         "flops_per_particle_period": flops,
+        "design_shapes": design,
+        "compile_per_structure": {
+            "shape": list(args.compile_shape),
+            "rows": compiles,
+        },
+        "loop_overhead": overhead,
     }
     args.out.write_text(json.dumps(report, indent=2))
     print(f"wrote {args.out}")
