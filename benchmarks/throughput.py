@@ -32,6 +32,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import sys
 import time
 from pathlib import Path
@@ -162,6 +163,35 @@ def compile_times(plant, scenario, nominal, names, shape, repeats, mesh):
     return rows
 
 
+def while_body_ops(hlo_text):
+    """Op kinds of the largest ``while`` body in optimised HLO text (the scan over control
+    periods): each fusion, copy or other non-trivial op is one kernel launch per period."""
+    comps, cur = {}, None
+    for line in hlo_text.splitlines():
+        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if head:
+            cur = comps.setdefault(head.group(1), [])
+        elif line.strip() == "}":
+            cur = None
+        elif cur is not None:
+            cur.append(line)
+    bodies = [
+        re.search(r"body=%?([\w.\-]+)", line).group(1)
+        for lines in comps.values()
+        for line in lines
+        if " while(" in line
+    ]
+    if not bodies:
+        return {}
+    body = max(bodies, key=lambda b: len(comps.get(b, ())))
+    kinds = {}
+    for line in comps.get(body, ()):
+        op = re.search(r"\s=\s\S+\s([\w\-]+)\(", line)
+        if op:
+            kinds[op.group(1)] = kinds.get(op.group(1), 0) + 1
+    return kinds
+
+
 def loop_overhead(problem, template, lane_counts, repeats, n_periods):
     """Seconds per control period on one device: a scan with a trivial body (two state
     components per lane, one multiply-add each) against the full swarm cost."""
@@ -185,9 +215,14 @@ def loop_overhead(problem, template, lane_counts, repeats, n_periods):
         jax.block_until_ready(f_full(z, space, template, problem))
         t_trivial = best_time(lambda x=x: trivial(x), repeats)
         t_full = best_time(lambda z=z, sp=space: f_full(z, sp, template, problem), repeats)
+        compiled = f_full.lower(z, space, template, problem).compile().compiled
+        ops = while_body_ops(compiled.as_text())
+        trivial_ops = ("get-tuple-element", "tuple", "constant", "parameter", "bitcast")
         rows.append(
             {
                 "lanes": particles * problem.batch_size,
+                "body_ops": ops,
+                "body_kernels": sum(v for k, v in ops.items() if k not in trivial_ops),
                 "trivial_us_per_period": 1e6 * t_trivial / n_periods,
                 "full_us_per_period": 1e6 * t_full / n_periods,
                 "trivial_fraction": t_trivial / t_full,
@@ -366,11 +401,15 @@ def main(argv=None):
             )
     if overhead:
         print("\none control period on one device: trivial scan body vs the full swarm cost")
-        print(f"{'lanes':>6s} {'trivial us':>11s} {'full us':>9s} {'trivial/full':>13s}")
+        print(
+            f"{'lanes':>6s} {'trivial us':>11s} {'full us':>9s} {'trivial/full':>13s} "
+            f"{'kernels/period':>15s}"
+        )
         for r in overhead:
             print(
                 f"{r['lanes']:6d} {r['trivial_us_per_period']:11.2f} "
-                f"{r['full_us_per_period']:9.2f} {r['trivial_fraction']:13.2f}"
+                f"{r['full_us_per_period']:9.2f} {r['trivial_fraction']:13.2f} "
+                f"{r['body_kernels']:15d}"
             )
     best = max(r.get("gflops", 0.0) for r in averaged)
     if peak:
