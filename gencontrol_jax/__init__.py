@@ -13,6 +13,8 @@ from .controllers import AbstractController as AbstractController
 from .controllers import Bound as Bound
 from .controllers import get_template as get_template
 from .controllers import template_source as template_source
+from .implementation import Implementation as Implementation
+from .implementation import Sensor as Sensor
 from .integrators import RK4 as RK4
 from .integrators import Diffrax as Diffrax
 from .metrics import Band as Band

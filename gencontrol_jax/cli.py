@@ -102,6 +102,7 @@ def cmd_design(args) -> int:
                 settings=settings,
                 progress=printer,
                 extra_config={"config": cfg.raw},
+                implementation=cfg.implementation,
             )
         finally:
             printer.close()
@@ -166,7 +167,9 @@ def cmd_simulate(args) -> int:
         gains = path.with_name("gains.eqx")
         if gains.exists():
             ctrl = eqx.tree_deserialise_leaves(gains, ctrl)
-    res = simulate(cfg.plant, ctrl, cfg.scenario, record=True)
+    res = simulate(cfg.plant, ctrl, cfg.scenario, record=True, implementation=cfg.implementation)
+    if cfg.implementation is not None:
+        print(f"as implemented: {cfg.implementation.describe()}")
     spec = cfg.objective.spec.check(res.metrics)
     for name, v in res.metrics.summary().items():
         print(f"{name:20s} {v}")

@@ -1,12 +1,15 @@
 """TOML design configs: parse, validate (naming the key and the allowed range), build.
 
 A config has the tables ``[plant]``, ``[scenario]``, ``[uncertainty]``, ``[spec]``,
-``[weights]``, ``[objective]``, ``[design]`` and ``[llm]``; every key has a default
+``[weights]``, ``[objective]``, ``[design]``, ``[llm]`` and the optional
+``[implementation]`` (ADC, sensor noise and filter, PWM resolution: the design is tuned
+and judged with them on, see :func:`implementation_table`); every key has a default
 (the paper case, ``gencontrol_jax/configs/paper_case.toml``). Unknown tables or keys,
 wrong types and out-of-range values raise :class:`ConfigError` with one line such as
 ``plant.capacitance must be > 0 F, got -0.0011``.
 """
 
+import math
 import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -72,7 +75,19 @@ def _llm_keys() -> dict:
     return {"model": str, **kinds}
 
 
-TABLES = {"plant", "scenario", "uncertainty", "spec", "weights", "objective", "design", "llm"}
+TABLES = {
+    "plant",
+    "scenario",
+    "uncertainty",
+    "spec",
+    "weights",
+    "objective",
+    "design",
+    "llm",
+    "implementation",
+}
+IMPLEMENTATION_KEYS = {"pwm_bits", "seed", "sensors"}
+SENSOR_KEYS = {"bits", "full_scale", "noise_rms", "filter_tau"}
 
 
 @dataclass(frozen=True)
@@ -84,6 +99,7 @@ class DesignConfig:
     design: dict
     llm: dict
     raw: dict
+    implementation: object = None  # an Implementation, or None: the ideal loop
 
 
 def load_config(path: Path | str | None = None) -> DesignConfig:
@@ -245,7 +261,125 @@ def build_config(raw: dict) -> DesignConfig:
         if k not in llm_keys:
             raise ConfigError(f"unknown key llm.{k}; allowed: {sorted(llm_keys)}")
         _check_type(f"llm.{k}", v, llm_keys[k])
-    return DesignConfig(plant, scenario, batch, objective, design, llm, raw)
+    implementation = None
+    if "implementation" in raw:
+        implementation = implementation_table(raw["implementation"], plant)
+    return DesignConfig(plant, scenario, batch, objective, design, llm, raw, implementation)
+
+
+def implementation_table(table, plant):
+    """``[implementation]`` as an :class:`~gencontrol_jax.implementation.Implementation`::
+
+        [implementation]
+        pwm_bits = 10                  # PWM counter resolution over the input bounds
+        seed = 0                       # the sensor-noise seed
+        [implementation.sensors.v_out] # one table per measurement of the plant
+        bits = 12                      # ADC resolution (needs full_scale)
+        full_scale = [0.0, 150.0]      # ADC input range, the measurement's unit
+        noise_rms = "0.2 %"            # RMS white noise: % of the full-scale span, or
+                                       # a number in the measurement's unit
+        filter_tau = 20e-6             # s, first-order sensor filter (optional)
+
+    Errors name the key; a sensor the plant does not measure lists its measurements.
+    """
+    from .implementation import Implementation, Sensor, measurement_names
+
+    if not isinstance(table, dict):
+        raise ConfigError(f"implementation must be a table, got {table!r}")
+    for k in table:
+        if k not in IMPLEMENTATION_KEYS:
+            raise ConfigError(
+                f"unknown key implementation.{k}; allowed: {sorted(IMPLEMENTATION_KEYS)}"
+            )
+    pwm_bits = table.get("pwm_bits")
+    if pwm_bits is not None:
+        _check_type("implementation.pwm_bits", pwm_bits, int)
+        if not 1 <= pwm_bits <= 32:
+            raise ConfigError(f"implementation.pwm_bits must be in [1, 32], got {pwm_bits}")
+        lo, hi = (float(b) for b in plant.input_bounds())
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise ConfigError(
+                f"implementation.pwm_bits needs finite input bounds; the plant's are "
+                f"[{lo:g}, {hi:g}] (set plant.input_limits)"
+            )
+    seed = table.get("seed", 0)
+    _check_type("implementation.seed", seed, int)
+    sensors_raw = table.get("sensors", {})
+    if not isinstance(sensors_raw, dict):
+        raise ConfigError(
+            "implementation.sensors must be a table of measurement tables, e.g. "
+            f"[implementation.sensors.v_out]; got {sensors_raw!r}"
+        )
+    names = measurement_names(plant)
+    sensors = {}
+    for name, t in sensors_raw.items():
+        where = f"implementation.sensors.{name}"
+        if name not in names:
+            raise ConfigError(
+                f"{where}: the plant ({type(plant).__name__}) has no measurement {name!r}; "
+                f"its measurements are {list(names)}"
+            )
+        if not isinstance(t, dict):
+            raise ConfigError(f"{where} must be a table with keys {sorted(SENSOR_KEYS)}")
+        for k in t:
+            if k not in SENSOR_KEYS:
+                raise ConfigError(f"unknown key {where}.{k}; allowed: {sorted(SENSOR_KEYS)}")
+        bits = t.get("bits")
+        if bits is not None:
+            _check_type(f"{where}.bits", bits, int)
+            if not 1 <= bits <= 32:
+                raise ConfigError(f"{where}.bits must be in [1, 32], got {bits}")
+        full_scale = t.get("full_scale")
+        if full_scale is not None:
+            if not (
+                isinstance(full_scale, list)
+                and len(full_scale) == 2
+                and all(map(_num, full_scale))
+                and full_scale[0] < full_scale[1]
+            ):
+                raise ConfigError(
+                    f"{where}.full_scale must be [lo, hi] with lo < hi, got {full_scale!r}"
+                )
+            full_scale = (float(full_scale[0]), float(full_scale[1]))
+        if bits is not None and full_scale is None:
+            raise ConfigError(f"{where}.full_scale is required with {where}.bits")
+        noise = t.get("noise_rms")
+        if isinstance(noise, str):
+            text = noise.strip()
+            try:
+                if not text.endswith("%"):
+                    raise ValueError
+                pct = float(text[:-1])
+            except ValueError:
+                raise ConfigError(
+                    f"{where}.noise_rms must be a number (the measurement's unit) or a "
+                    f'percentage of the full-scale span such as "0.2 %", got {noise!r}'
+                ) from None
+            if full_scale is None:
+                raise ConfigError(
+                    f"{where}.noise_rms as a percentage needs {where}.full_scale "
+                    "(it is a percentage of the full-scale span)"
+                )
+            noise = pct / 100.0 * (full_scale[1] - full_scale[0])
+        elif noise is not None:
+            _check_type(f"{where}.noise_rms", noise, float)
+        if noise is not None and not (math.isfinite(noise) and noise >= 0):
+            raise ConfigError(f"{where}.noise_rms must be >= 0, got {noise!r}")
+        tau = t.get("filter_tau")
+        if tau is not None:
+            _check_type(f"{where}.filter_tau", tau, float)
+            if not (math.isfinite(tau) and tau > 0):
+                raise ConfigError(f"{where}.filter_tau must be > 0 s, got {tau!r}")
+        sensors[name] = Sensor(
+            bits=bits,
+            full_scale=full_scale,
+            noise_rms=None if noise is None else float(noise),
+            filter_tau=None if tau is None else float(tau),
+        )
+    try:
+        return Implementation.build(plant, sensors, pwm_bits=pwm_bits, seed=seed)
+    except ValueError as e:
+        raise ConfigError("implementation: " + str(e).removeprefix("Implementation: ")) from None
 
 
 TF_KEYS = {"num": list, "den": list, "delay": float, "gain": float, "input_limits": list}

@@ -8,6 +8,10 @@ delay; a plant's dead time adds whole periods from a buffer and a fractional par
 split inside the period, see :func:`delay_split`), and advance the plant through
 the period's segments with the integrator. Metrics accumulate
 online in the scan carry; the trajectory is stored only when ``record=True``.
+
+With an :class:`~gencontrol_jax.implementation.Implementation` the controller sees the
+sensed measurements (noise, filter, ADC; the filters' state rides in the carry) and the
+plant gets the PWM-quantised input; the metrics are always of the true output.
 """
 
 import equinox as eqx
@@ -16,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .controllers import AbstractController
+from .implementation import Implementation
 from .integrators import RK4, AbstractIntegrator
 from .metrics import Metrics, MetricsConfig, MetricState, SegmentTable, relative_error
 from .plants import AbstractPlant
@@ -77,13 +82,17 @@ def rollout(
     delay: bool = False,
     record: bool = False,
     config: MetricsConfig = MetricsConfig(),
+    implementation: Implementation | None = None,
 ) -> SimResult:
     """The un-jitted simulation (``vmap`` it; :func:`simulate` is the jitted driver).
 
     One ``lax.scan`` over every control period; the segment each period belongs to
     comes in with the scanned inputs, and the metrics of the segment in progress are
     scalars in the carry (:class:`~gencontrol_jax.metrics.MetricState`).
+    ``implementation``: the sensor chains and PWM resolution (``None``: the ideal loop);
+    its ``key`` is this run's noise key (see :meth:`Implementation.for_member`).
     """
+    impl = implementation
     dt = scenario.control_period
     table = SegmentTable.from_scenario(scenario, config)
     lo, hi = plant.input_bounds()
@@ -95,15 +104,20 @@ def rollout(
     def body(carry, step):
         # The state travels as separate components (see RK4): stacking them here and
         # splitting below is folded away by XLA, leaving particle-contiguous arrays.
-        x_parts, cstate, past, acc = carry
+        x_parts, cstate, past, acc, sstate = carry
         k, _, tau, _, _, _ = step
         x = jnp.stack(x_parts)
         r, w = scenario.signals(k)
         meas = plant.measure(x, w)
-        u_cmd, cstate = controller(meas, r, cstate, dt)
+        sensed = meas
+        if impl is not None:
+            sensed, sstate = impl.sense(meas, sstate, k, dt)
+        u_cmd, cstate = controller(sensed, r, cstate, dt)
         u_cmd = jnp.reshape(jnp.asarray(u_cmd, f), ())
         u_cmd = jnp.where(jnp.isfinite(u_cmd), u_cmd, u_rest)
         u_new = jnp.clip(u_cmd, lo, hi)
+        if impl is not None:
+            u_new = impl.apply(u_new, lo, hi)
         # past = (u[k-1], ..., u[k-n_past]); the plant sees u[k-m] (and u[k-m-1] first)
         hist = (u_new, *past)
         u = hist[m]
@@ -134,7 +148,10 @@ def rollout(
                 "exogenous": w,
                 "next_state_finite": state_finite,  # before the divergence freeze
             }
-        return (tuple(x_next[i] for i in range(n_x)), cstate, hist[:n_keep], acc), out
+            if impl is not None:  # what the controller saw
+                out["sensed"] = {n: jnp.asarray(v, f) for n, v in sensed.items()}
+        carry = (tuple(x_next[i] for i in range(n_x)), cstate, hist[:n_keep], acc, sstate)
+        return carry, out
 
     m, frac = delay_split(plant, dt, delay)
     n_past = m + (1 if frac else 0)
@@ -147,6 +164,7 @@ def rollout(
         controller.init_state(meas0, r0),
         tuple(u_rest for _ in range(n_keep)),
         MetricState.init(table, meas0["y"], r0, config),
+        impl.init_state(meas0) if impl is not None else {},
     )
     xs = (
         jnp.asarray(table.k, jnp.int32),
@@ -183,6 +201,7 @@ def simulate(
     delay: bool = False,
     record: bool = False,
     config: MetricsConfig = MetricsConfig(),
+    implementation: Implementation | None = None,
 ) -> SimResult:
     """Simulate one closed loop (jitted). Batched plants/scenarios are vmapped.
 
@@ -194,6 +213,8 @@ def simulate(
     - ``integrator``: ``RK4()`` (fast path) or ``Diffrax(...)`` (reference).
     - ``delay``: apply each command one control period late.
     - ``record``: also return the trajectory (sampled at period starts).
+    - ``implementation``: ADC, noise, filter and PWM effects (``None``: the ideal loop);
+      batch member ``i`` draws its noise from ``implementation.for_member(i)``.
 
     Example::
 
@@ -204,11 +225,17 @@ def simulate(
     """
     _check(plant, controller, scenario)
     kwargs = dict(integrator=integrator, delay=delay, record=record, config=config)
+    impl = implementation
     if _is_batched(plant, scenario):
-        return eqx.filter_jit(eqx.filter_vmap(lambda p, s: rollout(p, controller, s, **kwargs)))(
-            plant, scenario
-        )
-    return _rollout_jit(plant, controller, scenario, **kwargs)
+        n = scenario.reference.values.shape[0]
+
+        def member(p, s, i):
+            m = impl.for_member(i) if impl is not None else None
+            return rollout(p, controller, s, implementation=m, **kwargs)
+
+        return eqx.filter_jit(eqx.filter_vmap(member))(plant, scenario, jnp.arange(n))
+    m = impl.for_member(0) if impl is not None else None
+    return _rollout_jit(plant, controller, scenario, implementation=m, **kwargs)
 
 
 def _is_batched(plant, scenario) -> bool:

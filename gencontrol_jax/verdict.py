@@ -1,5 +1,9 @@
 """The verdict on a design: the conjunction of every check the run made.
 
+A run whose problem carries implementation effects (ADC, sensor noise, PWM; see
+:mod:`gencontrol_jax.implementation`) makes every check with them on, and the verdict
+says so: ``spec met as implemented (12-bit ADC on v_out, ...; checked on ...)``.
+
 A design run checks a controller on the nominal case and on every member of the
 uncertainty batch (the averaged model and the fast fixed-step integrator it was tuned
 on), and a finalist also on the switched (PWM) model of a converter, with a tight
@@ -165,6 +169,12 @@ class Verdict:
 
     checks: tuple[Check, ...] = ()
     pending: tuple[CheckKind, ...] = field(default_factory=tuple)
+    implementation: str = ""  # the effects the checks ran with ("": the ideal loop)
+
+    @property
+    def loop(self) -> str:
+        """Which loop was judged: ``"as implemented: 12-bit ADC ..."`` or ``"ideal loop"``."""
+        return f"as implemented: {self.implementation}" if self.implementation else "ideal loop"
 
     @property
     def passed(self) -> bool:
@@ -186,19 +196,25 @@ class Verdict:
     def with_checks(self, checks, pending=()) -> "Verdict":
         have = {c.kind for c in checks}
         return Verdict(
-            tuple(c for c in self.checks if c.kind not in have) + tuple(checks), tuple(pending)
+            tuple(c for c in self.checks if c.kind not in have) + tuple(checks),
+            tuple(pending),
+            self.implementation,
         )
 
     def text(self) -> str:
-        """One line: ``spec met (...)`` or ``spec not met: fails on ...``."""
+        """One line: ``spec met (...)`` or ``spec not met: fails on ...``; with
+        implementation effects ``spec met as implemented (12-bit ADC ...; checked on ...)``."""
+        where = f" as implemented ({self.implementation})" if self.implementation else ""
         if self.passed:
             names = ", ".join(c.kind.text.removeprefix("the ") for c in self.checks)
+            if where:
+                return f"spec met{where[:-1]}; checked on {names})"
             return f"spec met (checked on {names})"
         if self.failed:
-            return "spec not met: " + "; ".join(c.describe() for c in self.failed)
+            return f"spec not met{where}: " + "; ".join(c.describe() for c in self.failed)
         if self.pending:
             return (
-                "averaged checks passed; not verified ("
+                f"averaged checks passed{where}; not verified ("
                 + ", ".join(k.text.removeprefix("the ") for k in self.pending)
                 + " not run)"
             )
@@ -210,6 +226,7 @@ class Verdict:
             "text": self.text(),
             "checks": [c.to_dict() for c in self.checks],
             "pending": [k.value for k in self.pending],
+            "implementation": self.implementation,
         }
 
     @classmethod
@@ -219,6 +236,7 @@ class Verdict:
         return cls(
             tuple(Check.from_dict(c) for c in d.get("checks", ())),
             tuple(CheckKind(k) for k in d.get("pending", ())),
+            d.get("implementation", ""),
         )
 
 
@@ -228,7 +246,7 @@ def averaged_verdict(ev_nominal: Evaluation, ev_batch: Evaluation | None, *, fin
     checks = [check_of(CheckKind.NOMINAL, ev_nominal)]
     if ev_batch is not None:
         checks.append(check_of(CheckKind.BATCH, ev_batch))
-    return Verdict(tuple(checks), tuple(finalist_checks))
+    return Verdict(tuple(checks), tuple(finalist_checks), ev_nominal.implementation)
 
 
 def planned_checks(nominal_problem: Problem, *, precision: str = "float32") -> tuple:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..controllers import TEMPLATES, template_source, templates_for
+from ..implementation import Implementation
 from ..objective import Objective
 from ..scenario import nominal_values
 from ..tuning import Problem
@@ -464,6 +465,7 @@ def design(
     settings: DesignSettings = DesignSettings(),
     progress: Callable[[dict], None] | None = None,
     extra_config: dict | None = None,
+    implementation: Implementation | None = None,
 ) -> DesignResult:
     """Run the bi-level design loop on ``(plant, scenario)``.
 
@@ -477,6 +479,9 @@ def design(
       (the nominal case is always checked too).
     - ``settings``: :class:`DesignSettings` (budgets, swarm size, seed, start).
     - ``progress``: called with every event (dict) as it happens.
+    - ``implementation``: ADC, noise, filter and PWM effects (``[implementation]`` of a
+      config); every candidate is tuned and every check judged with them on, and the
+      verdict says so (``None``: the ideal loop).
 
     Example::
 
@@ -498,14 +503,20 @@ def design(
             f"{' or '.join(f.__name__ for f in family)} plants; for "
             f"{type(plant).__name__} start from one of {', '.join(fits)}"
         )
-    nominal_problem = Problem.build(plant, scenario, objective=objective)
-    batch_problem = Problem.build(*batch, objective=objective) if batch is not None else None
+    impl = implementation
+    nominal_problem = Problem.build(plant, scenario, objective=objective, implementation=impl)
+    batch_problem = (
+        Problem.build(*batch, objective=objective, implementation=impl)
+        if batch is not None
+        else None
+    )
     config = {
         "settings": asdict(settings),
         "policy": policy.name,
         "policy_settings": policy.settings(),
         "nominal": nominal_values(plant, scenario),
         "plant": plant.describe(),
+        "implementation": impl.describe() if impl is not None else None,
         **(extra_config or {}),
     }
     store = RunStore.create(run_dir, config, {"nominal": nominal_problem, "batch": batch_problem})

@@ -12,6 +12,7 @@ import jax
 import numpy as np
 
 from ..controllers import AbstractController
+from ..implementation import Implementation
 from ..integrators import RK4, AbstractIntegrator
 from ..metrics import Metrics, MetricsConfig, SegmentTable
 from ..objective import Objective
@@ -29,6 +30,7 @@ class Problem(eqx.Module):
     integrator: AbstractIntegrator
     delay: bool = eqx.field(static=True)
     metrics: MetricsConfig
+    implementation: Implementation | None = None
 
     @classmethod
     def build(
@@ -40,11 +42,15 @@ class Problem(eqx.Module):
         integrator: AbstractIntegrator = RK4(),
         delay: bool = False,
         metrics: MetricsConfig | None = None,
+        implementation: Implementation | None = None,
     ) -> "Problem":
         """Accepts a single (plant, scenario) or a batch from ``uncertainty_batch``.
 
         ``metrics`` defaults to what the objective's spec needs (its bands and
-        steady-state window, :meth:`Spec.metrics_config`).
+        steady-state window, :meth:`Spec.metrics_config`). ``implementation``: the
+        ADC, noise, filter and PWM effects every evaluation runs with (``None``: the
+        ideal loop); batch member ``i`` draws its noise with ``for_member(i)``, the same
+        for every particle of a swarm.
         """
         if batch_size_of(scenario) == 0:
             scenario.check(plant)
@@ -57,6 +63,7 @@ class Problem(eqx.Module):
             integrator=integrator,
             delay=delay,
             metrics=objective.spec.metrics_config(metrics),
+            implementation=implementation,
         )
 
     @property
@@ -84,8 +91,8 @@ class Problem(eqx.Module):
             np.array_equal(np.asarray(a), np.asarray(b))
             for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(theirs))
         ]
-        rest = (self.objective, self.integrator, self.metrics)
-        other_rest = (other.objective, other.integrator, other.metrics)
+        rest = (self.objective, self.integrator, self.metrics, self.implementation)
+        other_rest = (other.objective, other.integrator, other.metrics, other.implementation)
         same_rest = jax.tree.structure(rest) == jax.tree.structure(other_rest) and all(
             np.array_equal(np.asarray(a), np.asarray(b))
             for a, b in zip(jax.tree.leaves(rest), jax.tree.leaves(other_rest))
@@ -118,7 +125,17 @@ class Problem(eqx.Module):
         )
         return loop_figures(lin)
 
-    def _scored(self, plant, controller, scenario, record: bool = False):
+    @property
+    def ideal(self) -> "Problem":
+        """The same problem on the ideal loop (no implementation effects)."""
+        return self.replace(implementation=None)
+
+    def _member_implementation(self, index):
+        if self.implementation is None:
+            return None
+        return self.implementation.for_member(index)
+
+    def _scored(self, plant, controller, scenario, record: bool = False, impl=None):
         res = rollout(
             plant,
             controller,
@@ -127,6 +144,7 @@ class Problem(eqx.Module):
             delay=self.delay,
             record=record,
             config=self.metrics,
+            implementation=impl,
         )
         fig = self.figures(plant, controller, scenario, res)
         return self.objective.cost(res.metrics, fig), res.metrics, fig, res.trajectory
@@ -134,9 +152,9 @@ class Problem(eqx.Module):
     def costs(self, controller: AbstractController, record: bool = False):
         """Per-member J (shape ``(batch,)``), metrics, linear figures (or ``None``) and
         the trajectories (``None`` unless ``record``), from one simulation per member."""
-        return jax.vmap(lambda p, s: self._scored(p, controller, s, record))(
-            self.plants, self.scenarios
-        )
+        return jax.vmap(
+            lambda p, s, i: self._scored(p, controller, s, record, self._member_implementation(i))
+        )(self.plants, self.scenarios, np.arange(self.batch_size))
 
     def member_swarm_costs(self, controllers: AbstractController) -> jax.Array:
         """J of a swarm (controllers with a leading particle axis) on every member.
@@ -144,10 +162,14 @@ class Problem(eqx.Module):
         Returns shape ``(batch, particles)``.
         """
 
-        def member(plant, scenario):
-            return jax.vmap(lambda ctrl: self._scored(plant, ctrl, scenario)[0])(controllers)
+        def member(plant, scenario, index):
+            # one noise key per member, closed over by every particle: common random numbers
+            impl = self._member_implementation(index)
+            return jax.vmap(lambda ctrl: self._scored(plant, ctrl, scenario, impl=impl)[0])(
+                controllers
+            )
 
-        return jax.vmap(member)(self.plants, self.scenarios)
+        return jax.vmap(member)(self.plants, self.scenarios, np.arange(self.batch_size))
 
     def cost(self, controller: AbstractController) -> jax.Array:
         """Aggregated J over the batch (the PSO fitness)."""
@@ -174,6 +196,7 @@ class Evaluation:
     objective: Objective
     trajectory: dict | None = None
     figures: object = None  # LoopFigures with a batch axis, when the spec needs them
+    implementation: str = ""  # the loop's implementation effects ("": the ideal loop)
 
     @property
     def n_periods(self) -> int:
@@ -250,6 +273,7 @@ class Evaluation:
             objective=self.objective,
             trajectory=take(self.trajectory),
             figures=fig,
+            implementation=self.implementation,
         )
 
     def _aggregate_member(self) -> int | None:
@@ -307,6 +331,9 @@ def evaluate(problem: Problem, controller: AbstractController, *, record: bool =
         objective=problem.objective,
         trajectory=jax.tree.map(np.asarray, traj) if record else None,
         figures=fig,
+        implementation=(
+            problem.implementation.describe() if problem.implementation is not None else ""
+        ),
     )
 
 
