@@ -302,3 +302,37 @@ def test_a_short_tune_runs_with_the_effects_on(short, short_nominal):
     assert ev.cost <= gc.evaluate(problem, tmpl).cost + 1e-6
     # the effects cost something: the same gains on the ideal loop score differently
     assert gc.evaluate(problem.ideal, res.controller).cost != ev.cost
+
+
+# --- the design loop and its report ----------------------------------------------------
+
+
+def test_a_design_with_the_effects_on_is_judged_and_reported_as_implemented(short, tmp_path):
+    from gencontrol_jax.report import build_report
+    from gencontrol_jax.search import DesignSettings, RunStore, design
+
+    plant, scenario = short
+    impl = load_config(IMPLEMENTED).implementation
+    result = design(
+        plant,
+        scenario,
+        run_dir=tmp_path / "run",
+        implementation=impl,
+        settings=DesignSettings(
+            start="cascaded_pi",
+            population=8,
+            generations=2,
+            max_attempts=1,
+            verify=False,
+            baselines=(),
+        ),
+    )
+    verdict = result.best.diagnosis.verdict
+    assert verdict.implementation == impl.describe()
+    assert "as implemented (12-bit ADC" in verdict.text()
+    # the effects travel with the pickled problems
+    assert RunStore(tmp_path / "run").problem()["nominal"].implementation.pwm_bits == 10
+    md = build_report(tmp_path / "run")["markdown"].read_text()
+    assert "## Ideal loop and as implemented (final controller)" in md
+    assert "| as implemented | nominal |" in md and "| ideal loop | nominal |" in md
+    assert "as implemented (12-bit ADC" in md

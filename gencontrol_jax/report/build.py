@@ -85,8 +85,7 @@ def _labels(plant) -> tuple[str, str, str]:
     return out, getattr(plant, "current_label", "current"), inp
 
 
-def _waveforms(plant, waveforms: dict) -> bytes:
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+def _waveform_column(axes, plant, waveforms: dict) -> None:
     for (label, w), color in zip(waveforms.items(), ("C3", "C0")):
         t = _array(w["time"])
         axes[0].plot(t, _array(w["output"]), color=color, lw=1, label=label)
@@ -99,8 +98,45 @@ def _waveforms(plant, waveforms: dict) -> bytes:
     for ax in axes:
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8)
-    axes[0].set_title("Start-up and load steps: initial vs final controller (nominal)")
+
+
+def _waveforms(plant, waveforms: dict, ideal: dict | None = None, effects: str = "") -> bytes:
+    """Initial vs final controller on the nominal case; with implementation effects the
+    ideal loop (left) and the loop as implemented (right) side by side."""
+    if ideal is None:
+        fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+        _waveform_column(axes, plant, waveforms)
+        axes[0].set_title("Start-up and load steps: initial vs final controller (nominal)")
+        return _png(fig)
+    fig, axes = plt.subplots(3, 2, figsize=(14, 7), sharex=True, sharey="row")
+    _waveform_column(axes[:, 0], plant, ideal)
+    _waveform_column(axes[:, 1], plant, waveforms)
+    axes[0, 0].set_title("Nominal case, ideal loop")
+    axes[0, 1].set_title("Nominal case, as implemented", fontsize=10)
+    fig.suptitle(f"as implemented: {effects}", fontsize=9)
     return _png(fig)
+
+
+def _loop_rows(loops: list[dict], spec) -> tuple[list[str], list[list[str]]]:
+    """The final controller on the implemented and the ideal loop, side by side."""
+    from ..verdict import format_value
+
+    refs = list(spec.limits())
+    head = ["loop", "case", "J", "spec", *(spec.describe(r.key) for r in refs)]
+    rows = []
+    for row in loops:
+        for case in ("nominal", "batch"):
+            r = row.get(case)
+            if r is None:
+                continue
+            cells = [row["loop"], case, f"{r['J']:.4g}", "met" if r["passed"] else "not met"]
+            for ref in refs:
+                v = r["summary"].get(ref.key)
+                cells.append(
+                    "n/a" if v is None else format_value(v, ref.info.unit, ref.info.fraction)
+                )
+            rows.append(cells)
+    return head, rows
 
 
 def _envelope(plant, env: dict, reference) -> bytes:
@@ -325,7 +361,11 @@ def build_report(run_dir: Path | str) -> dict:
     if not data.get("ok"):
         raise ValueError(f"{run_dir}: the report's simulations failed: {data.get('reason')}")
     plant = nominal_problem.plants
-    images["waveforms.png"] = _waveforms(plant, data["waveforms"])
+    effects = nominal_problem.implementation
+    effects_text = effects.describe() if effects is not None else ""
+    images["waveforms.png"] = _waveforms(
+        plant, data["waveforms"], data.get("ideal_waveforms"), effects_text
+    )
     if data["envelope"] is not None:
         ref = _array(next(iter(data["waveforms"].values()))["reference"])
         images["envelope.png"] = _envelope(plant, data["envelope"], ref)
@@ -386,13 +426,31 @@ def build_report(run_dir: Path | str) -> dict:
         "![waveforms](waveforms.png)",
         "",
     ]
+    if data.get("loops"):
+        loop_head, loop_table = _loop_rows(data["loops"], nominal_problem.objective.spec)
+        md += [
+            "## Ideal loop and as implemented (final controller)",
+            "",
+            f"The design was tuned and judged as implemented ({effects_text}); the "
+            "verdict is that loop's. The ideal loop (no ADC, noise or PWM effects) beside "
+            "it, worst case over each case:",
+            "",
+            _md_table(loop_head, loop_table),
+            "",
+        ]
     if "envelope.png" in images:
         md += ["## Uncertainty batch", "", "![envelope](envelope.png)", ""]
     md += ["## Linear analysis of the final loop", ""]
     if loop_png is not None:
         md += [
             "Linearised with JAX derivatives at the state the nominal run ends in; loop "
-            "broken at the plant input, L = -K P (see `gencontrol_jax.analysis`).",
+            "broken at the plant input, L = -K P (see `gencontrol_jax.analysis`)."
+            + (
+                " The linearisation is of the ideal loop (quantisation and noise do not "
+                "linearise; the computation delay does)."
+                if effects is not None
+                else ""
+            ),
             "",
             "![loop](loop.png)",
             "",
@@ -504,7 +562,14 @@ def build_report(run_dir: Path | str) -> dict:
     (out / "report.html").write_text(_html(text, images))
     (out / "report.json").write_text(
         json.dumps(
-            {"best": best.to_dict(), "usage": usage, "verification": verification}, default=str
+            {
+                "best": best.to_dict(),
+                "usage": usage,
+                "verification": verification,
+                "implementation": effects_text or None,
+                "loops": data.get("loops"),
+            },
+            default=str,
         )
     )
     return {

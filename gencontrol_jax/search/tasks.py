@@ -123,21 +123,47 @@ def task_report(task, setup, emit):
 
     problems, nominal = setup["problems"], setup["nominal"]
     out = {"ok": True, "waveforms": {}, "envelope": None, "linear": None}
+    implemented = problems["nominal"].implementation is not None
+    if implemented:  # the ideal loop beside the implemented one
+        out["ideal_waveforms"] = {}
+    keys = ("time", "output", "current", "input", "reference")
     final = None
     for label, spec in task["controllers"]:
         ctrl = _controller(spec, nominal)
         traj = evaluate(problems["nominal"], ctrl, record=True).trajectory
-        out["waveforms"][label] = {
-            k: _npy(traj[k][0]) for k in ("time", "output", "current", "input", "reference")
-        }
+        out["waveforms"][label] = {k: _npy(traj[k][0]) for k in keys}
+        if implemented:
+            traj = evaluate(problems["nominal"].ideal, ctrl, record=True).trajectory
+            out["ideal_waveforms"][label] = {k: _npy(traj[k][0]) for k in keys}
         final = ctrl
     if problems["batch"] is not None and final is not None:
         traj = evaluate(problems["batch"], final, record=True).trajectory
         out["envelope"] = {"time": _npy(traj["time"][0]), "output": _npy(traj["output"])}
+    if implemented and final is not None:
+        out["loops"] = _loops(problems, final)
     if final is not None:
         out["linear"] = _linear(problems["nominal"], final)
         out["transfer_functions"] = _transfer_functions(problems["nominal"], final)
     return out
+
+
+def _loops(problems, controller) -> list[dict]:
+    """The final controller on the implemented loop and on the ideal one: J, verdict and
+    worst-case spec figures of the nominal case and the batch."""
+    from ..tuning import evaluate
+
+    rows = []
+    for loop, ideal in (("as implemented", False), ("ideal loop", True)):
+        row = {"loop": loop}
+        for name in ("nominal", "batch"):
+            problem = problems[name]
+            if problem is None:
+                row[name] = None
+                continue
+            ev = evaluate(problem.ideal if ideal else problem, controller)
+            row[name] = {"J": ev.cost, "passed": bool(ev.passed), "summary": ev.summary()}
+        rows.append(row)
+    return rows
 
 
 def _transfer_functions(problem, controller) -> dict | None:
