@@ -74,6 +74,7 @@ def run_once(cfg, out: Path, report: bool) -> dict:
         objective=cfg.objective,
         settings=settings,
         extra_config={"config": cfg.raw},
+        implementation=cfg.implementation,
     )
     t_design = time.perf_counter() - t0
     t_report = 0.0

@@ -39,6 +39,7 @@ def run_one(name: str, out: Path) -> dict:
         objective=cfg.objective,
         settings=settings,
         extra_config={"config": cfg.raw},
+        implementation=cfg.implementation,
     )
     wall = time.perf_counter() - t0
     best = res.best

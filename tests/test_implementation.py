@@ -336,3 +336,21 @@ def test_a_design_with_the_effects_on_is_judged_and_reported_as_implemented(shor
     assert "## Ideal loop and as implemented (final controller)" in md
     assert "| as implemented | nominal |" in md and "| ideal loop | nominal |" in md
     assert "as implemented (12-bit ADC" in md
+    # the README's comparison script, on this run as both designs
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "benchmarks" / "implementation.py"
+    spec = importlib.util.spec_from_file_location("bench_implementation", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rows = bench.run(tmp_path / "run", tmp_path / "run", seeds=(0, 1))
+    assert [r["loop"] for r in rows[:3]] == [
+        "ideal loop",
+        "as implemented (seed 0)",
+        "as implemented (seed 1)",
+    ]
+    seed0 = rows[1]["nominal"]["J"]
+    assert seed0 == pytest.approx(result.best.cost, rel=2e-3)  # the run's own loop
+    assert rows[2]["nominal"]["J"] != seed0  # another noise draw
+    assert "| implemented (CascadedPI) | ideal loop |" in bench._table(rows)
