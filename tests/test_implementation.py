@@ -307,6 +307,7 @@ def test_a_short_tune_runs_with_the_effects_on(short, short_nominal):
 # --- the design loop and its report ----------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_design_with_the_effects_on_is_judged_and_reported_as_implemented(short, tmp_path):
     from gencontrol_jax.report import build_report
     from gencontrol_jax.search import DesignSettings, RunStore, design
@@ -354,3 +355,27 @@ def test_a_design_with_the_effects_on_is_judged_and_reported_as_implemented(shor
     assert seed0 == pytest.approx(result.best.cost, rel=2e-3)  # the run's own loop
     assert rows[2]["nominal"]["J"] != seed0  # another noise draw
     assert "| implemented (CascadedPI) | ideal loop |" in bench._table(rows)
+
+
+def test_new_noise_levels_ranges_and_seeds_do_not_retrace(short, short_nominal):
+    """Noise RMS, full-scale ranges, filter constants and the key are arrays: another
+    value reuses the compiled swarm cost; other bits (static) are a new program."""
+    from gencontrol_jax.tuning import pso as pso_mod
+
+    plant, scenario = short
+    tmpl = gc.get_template("cascaded_pi").default(short_nominal)
+    kw = dict(key=jax.random.key(0), population=8, generations=2, chunk=2)
+
+    def impl(rms, top, seed, bits=12):
+        sensors = {"v_out": Sensor(bits=bits, full_scale=(0.0, top), noise_rms=rms)}
+        return Implementation.build(plant, sensors, pwm_bits=10, seed=seed)
+
+    def tuned(i):
+        return gc.tune(gc.Problem.build(plant, scenario, implementation=i), tmpl, **kw).cost
+
+    first = tuned(impl(0.3, 150.0, 0))
+    traces = pso_mod.TRACE_COUNTS["swarm_cost"]
+    second = tuned(impl(0.6, 160.0, 5))
+    assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces and second != first
+    tuned(impl(0.3, 150.0, 0, bits=10))
+    assert pso_mod.TRACE_COUNTS["swarm_cost"] > traces
