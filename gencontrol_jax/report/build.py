@@ -112,7 +112,7 @@ def _waveforms(plant, waveforms: dict, ideal: dict | None = None, effects: str =
     _waveform_column(axes[:, 0], plant, ideal)
     _waveform_column(axes[:, 1], plant, waveforms)
     axes[0, 0].set_title("Nominal case, ideal loop")
-    axes[0, 1].set_title("Nominal case, as implemented", fontsize=10)
+    axes[0, 1].set_title("Nominal case, as implemented")
     fig.suptitle(f"as implemented: {effects}", fontsize=9)
     return _png(fig)
 
