@@ -304,3 +304,25 @@ def test_a_round_of_parallel_proposals_grows_a_tree(server, tmp_path):
     users = [r["body"]["messages"][1]["content"] for r in server.requests]
     assert "Your previous reply was rejected" in users[2]
     assert res.history.best.class_name == "AdaptiveSMC"
+
+
+def test_the_prompt_shows_what_each_controller_costs_to_run(context):
+    from gencontrol_jax.search.diagnosis import Diagnosis
+    from gencontrol_jax.search.history import Attempt, Candidate
+
+    d = Diagnosis(passed=True, nominal_passed=True, cost=1.2, specs={})
+    cost = {"ops_per_step": 26, "state_size": 2}
+    best = Attempt(
+        0,
+        0,
+        Candidate(gc.template_source("adaptive_smc"), "start", "start"),
+        "AdaptiveSMC",
+        True,
+        cost=1.2,
+        gains={"kv": 1.0},
+        diagnosis=d,
+        summary={"controller_cost": cost},
+    )
+    text = LLMPolicy("openai/x", api_key="test").user_prompt(History([best]), context)
+    assert "Controller cost: 26 operations per step, 2 state values" in text
+    assert "#0 AdaptiveSMC: J = 1.2, spec met, 26 ops/step" in text

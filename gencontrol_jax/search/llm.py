@@ -221,6 +221,7 @@ class LLMPolicy(AbstractPolicy):
             f"- #{a.id} {a.class_name or _class_of(a.candidate.source)}: "
             + (
                 f"J = {a.cost:.4g}, spec {'met' if a.diagnosis.passed else 'not met'}"
+                + _cost_text(a, short=True)
                 if a.ok
                 else f"rejected ({a.failure[:120]})"
             )
@@ -294,7 +295,7 @@ class LLMPolicy(AbstractPolicy):
                 prompt(f"guidance/{GUIDANCE[f.name]}") for f in d.facts if f.name in GUIDANCE
             )
         )
-        gains = ", ".join(f"{k} = {v}" for k, v in best.gains.items())
+        gains = ", ".join(f"{k} = {v}" for k, v in best.gains.items()) + _cost_text(best)
         closing = prompt(
             "closing_at_bound" if d.has(Finding.GAIN_AT_BOUND) else "closing_retune"
         ).strip()
@@ -488,6 +489,20 @@ def _retryable(e: Exception, litellm) -> bool:
             e, getattr(litellm, "BadRequestError", ())
         )
     return isinstance(e, TimeoutError | ConnectionError)
+
+
+def _cost_text(a: Attempt, short: bool = False) -> str:
+    """What the controller costs to run (operations per step, state values), if known:
+    of two equally good structures the cheaper one deploys more easily."""
+    c = (a.summary or {}).get("controller_cost") or {}
+    if "ops_per_step" not in c:
+        return ""
+    if short:
+        return f", {c['ops_per_step']} ops/step"
+    return (
+        f"\nController cost: {c['ops_per_step']} operations per step, {c['state_size']} "
+        "state values (of two equally good structures, prefer the cheaper one)"
+    )
 
 
 def _class_of(source: str) -> str:
