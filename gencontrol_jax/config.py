@@ -446,6 +446,12 @@ def _spec_table(spec_raw: dict, plant) -> dict:
         if k == "steady_window":
             _check_type(f"spec.{k}", v, float)
             continue
+        if k == "operations_per_step":
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(
+                    f"spec.operations_per_step must be a whole number >= 1, got {v!r}"
+                )
+            continue
         items = v if isinstance(v, list) else [v]
         for i, item in enumerate(items):
             where = f"spec.{k}" + (f"[{i}]" if isinstance(v, list) else "")

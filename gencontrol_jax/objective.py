@@ -271,7 +271,9 @@ class Spec(eqx.Module):
     ``settling_time_min`` (s, the start-up settling time: not faster than this),
     ``phase_margin`` (deg), ``gain_margin`` (dB). The last four come from the loop's
     linear analysis (:mod:`gencontrol_jax.analysis`). ``steady_window``: the fraction
-    of each segment the steady-state error is averaged over.
+    of each segment the steady-state error is averaged over. ``operations_per_step``:
+    at most this many operations per control step in the controller's traced law (what
+    its C export executes; checked once per candidate, not simulated).
     """
 
     overshoot: tuple | None = _limit_field(Quantity.OVERSHOOT, 0.05)
@@ -289,8 +291,14 @@ class Spec(eqx.Module):
     sensitivity_peak: tuple | None = _limit_field(Quantity.SENSITIVITY_PEAK)
     max_pole_real: tuple | None = _limit_field(Quantity.MAX_POLE_REAL)
     steady_window: float = eqx.field(static=True, default=0.1)
+    # the controller's cost, not a simulated quantity: operations per control step of
+    # its traced law (gencontrol_jax.codegen.controller_cost), checked once per candidate
+    operations_per_step: int | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
+        ops = self.operations_per_step
+        if ops is not None and (isinstance(ops, bool) or not isinstance(ops, int) or ops < 1):
+            raise ValueError(f"Spec: operations_per_step must be a whole number >= 1, got {ops!r}")
         for ref in self.limits():
             v = concrete(ref.limit.value)
             if v is None:

@@ -40,6 +40,7 @@ class CheckKind(enum.StrEnum):
     REFERENCE_SOLVER = "reference_solver"
     FLOAT64 = "float64"
     SOLVER_AGREEMENT = "solver_agreement"
+    CONTROLLER_COST = "controller_cost"
 
     @property
     def text(self) -> str:
@@ -50,6 +51,7 @@ class CheckKind(enum.StrEnum):
             CheckKind.REFERENCE_SOLVER: "the reference solver",
             CheckKind.FLOAT64: "the float64 re-run",
             CheckKind.SOLVER_AGREEMENT: "solver agreement",
+            CheckKind.CONTROLLER_COST: "the controller's cost",
         }[self]
 
 

@@ -427,3 +427,41 @@ def test_cli_exports_the_best_design_of_a_run(paper, tmp_path, capsys):
     assert attempt.summary["controller_cost"]["ops_per_step"] == code.ops_per_step
     assert attempt.summary["controller_cost"]["state_size"] == 2
     assert main(["export", str(tmp_path / "nothing"), "--c", str(out)]) == 2
+
+
+def test_a_spec_can_limit_the_operations_per_step(tmp_path):
+    """``Spec(operations_per_step=N)``: every candidate's traced law is counted in its
+    worker; one over the limit fails the verdict, naming its count; one within passes
+    with the cost among its checks. A config takes it as ``[spec] operations_per_step``."""
+    from gencontrol_jax.config import ConfigError
+    from gencontrol_jax.search import DesignSettings, design
+
+    plant, scenario = gc.paper_case(t_end=0.05)
+    settings = DesignSettings(population=8, generations=2, max_attempts=1, verify=False)
+    runs = {}
+    for limit in (10, 100):
+        res = design(
+            plant,
+            scenario,
+            run_dir=tmp_path / f"limit{limit}",
+            objective=gc.Objective(spec=gc.Spec(operations_per_step=limit)),
+            settings=settings,
+        )
+        runs[limit] = res.history.attempts[0]
+    tight, loose = runs[10], runs[100]
+    ops = tight.summary["controller_cost"]["ops_per_step"]
+    assert ops > 10
+    assert not tight.diagnosis.passed and tight.diagnosis.has("too_costly")
+    assert f"fails on the controller's cost: operations per step {ops}" in (
+        tight.diagnosis.verdict.text()
+    )
+    check = loose.diagnosis.verdict.get(gc.CheckKind.CONTROLLER_COST)
+    assert check is not None and check.passed and check.cost == ops
+    with pytest.raises(ValueError, match="operations_per_step"):
+        gc.Spec(operations_per_step=0)
+    with pytest.raises(ConfigError, match=r"spec\.operations_per_step"):
+        build_config({"spec": {"operations_per_step": 2.5}})
+    assert (
+        build_config({"spec": {"operations_per_step": 200}}).objective.spec.operations_per_step
+        == 200
+    )

@@ -20,7 +20,7 @@ from ..scenario import truncated
 from ..simulate import initial_state, rollout
 from ..tuning import evaluate, tune
 from ..tuning.space import ParameterSpace
-from ..verdict import verify
+from ..verdict import Check, CheckKind, Failure, verify
 from .diagnosis import diagnose
 from .errors import describe_error
 from .restricted import SandboxError, check_source, load_controller_class
@@ -274,6 +274,10 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
             gain_names=_expanded_names(space, template),
             finalist_checks=job.finalist_checks,
         )
+        cost_info = _controller_cost(res.controller, nominal)
+        limit = problems["nominal"].objective.spec.operations_per_step
+        if limit is not None:
+            diag = diag.with_cost_check(_cost_check(cost_info, limit))
         v = diag.verdict
         finalist = (
             v.pending
@@ -305,7 +309,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
         "evaluations": res.evaluations + extra_evals,
         "best_history": res.best_history.tolist(),
         "polish_gain": res.polish.gain if res.polish else None,
-        "controller_cost": _controller_cost(res.controller, nominal),
+        "controller_cost": cost_info,
     }
     emit(
         "tuned",
@@ -325,6 +329,28 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
         "summary": summary,
         "leaves": leaves,
     }
+
+
+def _cost_check(cost: dict, limit: int) -> Check:
+    """The spec's ``operations_per_step`` against the traced law's count (a law the
+    count cannot trace fails, with the reason)."""
+    if "ops_per_step" not in cost:
+        return Check(
+            CheckKind.CONTROLLER_COST,
+            False,
+            detail=f"operations per step unknown ({cost.get('error', 'not counted')})",
+        )
+    ops = int(cost["ops_per_step"])
+    failure = Failure(
+        "operations_per_step", "operations per step", float(ops), float(limit), upper=True
+    )
+    return Check(
+        CheckKind.CONTROLLER_COST,
+        ops <= limit,
+        cost=float(ops),
+        failures=() if ops <= limit else (failure,),
+        detail=f"{ops} operations per step, limit {limit}" if ops <= limit else "",
+    )
 
 
 def _controller_cost(controller, nominal: dict) -> dict:

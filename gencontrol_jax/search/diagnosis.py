@@ -66,6 +66,7 @@ class Finding(enum.StrEnum):
     FAILS_REFERENCE_SOLVER = "fails_reference_solver"
     FAILS_FLOAT64 = "fails_float64"
     SOLVER_MISMATCH = "solver_mismatch"
+    TOO_COSTLY = "too_costly"  # more operations per step than the spec allows
 
 
 CHECK_FINDINGS = {
@@ -73,6 +74,7 @@ CHECK_FINDINGS = {
     CheckKind.REFERENCE_SOLVER: Finding.FAILS_REFERENCE_SOLVER,
     CheckKind.FLOAT64: Finding.FAILS_FLOAT64,
     CheckKind.SOLVER_AGREEMENT: Finding.SOLVER_MISMATCH,
+    CheckKind.CONTROLLER_COST: Finding.TOO_COSTLY,
 }
 
 
@@ -111,6 +113,15 @@ class Diagnosis:
         for c in checks:
             if not c.passed and c.kind in CHECK_FINDINGS:
                 facts.append(Fact(CHECK_FINDINGS[c.kind], c.describe(), float(c.cost or 0.0)))
+        return replace(self, verdict=verdict, passed=verdict.passed, facts=tuple(facts))
+
+    def with_cost_check(self, check: Check) -> "Diagnosis":
+        """The diagnosis with the controller-cost check added (finalist checks, if
+        planned, still pending)."""
+        verdict = self.verdict.with_checks([check], pending=self.verdict.pending)
+        facts = [f for f in self.facts if f.name is not Finding.TOO_COSTLY]
+        if not check.passed:
+            facts.append(Fact(Finding.TOO_COSTLY, check.describe(), float(check.cost or 0.0)))
         return replace(self, verdict=verdict, passed=verdict.passed, facts=tuple(facts))
 
     def to_dict(self) -> dict:

@@ -95,6 +95,7 @@ GUIDANCE = {  # diagnosis finding -> guidance snippet in prompts/guidance/
     Finding.FAILS_REFERENCE_SOLVER: "verification",
     Finding.SOLVER_MISMATCH: "verification",
     Finding.GAIN_AT_BOUND: "gain_at_bound",
+    Finding.TOO_COSTLY: "too_costly",
 }
 _FENCE = re.compile(r"```(?:python|py)?[ \t]*\n(.*?)```", re.DOTALL)
 

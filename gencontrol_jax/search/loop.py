@@ -147,7 +147,11 @@ def context_of(
         for name, s in scenario.exogenous.items()
     )
     spec = objective.spec
-    spec_text = "; ".join(spec.describe(r.key) for r in spec.limits()) + (
+    ops = spec.operations_per_step
+    spec_text = "; ".join(
+        [spec.describe(r.key) for r in spec.limits()]
+        + ([f"at most {ops} operations per control step in the law"] if ops else [])
+    ) + (
         "; robust over the uncertainty batch; verified on every finalist check (switched "
         "model, reference solver); J = sum of weighted terms, each limited quantity as "
         "value / limit (1.0 at its bound), plus settling, ITAE, chattering and a penalty "
