@@ -30,6 +30,8 @@ def _policy(args, llm: dict):
         opts["api_base"] = args.api_base
     if args.candidates:
         opts["n_candidates"] = args.candidates
+    if getattr(args, "no_vision", False):
+        opts["vision"] = False
     return LLMPolicy(model, cache_dir=cache, **opts)
 
 
@@ -290,6 +292,11 @@ def main(argv=None) -> int:
     d.add_argument("--llm", metavar="MODEL", help="litellm model string (default: offline rules)")
     d.add_argument("--api-base", help="OpenAI-compatible server URL for --llm")
     d.add_argument("--candidates", type=int, default=None, help="LLM candidates per round")
+    d.add_argument(
+        "--no-vision",
+        action="store_true",
+        help="never attach the waveform figure, even for a model that takes images",
+    )
     d.add_argument("--out", help="run folder (default runs/design-<time>)")
     d.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
     d.add_argument("--seed", type=int, default=None)

@@ -326,3 +326,35 @@ def test_the_prompt_shows_what_each_controller_costs_to_run(context):
     text = LLMPolicy("openai/x", api_key="test").user_prompt(History([best]), context)
     assert "Controller cost: 26 operations per step, 2 state values" in text
     assert "#0 AdaptiveSMC: J = 1.2, spec met, 26 ops/step" in text
+
+
+@pytest.mark.parametrize("vision", [True, False])
+def test_a_vision_model_is_shown_the_waveforms(server, tmp_path, vision):
+    """Through litellm to the loopback server with a model litellm knows takes images
+    (gpt-4o): the modify prompt carries the current best's waveform figure (simulated in
+    a worker, a PNG); with vision off, text only. The event log keeps the image's size,
+    not its bytes."""
+    import base64 as b64
+
+    server.queue += ["good"]
+    plant, scenario = gc.paper_case(t_end=0.1)
+    policy = LLMPolicy(
+        "openai/gpt-4o",
+        api_base=server.url,
+        api_key="test",
+        cache_dir=tmp_path / "cache",
+        vision=vision,
+    )
+    settings = DesignSettings(population=8, generations=2, max_attempts=2, verify=False)
+    design(plant, scenario, run_dir=tmp_path / "run", policy=policy, settings=settings)
+    content = server.requests[0]["body"]["messages"][1]["content"]
+    log = (tmp_path / "run" / "events.jsonl").read_text()
+    if not vision:
+        assert isinstance(content, str) and "image_url" not in log
+        return
+    text, image = content
+    assert text["type"] == "text" and "attached figure" in text["text"]
+    url = image["image_url"]["url"]
+    assert url.startswith("data:image/png;base64,")
+    assert b64.b64decode(url.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "[PNG, " in log and url[22:200] not in log

@@ -100,13 +100,19 @@ def _waveform_column(axes, plant, waveforms: dict) -> None:
     axes[0].legend(fontsize=8)
 
 
-def _waveforms(plant, waveforms: dict, ideal: dict | None = None, effects: str = "") -> bytes:
+def _waveforms(
+    plant,
+    waveforms: dict,
+    ideal: dict | None = None,
+    effects: str = "",
+    title: str = "Start-up and load steps: initial vs final controller (nominal)",
+) -> bytes:
     """Initial vs final controller on the nominal case; with implementation effects the
     ideal loop (left) and the loop as implemented (right) side by side."""
     if ideal is None:
         fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
         _waveform_column(axes, plant, waveforms)
-        axes[0].set_title("Start-up and load steps: initial vs final controller (nominal)")
+        axes[0].set_title(title)
         return _png(fig)
     fig, axes = plt.subplots(3, 2, figsize=(14, 7), sharex=True, sharey="row")
     _waveform_column(axes[:, 0], plant, ideal)

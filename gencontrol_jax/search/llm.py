@@ -11,6 +11,7 @@ disk, keyed on its content, so a resumed run replays the same replies; tokens an
 cost are counted per call and per run.
 """
 
+import base64
 import hashlib
 import json
 import os
@@ -161,6 +162,7 @@ class LLMPolicy(AbstractPolicy):
         max_history: int = 8,
         pool_size: int = 3,
         explore_after: int = 2,
+        vision: bool = True,
         on_call=None,
     ):
         if not model or ("/" not in model and not model.startswith(("gpt", "claude"))):
@@ -173,6 +175,9 @@ class LLMPolicy(AbstractPolicy):
         if pool_size < 1 or explore_after < 1:
             raise ValueError("LLMPolicy: pool_size >= 1 and explore_after >= 1")
         self.pool_size, self.explore_after = pool_size, explore_after
+        self.vision = vision
+        # set by the design loop: the PNG of an attempt's nominal waveforms (from a worker)
+        self.figure_of = None
         self.model, self.api_base, self.api_key = model, api_base, api_key
         self.n_candidates, self.temperature, self.timeout = n_candidates, temperature, timeout
         self.max_retries, self.backoff = max_retries, backoff
@@ -195,6 +200,7 @@ class LLMPolicy(AbstractPolicy):
             "max_history": self.max_history,
             "pool_size": self.pool_size,
             "explore_after": self.explore_after,
+            "vision": self.vision,
         }
 
     # -- prompts -------------------------------------------------------------------
@@ -348,7 +354,17 @@ class LLMPolicy(AbstractPolicy):
             else:
                 text = self.user_prompt(history, context, parent=target)
                 parent = target.id
-            reply = self.complete([system, {"role": "user", "content": text}], index=i)
+            content = text
+            image = self._figure(target) if kind == "modify" else None
+            if image is not None:
+                content = [
+                    {"type": "text", "text": text + "\n\n" + prompt("figure").strip()},
+                    {
+                        "type": "image_url",
+                        "image_url": {"url": "data:image/png;base64," + image},
+                    },
+                ]
+            reply = self.complete([system, {"role": "user", "content": content}], index=i)
             code = extract_code(reply["text"])
             rationale = _explanation(reply["text"]) or "(no explanation)"
             move = {"repair": "repair", "propose": "new structure"}.get(kind, "modify")
@@ -442,10 +458,29 @@ class LLMPolicy(AbstractPolicy):
         self._record(record)
         return record
 
+    def sees_images(self) -> bool:
+        """Vision on, a figure source set, and a model litellm knows to take images."""
+        if not (self.vision and self.figure_of is not None):
+            return False
+        try:
+            return bool(_litellm().supports_vision(model=self.model))
+        except Exception:  # a model litellm does not know: text only
+            return False
+
+    def _figure(self, attempt: Attempt | None) -> str | None:
+        """The base64 PNG of ``attempt``'s waveforms when the model takes images."""
+        if attempt is None or not self.sees_images():
+            return None
+        try:
+            png = self.figure_of(attempt)
+        except Exception:  # no figure (a worker failure): the text prompt still goes
+            return None
+        return base64.b64encode(png).decode() if png else None
+
     def _record(self, record: dict) -> None:
         self.calls.append(record)
         if self.on_call is not None:
-            self.on_call(record)
+            self.on_call({**record, "messages": _loggable(record.get("messages"))})
 
     def usage(self) -> dict:
         return usage_of(self.calls)
@@ -490,6 +525,25 @@ def _retryable(e: Exception, litellm) -> bool:
             e, getattr(litellm, "BadRequestError", ())
         )
     return isinstance(e, TimeoutError | ConnectionError)
+
+
+def _loggable(messages):
+    """Messages for the event log: an attached image as its size, not its bytes (the
+    request cache keeps the whole request)."""
+    if not messages:
+        return messages
+    out = []
+    for m in messages:
+        content = m.get("content")
+        if isinstance(content, list):
+            content = [
+                {"type": "image_url", "image_url": f"[PNG, {len(p['image_url']['url'])} chars]"}
+                if p.get("type") == "image_url"
+                else p
+                for p in content
+            ]
+        out.append({**m, "content": content})
+    return out
 
 
 def _cost_text(a: Attempt, short: bool = False) -> str:

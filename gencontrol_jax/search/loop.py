@@ -229,6 +229,7 @@ class _Runner:
         self.progress = progress or (lambda e: None)
         if isinstance(policy, LLMPolicy):
             policy.on_call = lambda rec: self.emit("llm_call", **rec)
+            policy.figure_of = self.waveform_png
         self.context = context_of(
             self.nominal_problem, self.nominal, self.nominal_problem.objective, self.batch_problem
         )
@@ -333,6 +334,22 @@ class _Runner:
             unit_point=tuple(float(z) for z in res["unit_point"]),
             diagnosis=Diagnosis.from_dict(res["diagnosis"]),
             summary=res["summary"],
+        )
+
+    def waveform_png(self, a: Attempt) -> bytes:
+        """The nominal waveforms of attempt ``a`` as a PNG (simulated in a worker, drawn
+        here from the numbers), for a model that takes images."""
+        from ..report.build import _waveforms
+
+        spec = {"source": a.candidate.source, "unit_point": list(a.unit_point)}
+        data = self.pool.run({"task": "waveforms", "controller": spec})
+        if not data.get("ok"):
+            raise RuntimeError(data.get("reason", "no waveforms"))
+        plant = self.nominal_problem.plants
+        return _waveforms(
+            plant,
+            {f"{a.class_name} (#{a.id})": data["waveforms"]},
+            title=f"Nominal run of {a.class_name} (attempt #{a.id}, J = {a.cost:.4g})",
         )
 
     def worker_event(self, e: dict) -> None:

@@ -147,6 +147,16 @@ def task_report(task, setup, emit):
     return out
 
 
+def task_waveforms(task, setup, emit):
+    """One controller's recorded nominal run (the figure a vision model is shown)."""
+    from ..tuning import evaluate
+
+    ctrl = _controller(task["controller"], setup["nominal"])
+    traj = evaluate(setup["problems"]["nominal"], ctrl, record=True).trajectory
+    keys = ("time", "output", "current", "input", "reference")
+    return {"ok": True, "waveforms": {k: _npy(traj[k][0]) for k in keys}}
+
+
 def _loops(problems, controller) -> list[dict]:
     """The final controller on the implemented loop and on the ideal one: J, verdict and
     worst-case spec figures of the nominal case and the batch."""
@@ -240,6 +250,7 @@ TASKS = {
     "leaves": task_leaves,
     "baseline": task_baseline,
     "report": task_report,
+    "waveforms": task_waveforms,
     "export_c": task_export_c,
 }
 
