@@ -134,6 +134,9 @@ def _member_values(problem: Problem, ev) -> tuple[dict, dict, np.ndarray]:
     m = ev.metrics
     values, limits = {}, {}
     ok = ~np.asarray(m.diverged, bool).reshape(-1)
+    if ev.figures is not None:  # the linearised loop must be stable too (as Spec.check)
+        radius = np.asarray(ev.figures.spectral_radius, float).reshape(ok.size, -1)
+        ok &= np.nan_to_num(radius, nan=np.inf).max(axis=1) < 1.0
     for ref in spec.applicable(m):
         v = np.asarray(spec.measure(ref, m, ev.figures), float).reshape(ok.size, -1)
         upper = ref.info.upper
@@ -174,8 +177,9 @@ def verify_draws(
     **Arguments:**
 
     - ``problem``: a one-member :class:`~gencontrol_jax.tuning.Problem` (its plant and
-      scenario are the nominal case; its objective, integrator, delay and metrics are used
-      for every draw).
+      scenario are the nominal case; its objective, integrator, delay, metrics and
+      implementation effects are used for every draw, draw ``i`` with the noise key of
+      member ``i``).
     - ``ranges``: as :func:`~gencontrol_jax.uncertainty_batch` (a relative half-range or
       an absolute ``(low, high)`` per plant parameter or exogenous schedule).
     - ``draws``: the number of draws; ``mode="grid"`` takes a dense grid of
@@ -205,6 +209,12 @@ def verify_draws(
     chunk = max(1, min(chunk, math.ceil(draws / procs)))  # every process gets a chunk
     chunk = int(math.ceil(chunk / len(devices)) * len(devices))
     n_chunks = math.ceil(draws / chunk)
+    if n_chunks < procs:
+        raise ValueError(
+            f"verify_draws: {draws} draws in chunks of {chunk} ({len(devices)} devices per "
+            f"process) leave some of the {procs} processes without a chunk; ask for at "
+            f"least {procs * len(devices)} draws"
+        )
     nominal = {n: nominal_of(plant, scenario, n) for n in names}
     costs = np.full(draws, np.nan)
     passed = np.zeros(draws, bool)
@@ -227,7 +237,8 @@ def verify_draws(
             integrator=problem.integrator,
             delay=problem.delay,
             metrics=problem.metrics,
-        )
+            implementation=problem.implementation,
+        ).replace(member_ids=jnp.asarray(index, jnp.int32))  # draw i's own noise key
         ev = evaluate(_shard(chunk_problem, mesh, chunk), controller)
         vals, limits, ok = _member_values(chunk_problem, ev)
         keep = index < draws

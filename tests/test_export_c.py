@@ -30,6 +30,7 @@ from gencontrol_jax.codegen import (
     generate_c,
     measurement_names,
 )
+from gencontrol_jax.codegen.validate import UnsafeC, validate_c
 from gencontrol_jax.config import build_config
 from gencontrol_jax.controllers import TEMPLATES, AbstractController, Bound, gain
 from gencontrol_jax.plants import PLANTS
@@ -219,6 +220,7 @@ def check_c_is_the_controller(plant, scenario, nominal, ctrl, folder, name):
     res, meas, ref, u_jax = recorded_run(plant, ctrl, scenario)
     code = generate_c(ctrl, nominal, name=name, measurements=measurement_names(plant, scenario))
     assert sorted(n for n, _ in code.fields) == sorted(meas)
+    validate_c(code.header, code.source, code.name, code.precision)  # what the parent accepts
     driver = CDriver(code, compile_c(code, folder))
     assert_commands_match(driver.run(meas, ref), u_jax)
     closed = gc.simulate(plant, CStep(gain(0.5), CDriver(code, folder / f"lib{name}.so")), scenario)
@@ -465,3 +467,37 @@ def test_a_spec_can_limit_the_operations_per_step(tmp_path):
         build_config({"spec": {"operations_per_step": 200}}).objective.spec.operations_per_step
         == 200
     )
+
+
+@pytest.mark.parametrize(
+    ("forged", "word"),
+    [
+        ('#include "/etc/passwd"', "not written by the generator"),
+        ('    system("rm -rf ~");', "not written by the generator"),
+        ("    const float t98 = system(0);", "not a local"),
+        ("    const float t98 = *(&t0 + 100);", "unexpected text"),
+        ("    state->K[7] = 1.0f;", "out of bounds"),
+        ("    state->secret = 1.0f;", "not a field"),
+        ("    const float t98 = meas;", "other than as meas->field"),
+        ("    const float t98 = expf;", "other than as a call"),
+        ('    __asm__("nop");', "not written by the generator"),
+        ("*/ int x;", "never opened"),
+        ("    const float t98 = 1.0f; // a line comment", "line comments"),
+        ("    const float t0 = 1.0f;", "declared twice"),
+        ("    const float t98 = (char *)0;", "type name outside a cast"),
+    ],
+)
+def test_the_parent_refuses_c_the_generator_would_not_write(paper, nominal, forged, word):
+    """A worker that untrusted code took over could answer any text: the design process
+    writes the C only if every line has a shape of the generator's (arithmetic over the
+    function's locals, the declared struct fields and <math.h> functions)."""
+    ctrl = gc.get_template("adaptive_smc").default(nominal)
+    code = generate_c(ctrl, nominal, name="ctl", measurements=("y", "v_out", "i_L", "v_in"))
+    validate_c(code.header, code.source, "ctl", "float")  # the genuine text passes
+    lines = code.source.splitlines()
+    at = max(i for i, line in enumerate(lines) if line.strip().startswith("return"))
+    forged_source = "\n".join([*lines[:at], forged, *lines[at:]])
+    with pytest.raises(UnsafeC, match=re.escape(word)):
+        validate_c(code.header, forged_source, "ctl", "float")
+    with pytest.raises(UnsafeC):
+        validate_c(code.header + "\nvoid evil(void);\n", code.source, "ctl", "float")

@@ -274,6 +274,11 @@ def test_the_pool_repairs_then_grows_several_branches_and_explores_when_stale(co
     assert history.stale_rounds() == 2
     kinds = [k for k, _ in policy.plan(history)]
     assert kinds == ["propose", "modify", "modify", "modify"]
+    # not every stale round: the next one grows the pool again, the one after explores
+    history.attempts.append(tuned(6, 5, "SuperTwisting", 3.1, 2))
+    assert [k for k, _ in policy.plan(history)] == ["modify"] * 4
+    history.attempts.append(tuned(7, 6, "SuperTwisting", 3.2, 2))
+    assert policy.plan(history)[0][0] == "propose"
     fresh = policy.user_prompt(history, context, fresh=True)
     assert "have stalled" in fresh and "#2 AdaptiveSMC: J = 1" in fresh
     branch = policy.user_prompt(history, context, parent=attempts[3])

@@ -200,6 +200,10 @@ def test_a_resonance_calls_for_the_notch():
     (w_r, z_r), *_ = resonances(model)
     assert w_r == pytest.approx(wn) and z_r == pytest.approx(zeta)
     assert ladder_for(model)[:2] == (gc.controllers.PI, gc.controllers.PINotch)
+    # an undamped pair (Re p = 0) is the sharpest resonance of all, not "no resonance"
+    undamped = PlantModel.of(gc.TransferFunctionPlant(num=[1.0], den=[1.0, 0.0, 100.0, 0.0]))
+    assert resonances(undamped) == [(pytest.approx(10.0), 0.0)]
+    assert gc.controllers.PINotch in ladder_for(undamped)
     assert gc.controllers.PINotch not in ladder_for(
         PlantModel.of(gc.TransferFunctionPlant(num=[1.0], den=[1.0, 3.0, 2.0]))
     )

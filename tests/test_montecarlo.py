@@ -136,3 +136,27 @@ def test_two_processes_give_the_single_process_result(case, tmp_path):
         np.testing.assert_allclose(o["costs"], single.costs, rtol=1e-6)
         assert o["passed"] == single.passed.tolist()
         np.testing.assert_allclose(o["L"], single.parameters["inductance"], rtol=1e-12)
+
+
+def test_draws_of_an_implemented_loop_have_their_own_noise(case):
+    """With implementation effects the draws run as implemented, draw i with the noise
+    key of member i whatever the chunking (not the ideal loop, not one shared draw)."""
+    from gencontrol_jax.implementation import Implementation, Sensor
+
+    plant, scenario, ctrl = case
+    impl = Implementation.build(
+        plant, {"v_out": Sensor(bits=12, full_scale=(0.0, 150.0), noise_rms=0.3)}, pwm_bits=10
+    )
+    implemented = Problem.build(plant, scenario, implementation=impl)
+    ranges = {"inductance": 0.3}
+    a = gc.verify_draws(implemented, ctrl, ranges, draws=8, chunk=2)
+    b = gc.verify_draws(implemented, ctrl, ranges, draws=8, chunk=8)
+    ideal = gc.verify_draws(Problem.build(plant, scenario), ctrl, ranges, draws=8, chunk=8)
+    # an ADC or PWM makes J jump with the state: another chunk size (another XLA program)
+    # may round one sample a level differently (about 1e-5 of J seen)
+    np.testing.assert_allclose(a.costs, b.costs, rtol=1e-4)
+    assert not np.allclose(a.costs, ideal.costs, rtol=1e-2)
+    # draw 3 alone, as member 3 (its noise key) of a problem of its own plant: the same J
+    ((p, s),) = members_of(plant, scenario, [{"inductance": a.parameters["inductance"][3] / 1e-3}])
+    alone = Problem.build(p, s, implementation=impl).replace(member_ids=np.array([3]))
+    assert evaluate(alone, ctrl).cost == pytest.approx(a.costs[3], rel=1e-3)  # see above

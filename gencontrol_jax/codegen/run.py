@@ -2,16 +2,20 @@
 
 The design's source may have been written by a language model, and tracing it runs it,
 so the tracing happens in a worker process (as for the report): the worker returns the
-C text, this process only checks its shape and writes the two files under the names
-it chose itself.
+C text, and this process accepts it only if every line has a shape the generator
+writes (:mod:`.validate`: arithmetic over the function's locals, the declared struct
+fields and ``<math.h>`` functions, nothing else), then writes the two files under the
+names it chose itself.
 """
 
+import re
 from pathlib import Path
 
 from ..search.history import rank
 from ..search.store import RunStore
 from ..search.worker import WorkerPool
 from .c import PRECISIONS, CCode
+from .validate import UnsafeC, validate_c
 
 
 def export_run_c(
@@ -31,6 +35,8 @@ def export_run_c(
     """
     if precision not in PRECISIONS:
         raise ValueError(f"C export: precision must be one of {PRECISIONS}, got {precision!r}")
+    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]{0,47}", name):
+        raise ValueError(f"C export: name must be a C identifier (at most 48 chars), got {name!r}")
     store = RunStore(run_dir)
     if not (Path(run_dir) / "config.json").exists():
         raise FileNotFoundError(f"{run_dir}: not a run folder (no config.json)")
@@ -54,5 +60,11 @@ def export_run_c(
         raise ValueError(f"{run_dir}: the worker's C export is malformed ({e})") from None
     if code.name != name or code.precision != precision:
         raise ValueError(f"{run_dir}: the worker returned C code for another name or precision")
+    if not code.class_name.isidentifier():
+        raise ValueError(f"{run_dir}: the worker's C export names no valid class")
+    try:
+        validate_c(code.header, code.source, name, precision)
+    except UnsafeC as e:
+        raise ValueError(f"{run_dir}: the worker's C export was refused: {e}") from None
     code.write(directory)
     return code

@@ -41,13 +41,14 @@ RESONANCE_DAMPING = 0.3
 
 
 def resonances(model: PlantModel, damping: float = RESONANCE_DAMPING) -> list[tuple[float, float]]:
-    """``(wn, zeta)`` of the plant's stable, lightly damped pole pairs (``zeta < damping``),
-    most lightly damped first."""
+    """``(wn, zeta)`` of the plant's lightly damped pole pairs (``0 <= zeta < damping``,
+    undamped ones included), most lightly damped first."""
     out = []
     for p in model.poles():
-        if p.imag > 0 and p.real < 0:
+        # stable or undamped (Re p = 0 up to rounding: the sharpest resonance of all)
+        if p.imag > 0 and p.real <= 1e-12 * abs(p):
             wn = abs(p)
-            out.append((float(wn), float(-p.real / wn)))
+            out.append((float(wn), max(float(-p.real / wn), 0.0)))
     return sorted((r for r in out if r[1] < damping), key=lambda r: r[1])
 
 

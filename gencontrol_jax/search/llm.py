@@ -333,7 +333,10 @@ class LLMPolicy(AbstractPolicy):
         pool = history.pool(self.pool_size)
         if not pool:
             return plans + [("propose", None)] * (n - len(plans))
-        if len(plans) < n and history.stale_rounds() >= self.explore_after:
+        stale = history.stale_rounds()
+        # every explore_after-th stale round asks for a new structure (not every round:
+        # with one request per round the pool would never be grown again)
+        if len(plans) < n and stale >= self.explore_after and stale % self.explore_after == 0:
             plans.append(("propose", None))
         i = 0
         while len(plans) < n:
@@ -550,7 +553,7 @@ def _cost_text(a: Attempt, short: bool = False) -> str:
     """What the controller costs to run (operations per step, state values), if known:
     of two equally good structures the cheaper one deploys more easily."""
     c = (a.summary or {}).get("controller_cost") or {}
-    if "ops_per_step" not in c:
+    if "ops_per_step" not in c or "state_size" not in c:
         return ""
     if short:
         return f", {c['ops_per_step']} ops/step"

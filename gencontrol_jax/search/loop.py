@@ -201,11 +201,18 @@ def next_prompts(run_dir: Path | str) -> list[dict]:
     ctx = context_of(
         probs["nominal"], store.config["nominal"], probs["nominal"].objective, probs["batch"]
     )
-    policy = LLMPolicy("openai/inspection-only", api_key="none")  # builds text, never calls
+    settings = store.config.get("policy_settings", {})
+    policy = LLMPolicy(  # builds text, never calls
+        "openai/inspection-only",
+        api_key="none",
+        **{k: settings[k] for k in ("pool_size", "explore_after") if k in settings},
+    )
     history = history_of(store)
+    kind, target = policy.plan(history)[0]  # the run's first request of its next round
+    arg = {"repair": {"repair": target}, "propose": {"fresh": True}}.get(kind, {"parent": target})
     return [
         {"role": "system", "content": policy.system_prompt(ctx)},
-        {"role": "user", "content": policy.user_prompt(history, ctx)},
+        {"role": "user", "content": policy.user_prompt(history, ctx, **arg)},
     ]
 
 

@@ -31,6 +31,9 @@ class Problem(eqx.Module):
     delay: bool = eqx.field(static=True)
     metrics: MetricsConfig
     implementation: Implementation | None = None
+    # the members' indices for their noise keys (None: 0 .. batch - 1); a chunk of a
+    # larger set of draws gives its members their global indices (montecarlo.verify_draws)
+    member_ids: jax.Array | None = None
 
     @classmethod
     def build(
@@ -154,7 +157,10 @@ class Problem(eqx.Module):
         the trajectories (``None`` unless ``record``), from one simulation per member."""
         return jax.vmap(
             lambda p, s, i: self._scored(p, controller, s, record, self._member_implementation(i))
-        )(self.plants, self.scenarios, np.arange(self.batch_size))
+        )(self.plants, self.scenarios, self._ids())
+
+    def _ids(self):
+        return np.arange(self.batch_size) if self.member_ids is None else self.member_ids
 
     def member_swarm_costs(self, controllers: AbstractController) -> jax.Array:
         """J of a swarm (controllers with a leading particle axis) on every member.
@@ -169,7 +175,7 @@ class Problem(eqx.Module):
                 controllers
             )
 
-        return jax.vmap(member)(self.plants, self.scenarios, np.arange(self.batch_size))
+        return jax.vmap(member)(self.plants, self.scenarios, self._ids())
 
     def cost(self, controller: AbstractController) -> jax.Array:
         """Aggregated J over the batch (the PSO fitness)."""
