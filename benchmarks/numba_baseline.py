@@ -20,21 +20,13 @@ baseline does less work than the JAX rows it is compared with.
 """
 
 import numpy as np
+from baselines import PLANT_KEYS  # same folder: the scripts run with it on sys.path
 from numba import njit, prange
 
 #: columns of ``closed_loop``'s result
 OUTPUTS = ("inductor_current", "capacitor_voltage", "itae", "duty_variation", "peak_error")
-#: columns of the per-lane plant table
-PLANT_COLUMNS = (
-    "inductance",
-    "capacitance",
-    "switching_frequency",
-    "inductor_resistance",
-    "capacitor_esr",
-    "switch_resistance",
-    "diode_drop",
-    "input_voltage",
-)
+#: columns of the per-lane plant table: the numpy baseline's plant keys and the input
+PLANT_COLUMNS = (*PLANT_KEYS, "input_voltage")
 _EPS = 1e-9
 
 

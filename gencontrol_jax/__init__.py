@@ -27,6 +27,7 @@ from .metrics import SegmentKind as SegmentKind
 from .metrics import metrics_from_trajectory as metrics_from_trajectory
 from .montecarlo import DrawVerification as DrawVerification
 from .montecarlo import verify_draws as verify_draws
+from .montecarlo import verify_run as verify_run
 from .objective import Limit as Limit
 from .objective import Objective as Objective
 from .objective import Quantity as Quantity

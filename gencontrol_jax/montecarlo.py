@@ -33,7 +33,14 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .controllers import AbstractController
-from .scenario import factor_bounds, members_of, nominal_of, stack
+from .scenario import (
+    InitialCondition,
+    factor_bounds,
+    members_of,
+    nominal_of,
+    scaled_batch,
+    stack,
+)
 from .tuning import Problem, evaluate
 
 
@@ -50,6 +57,37 @@ class DrawVerification:
     processes: int
     devices: int
     wall_s: float
+
+    def to_dict(self) -> dict:
+        """Plain numbers (what a worker sends back)."""
+        return {
+            "parameters": {k: v.tolist() for k, v in self.parameters.items()},
+            "costs": self.costs.tolist(),
+            "values": {k: v.tolist() for k, v in self.values.items()},
+            "limits": {k: [float(lim), bool(up)] for k, (lim, up) in self.limits.items()},
+            "passed": self.passed.tolist(),
+            "mode": self.mode,
+            "processes": self.processes,
+            "devices": self.devices,
+            "wall_s": self.wall_s,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DrawVerification":
+        def arr(v, dtype=float):
+            return np.asarray(v, dtype)
+
+        return cls(
+            parameters={str(k): arr(v) for k, v in d["parameters"].items()},
+            costs=arr(d["costs"]),
+            values={str(k): arr(v) for k, v in d["values"].items()},
+            limits={str(k): (float(lim), bool(up)) for k, (lim, up) in d["limits"].items()},
+            passed=arr(d["passed"], bool),
+            mode=str(d["mode"]),
+            processes=int(d["processes"]),
+            devices=int(d["devices"]),
+            wall_s=float(d["wall_s"]),
+        )
 
     @property
     def draws(self) -> int:
@@ -216,6 +254,10 @@ def verify_draws(
             f"least {procs * len(devices)} draws"
         )
     nominal = {n: nominal_of(plant, scenario, n) for n in names}
+    per_member = scenario.initial is InitialCondition.STEADY_STATE
+    if not per_member:  # the range's corners checked once (clear errors); draws built by array ops
+        corners = np.array(np.meshgrid(*[[0, 1]] * len(names))).reshape(len(names), -1).T
+        members_of(plant, scenario, [{n: bounds[n][c] for n, c in zip(names, r)} for r in corners])
     costs = np.full(draws, np.nan)
     passed = np.zeros(draws, bool)
     params: dict[str, np.ndarray] = {}
@@ -224,12 +266,15 @@ def verify_draws(
     for c in range(me, n_chunks, procs):
         index = np.arange(c * chunk, (c + 1) * chunk)  # padded past `draws` with real draws
         u = _unit_draws(seed, index, len(names), mode, draws)
-        factors = [
-            {n: bounds[n][0] + ui * (bounds[n][1] - bounds[n][0]) for n, ui in zip(names, row)}
-            for row in u
-        ]
-        pairs = members_of(plant, scenario, factors)
-        plants, scenarios = stack([p for p, _ in pairs]), stack([s for _, s in pairs])
+        factors = {
+            n: bounds[n][0] + u[:, j] * (bounds[n][1] - bounds[n][0]) for j, n in enumerate(names)
+        }
+        if per_member:  # each member starts at its own equilibrium
+            rows = [{n: f[i] for n, f in factors.items()} for i in range(len(index))]
+            pairs = members_of(plant, scenario, rows)
+            plants, scenarios = stack([p for p, _ in pairs]), stack([s for _, s in pairs])
+        else:
+            plants, scenarios = scaled_batch(plant, scenario, factors)
         chunk_problem = Problem.build(
             plants,
             scenarios,
@@ -265,6 +310,52 @@ def verify_draws(
         devices=len(devices),
         wall_s=time.perf_counter() - t0,
     )
+
+
+def verify_run(
+    run_dir,
+    ranges: Mapping[str, float | Sequence[float]],
+    *,
+    draws: int = 1000,
+    seed: int = 0,
+    mode: str = "monte_carlo",
+    chunk: int = 256,
+) -> DrawVerification:
+    """:func:`verify_draws` of the best design of a run folder, run in a worker process
+    (the design's source may be a language model's): this process gets numbers back."""
+    from .search.history import rank
+    from .search.store import RunStore
+    from .search.worker import Limits, WorkerPool
+
+    store = RunStore(run_dir)
+    tuned = [a for a in store.attempts() if a.ok]
+    if not tuned:
+        raise ValueError(f"{run_dir}: no tuned design to verify yet")
+    best = min(tuned, key=rank)
+    spec = {"source": best.candidate.source, "unit_point": list(best.unit_point)}
+    pool = WorkerPool(
+        {"problems": store.problem(), "nominal": store.config["nominal"]},
+        limits=Limits(wall_time=3600.0),
+    )
+    try:
+        out = pool.run(
+            {
+                "task": "verify_draws",
+                "controller": spec,
+                "ranges": {
+                    k: v if isinstance(v, int | float) else list(v) for k, v in ranges.items()
+                },
+                "draws": draws,
+                "seed": seed,
+                "mode": mode,
+                "chunk": chunk,
+            }
+        )
+    finally:
+        pool.close()
+    if not out.get("ok"):
+        raise ValueError(f"{run_dir}: verification of the draws failed: {out.get('reason')}")
+    return DrawVerification.from_dict(out["result"])
 
 
 def _gather(costs, passed, values):

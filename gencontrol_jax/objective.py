@@ -272,7 +272,7 @@ class Spec(eqx.Module):
     ``phase_margin`` (deg), ``gain_margin`` (dB). The last four come from the loop's
     linear analysis (:mod:`gencontrol_jax.analysis`). ``steady_window``: the fraction
     of each segment the steady-state error is averaged over. ``operations_per_step``:
-    at most this many operations per control step in the controller's traced law (what
+    fewer than this many operations per control step in the controller's traced law (what
     its C export executes; checked once per candidate, not simulated).
     """
 

@@ -351,6 +351,37 @@ def members_of(plant: AbstractPlant, scenario: Scenario, factors: Sequence[Mappi
     return pairs
 
 
+def scaled_batch(
+    plant: AbstractPlant, scenario: Scenario, factors: Mapping[str, np.ndarray]
+) -> tuple[AbstractPlant, Scenario]:
+    """The stacked batch of ``plant`` and ``scenario`` scaled by ``factors`` (``{name:
+    array of one factor per member}``), built with array operations: what
+    :func:`members_of` and :func:`stack` give, without a Python loop over members.
+    The members are not checked one by one (check the range's corners with
+    :func:`members_of`); a scenario that starts at the steady state needs
+    :func:`members_of` (each member's own equilibrium)."""
+    if scenario.initial is InitialCondition.STEADY_STATE and scenario.initial_state is None:
+        raise ValueError("scaled_batch: a steady-state start needs members_of (per member)")
+    n = len(next(iter(factors.values())))
+
+    def tile(a):
+        return jnp.broadcast_to(a, (n, *jnp.shape(a)))
+
+    plants, scenarios = jax.tree.map(tile, (plant, scenario))
+    for name, f in factors.items():
+        f = jnp.asarray(f, jnp.result_type(float))
+        if name in scenario.exogenous:
+            vals = scenarios.exogenous[name].values
+            scenarios = eqx.tree_at(
+                lambda s, n=name: s.exogenous[n].values,
+                scenarios,
+                vals * f.reshape((n,) + (1,) * (vals.ndim - 1)),
+            )
+        else:
+            plants = eqx.tree_at(lambda p, n=name: getattr(p, n), plants, getattr(plants, name) * f)
+    return plants, scenarios
+
+
 def uncertainty_batch(
     plant: AbstractPlant,
     scenario: Scenario,

@@ -160,3 +160,43 @@ def test_draws_of_an_implemented_loop_have_their_own_noise(case):
     ((p, s),) = members_of(plant, scenario, [{"inductance": a.parameters["inductance"][3] / 1e-3}])
     alone = Problem.build(p, s, implementation=impl).replace(member_ids=np.array([3]))
     assert evaluate(alone, ctrl).cost == pytest.approx(a.costs[3], rel=1e-3)  # see above
+
+
+def test_the_array_built_batch_is_the_member_by_member_one(case):
+    """scaled_batch builds a chunk with array operations; it is exactly what building
+    each member and stacking them gives (every leaf, every shape)."""
+    import jax
+
+    from gencontrol_jax.scenario import scaled_batch, stack
+
+    plant, scenario, _ = case
+    factors = {"inductance": np.array([0.8, 1.1, 1.3]), "input_voltage": np.array([0.9, 1.0, 1.2])}
+    fast = scaled_batch(plant, scenario, factors)
+    rows = [{k: v[i] for k, v in factors.items()} for i in range(3)]
+    pairs = members_of(plant, scenario, rows)
+    slow = stack([p for p, _ in pairs]), stack([s for _, s in pairs])
+    assert jax.tree.structure(fast) == jax.tree.structure(slow)
+    for a, b in zip(jax.tree.leaves(fast), jax.tree.leaves(slow), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_run_folder_is_verified_in_a_worker(tmp_path, case):
+    """verify_run: the run's best design (maybe a model's code) runs in a worker; the
+    numbers that come back are those of verify_draws on the same problem and design."""
+    from gencontrol_jax.search import DesignSettings, design, load_best
+
+    plant, scenario, _ = case
+    run = tmp_path / "run"
+    design(
+        plant,
+        scenario,
+        run_dir=run,
+        settings=DesignSettings(population=8, generations=2, max_attempts=1, verify=False),
+    )
+    remote = gc.verify_run(run, {"inductance": 0.3}, draws=6, chunk=6)
+    local = gc.verify_draws(
+        Problem.build(plant, scenario), load_best(run), {"inductance": 0.3}, draws=6, chunk=6
+    )
+    np.testing.assert_allclose(remote.costs, local.costs, rtol=1e-6)
+    assert remote.passed.tolist() == local.passed.tolist()
+    np.testing.assert_allclose(remote.parameters["inductance"], local.parameters["inductance"])

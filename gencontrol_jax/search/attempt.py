@@ -341,15 +341,16 @@ def _cost_check(cost: dict, limit: int) -> Check:
             detail=f"operations per step unknown ({cost.get('error', 'not counted')})",
         )
     ops = int(cost["ops_per_step"])
+    ok = ops < limit  # strict, like every limit of the spec (and as Failure prints it)
     failure = Failure(
         "operations_per_step", "operations per step", float(ops), float(limit), upper=True
     )
     return Check(
         CheckKind.CONTROLLER_COST,
-        ops <= limit,
+        ok,
         cost=float(ops),
-        failures=() if ops <= limit else (failure,),
-        detail=f"{ops} operations per step, limit {limit}" if ops <= limit else "",
+        failures=() if ok else (failure,),
+        detail=f"{ops} operations per step, limit < {limit}" if ok else "",
     )
 
 

@@ -150,7 +150,7 @@ def context_of(
     ops = spec.operations_per_step
     spec_text = "; ".join(
         [spec.describe(r.key) for r in spec.limits()]
-        + ([f"at most {ops} operations per control step in the law"] if ops else [])
+        + ([f"fewer than {ops} operations per control step in the law"] if ops else [])
     ) + (
         "; robust over the uncertainty batch; verified on every finalist check (switched "
         "model, reference solver); J = sum of weighted terms, each limited quantity as "

@@ -157,6 +157,23 @@ def task_waveforms(task, setup, emit):
     return {"ok": True, "waveforms": {k: _npy(traj[k][0]) for k in keys}}
 
 
+def task_verify_draws(task, setup, emit):
+    """The best design on many plant draws (montecarlo.verify_draws), as numbers."""
+    from ..montecarlo import verify_draws
+
+    ctrl = _controller(task["controller"], setup["nominal"])
+    res = verify_draws(
+        setup["problems"]["nominal"],
+        ctrl,
+        task["ranges"],
+        draws=task["draws"],
+        seed=task["seed"],
+        mode=task["mode"],
+        chunk=task["chunk"],
+    )
+    return {"ok": True, "result": res.to_dict()}
+
+
 def _loops(problems, controller) -> list[dict]:
     """The final controller on the implemented loop and on the ideal one: J, verdict and
     worst-case spec figures of the nominal case and the batch."""
@@ -251,6 +268,7 @@ TASKS = {
     "baseline": task_baseline,
     "report": task_report,
     "waveforms": task_waveforms,
+    "verify_draws": task_verify_draws,
     "export_c": task_export_c,
 }
 
