@@ -178,18 +178,7 @@ def context_of(
 def history_of(store: RunStore) -> History:
     """The attempts of a run folder's finished rounds (with their finalist checks)."""
     done = {e["round"] for e in store.events("round_done")}
-    history = History(
-        [
-            Attempt.from_dict(e["attempt"])
-            for e in store.events("attempt")
-            if e["attempt"]["round"] in done
-        ]
-    )
-    for e in store.events("attempt_verified"):
-        a = Attempt.from_dict(e["attempt"])
-        if a.id < len(history.attempts):
-            history.attempts[a.id] = a
-    return history
+    return History([a for a in store.attempts() if a.round in done])
 
 
 def next_prompts(run_dir: Path | str) -> list[dict]:
