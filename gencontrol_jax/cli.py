@@ -19,7 +19,10 @@ def _policy(args, llm: dict):
 
     model = args.llm or llm.get("model")
     if not model:
-        return RulePolicy()
+        rules = {k: llm[k] for k in ("pool_size", "n_candidates") if k in llm}
+        if getattr(args, "candidates", None):
+            rules["n_candidates"] = args.candidates
+        return RulePolicy(**rules)
     from .config import _llm_keys
     from .search.llm import LLMPolicy
 
@@ -65,7 +68,8 @@ def cmd_design(args) -> int:
         cfg = load_config(args.config)
         out = Path(args.out or f"runs/design-{time.strftime('%Y%m%d-%H%M%S')}")
         d = dict(cfg.design)
-        for key in ("start", "population", "generations", "max_attempts", "seed", "wall_time"):
+        keys = ("start", "population", "generations", "max_attempts", "seed", "wall_time")
+        for key in (*keys, "workers", "ray_address"):
             if getattr(args, key) is not None:
                 d[key] = getattr(args, key)
         if isinstance(d.get("start"), str) and d["start"].endswith(".py"):
@@ -208,7 +212,7 @@ def cmd_bench(args) -> int:
 def cmd_doctor(args) -> int:
     """What this machine gives the design loop: the candidate isolation that runs, JAX."""
     import shutil
-    from importlib.metadata import version
+    from importlib.metadata import PackageNotFoundError, version
 
     import jax
 
@@ -219,6 +223,11 @@ def cmd_doctor(args) -> int:
     print(f"bubblewrap: {shutil.which('bwrap') or 'not installed (apt-get install bubblewrap)'}")
     print(f"capability checker: RestrictedPython {version('RestrictedPython')}")
     print(f"jax {jax.__version__}: {len(jax.devices())} device(s) {jax.devices()}")
+    try:
+        ray = version("ray")
+        print(f"ray {ray}: --workers ray available (cluster: RAY_ADDRESS or a local instance)")
+    except PackageNotFoundError:
+        print("ray: not installed (pip install -e '.[cluster]' for --workers ray)")
     return 0
 
 
@@ -291,7 +300,12 @@ def main(argv=None) -> int:
     d.add_argument("config", nargs="?", help="TOML config (default: the paper's boost case)")
     d.add_argument("--llm", metavar="MODEL", help="litellm model string (default: offline rules)")
     d.add_argument("--api-base", help="OpenAI-compatible server URL for --llm")
-    d.add_argument("--candidates", type=int, default=None, help="LLM candidates per round")
+    d.add_argument(
+        "--candidates",
+        type=int,
+        default=None,
+        help="candidates per round (the rule policy's or the model's)",
+    )
     d.add_argument(
         "--no-vision",
         action="store_true",
@@ -312,6 +326,18 @@ def main(argv=None) -> int:
     d.add_argument("--max-attempts", type=int, default=None)
     d.add_argument("--wall-time", type=float, default=None, help="seconds")
     d.add_argument("--no-batch", action="store_true", help="tune on the nominal case only")
+    d.add_argument(
+        "--workers",
+        choices=["local", "ray"],
+        default=None,
+        help="where candidate workers run: local processes (default) or Ray tasks "
+        "(pip install -e '.[cluster]'; a round's candidates in parallel)",
+    )
+    d.add_argument(
+        "--ray-address",
+        default=None,
+        help="Ray cluster address (default: RAY_ADDRESS, else a local Ray instance)",
+    )
     d.add_argument(
         "--no-report",
         action="store_true",

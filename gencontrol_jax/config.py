@@ -39,6 +39,7 @@ UNCERTAINTY_KEYS = {"mode", "n_draws", "seed"}
 def _field_kinds(fields_: dict, skip: frozenset = frozenset()) -> dict:
     """``{name: python type}`` of the scalar/str/bool/tuple-of-str settings of a class
     (its annotations, ``X | None`` as ``X``): the config accepts exactly these keys."""
+    import enum
     import types
     import typing
 
@@ -53,6 +54,8 @@ def _field_kinds(fields_: dict, skip: frozenset = frozenset()) -> dict:
             out[name] = list
         elif hint in (int, float, str, bool):
             out[name] = hint
+        elif isinstance(hint, type) and issubclass(hint, enum.StrEnum):
+            out[name] = str  # an enum setting is written as its value
     return out
 
 

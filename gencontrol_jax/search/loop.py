@@ -23,6 +23,7 @@ from ..scenario import InitialCondition, nominal_values
 from ..tuning import Problem
 from ..verdict import Check, CheckKind, planned_checks
 from .attempt import AttemptJob
+from .cluster import Workers, executor
 from .diagnosis import Diagnosis
 from .errors import sanitize
 from .history import Attempt, Candidate, History, rank
@@ -30,7 +31,7 @@ from .llm import LLMPolicy
 from .policies import AbstractPolicy, DesignContext, RulePolicy, default_start
 from .restricted import check_source
 from .store import RunStore, load_best
-from .worker import Limits, WorkerFailure, WorkerPool
+from .worker import Limits, WorkerFailure
 
 
 @dataclass(frozen=True)
@@ -55,8 +56,19 @@ class DesignSettings:
     baselines: tuple[str, ...] = ("cascaded_pi", "pi_voltage")  # templates tuned for comparison
     retune_near_miss: bool = True  # a second, seeded swarm when the spec is narrowly missed
     seed: int = 0
+    workers: Workers = Workers.LOCAL  # "ray": candidate workers as tasks on a Ray cluster
+    ray_address: str | None = None  # None: RAY_ADDRESS, else a local Ray instance
+    worker_retries: int = 2  # Ray: a task whose worker or node dies is retried this often
 
     def __post_init__(self):
+        try:
+            object.__setattr__(self, "workers", Workers(self.workers))
+        except ValueError:
+            raise ValueError(
+                f"DesignSettings: workers must be one of {', '.join(Workers)}, got {self.workers!r}"
+            ) from None
+        if self.worker_retries < 0:
+            raise ValueError("DesignSettings: worker_retries must be >= 0")
         for name in ("population", "generations", "max_attempts"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DesignSettings: {name} must be >= 1, got {getattr(self, name)}")
@@ -230,11 +242,17 @@ class _Runner:
             self.nominal_problem, self.nominal, self.nominal_problem.objective, self.batch_problem
         )
         self.leaves: dict[int, str] = {}  # attempt id -> serialised gains (base64)
-        self.pool = WorkerPool(
+        s = self.settings
+        ray_options = (
+            {"address": s.ray_address, "retries": s.worker_retries}
+            if s.workers is Workers.RAY
+            else {}
+        )
+        self.pool = executor(
             {"problems": probs, "nominal": self.nominal},
-            limits=Limits(
-                wall_time=self.settings.sandbox_timeout, memory_mb=self.settings.sandbox_memory_mb
-            ),
+            limits=Limits(wall_time=s.sandbox_timeout, memory_mb=s.sandbox_memory_mb),
+            workers=s.workers,
+            **ray_options,
         )
         self.finalist_checks = (
             planned_checks(self.nominal_problem, precision=self.settings.precision)
@@ -269,8 +287,49 @@ class _Runner:
         if self.rounds_done:
             self.emit("resumed", rounds_done=self.rounds_done, attempts=len(self.history.attempts))
 
-    def attempt(self, cand: Candidate, round_: int) -> Attempt:
-        aid = len(self.history.attempts)
+    def attempts(self, cands: list[Candidate], round_: int, done: Callable) -> None:
+        """Check, tune and evaluate a round's candidates, handing each finished attempt
+        to ``done`` in order as soon as it and those before it are finished (so a killed
+        run loses no finished attempt). Their worker tasks go to the executor together
+        (one after another locally, in parallel on Ray); every candidate of a round sees
+        the history as it stood when the round began, so the result does not depend on
+        which candidate finishes first."""
+        base, best = len(self.history.attempts), self.history.best
+        slots: list[Attempt | None] = []
+        pending = []  # (slot, static check, task)
+        for k, cand in enumerate(cands):
+            ready = self._prepare(cand, round_, base + k, best)
+            if isinstance(ready, Attempt):
+                slots.append(ready)
+            else:
+                slots.append(None)
+                pending.append((k, *ready))
+        cursor = 0
+
+        def flush():
+            nonlocal cursor
+            while cursor < len(slots) and slots[cursor] is not None:
+                done(slots[cursor])
+                cursor += 1
+
+        def finished(i, res):
+            k, static, _ = pending[i]
+            slots[k] = self._finish(cands[k], round_, base + k, static, res)
+            flush()
+
+        def event(i, e):
+            if e.get("type") == "ran_on":  # where a cluster ran it
+                self.emit("ran_on", id=base + pending[i][0], **{k: e[k] for k in e if k != "type"})
+            else:
+                self.worker_event(e)
+
+        flush()
+        self.pool.map([task for _, _, task in pending], event, finished)
+        flush()
+
+    def _prepare(self, cand: Candidate, round_: int, aid: int, best: Attempt | None):
+        """An attempt that needs no worker (reused from an interrupted session, a reply
+        without code, a source the static check refuses), or ``(static check, task)``."""
         cached = self.cache.get((round_, cand.source))
         if cached is not None and cached.id == aid:
             self.emit("attempt_reused", id=aid)
@@ -285,7 +344,6 @@ class _Runner:
             )
             return Attempt(aid, round_, cand, failure=f"check ({static.stage}): {static.reason}")
         parent = next((a for a in self.history.attempts if a.id == cand.parent and a.ok), None)
-        best = self.history.best
         s = self.settings
         job = AttemptJob(
             source=cand.source,
@@ -301,12 +359,14 @@ class _Runner:
             precision=s.precision,
             agreement_tolerance=s.agreement_tolerance,
         )
-        try:
-            res = self.pool.run({"task": "attempt", "job": asdict(job)}, self.worker_event)
-        except WorkerFailure as e:  # hang, crash, memory: the worker is gone, the run goes on
-            self.emit("check", id=aid, ok=False, stage="worker", reason=str(e), info=None)
+        return static, {"task": "attempt", "job": asdict(job)}
+
+    def _finish(self, cand: Candidate, round_: int, aid: int, static, res) -> Attempt:
+        """The attempt from its worker's reply (or the failure that ended the worker)."""
+        if isinstance(res, WorkerFailure):  # hang, crash, memory, a lost node: run goes on
+            self.emit("check", id=aid, ok=False, stage="worker", reason=str(res), info=None)
             return Attempt(
-                aid, round_, cand, class_name=static.class_name, failure=f"check (worker): {e}"
+                aid, round_, cand, class_name=static.class_name, failure=f"check (worker): {res}"
             )
         if not res.get("ok"):
             stage, reason = res.get("stage", "worker"), sanitize(res.get("reason", ""), 300)
@@ -371,7 +431,7 @@ class _Runner:
 
     def _run(self) -> DesignResult:
         s = self.settings
-        self.emit("workers", isolation=self.pool.level.value, text=self.pool.level.text)
+        self.emit("workers", **self.pool.description)
         t0 = time.monotonic()
         stop = ""
         best_key, stale, passed_rounds = (True, math.inf), 0, 0
@@ -419,9 +479,11 @@ class _Runner:
                     met = self.history.best is not None and self.history.best.diagnosis.passed
                     stop = ("spec met; " if met else "") + "the policy has no further move"
                     break
+            room = max(1, s.max_attempts - len(self.history.attempts))
             improved = False
-            for cand in cands[: max(1, s.max_attempts - len(self.history.attempts))]:
-                a = self.attempt(cand, round_)
+
+            def done(a: Attempt) -> None:
+                nonlocal best_key, improved
                 self.history.attempts.append(a)
                 self.emit("attempt", attempt=a.to_dict())
                 if a.ok and rank(a) < best_key:
@@ -438,6 +500,8 @@ class _Runner:
                             "diagnosis": a.diagnosis.to_dict(),
                         },
                     )
+
+            self.attempts(cands[:room], round_, done)
             stale = 0 if improved else stale + 1
             best = self.history.best
             passed_rounds = passed_rounds + 1 if best and best.diagnosis.passed else 0
@@ -507,10 +571,9 @@ class _Runner:
         asked = self.settings.baselines
         # boost baselines on another plant: that plant's first two templates instead
         names = [n for n in asked if n in fits] or (list(fits[:2]) if asked else [])
-        for i, name in enumerate(names):
-            if name in done or name not in TEMPLATES:
-                continue
-            task = {
+        todo = [(i, n) for i, n in enumerate(names) if n not in done and n in TEMPLATES]
+        tasks = [
+            {
                 "task": "baseline",
                 "template": name,
                 "seed": self.settings.seed,
@@ -518,10 +581,11 @@ class _Runner:
                 "population": self.settings.population,
                 "generations": self.settings.generations,
             }
-            try:
-                res = self.pool.run(task)
-            except WorkerFailure as e:
-                self.emit("baseline_failed", template=name, reason=str(e))
+            for i, name in todo
+        ]
+        for (_, name), res in zip(todo, self.pool.map(tasks), strict=True):
+            if isinstance(res, WorkerFailure):
+                self.emit("baseline_failed", template=name, reason=str(res))
                 continue
             res.pop("ok", None)
             self.emit("baseline", **res)
@@ -625,6 +689,8 @@ def resume(
     if not store.events_path.exists():
         raise FileNotFoundError(f"{run_dir} holds no run (no events.jsonl)")
     finished = store.events("finished")
+    if policy is None and store.config.get("policy") == RulePolicy.name:
+        policy = RulePolicy(**store.config.get("policy_settings", {}))
     runner = _Runner(store, policy or RulePolicy(), progress)
     runner.replay()
     if finished and runner.rounds_done:

@@ -144,29 +144,35 @@ class RulePolicy(AbstractPolicy):
 
     name = "rules"
 
-    def __init__(self, pool_size: int = 3):
-        if pool_size < 1:
-            raise ValueError("RulePolicy: pool_size >= 1")
-        self.pool_size = pool_size
+    def __init__(self, pool_size: int = 3, n_candidates: int = 1):
+        if pool_size < 1 or n_candidates < 1:
+            raise ValueError("RulePolicy: pool_size >= 1 and n_candidates >= 1")
+        self.pool_size, self.n_candidates = pool_size, n_candidates
+
+    def settings(self) -> dict:
+        return {"pool_size": self.pool_size, "n_candidates": self.n_candidates}
 
     def propose(self, history: History, context: DesignContext) -> list[Candidate]:
+        """Up to ``n_candidates`` untried moves: the best branch's first, then the next
+        moves of the same branch and of the next-best structures (a round's candidates
+        are tuned together, in parallel on a cluster)."""
         if history.best is None:
             return self._fallback(history, context)
         tried = history.tried_sources()
+        out: list[Candidate] = []
         # the best branch first; when it has no untried move, the next-best structures
         for branch in history.pool(self.pool_size):
             for move, source, why in self._moves(branch, context):
-                if source not in tried:
-                    return [
-                        Candidate(
-                            source=source,
-                            rationale=why,
-                            origin="rules",
-                            parent=branch.id,
-                            move=move,
-                        )
-                    ]
-        return []
+                if source in tried or any(c.source == source for c in out):
+                    continue
+                out.append(
+                    Candidate(
+                        source=source, rationale=why, origin="rules", parent=branch.id, move=move
+                    )
+                )
+                if len(out) == self.n_candidates:
+                    return out
+        return out
 
     def _fallback(self, history: History, context: DesignContext) -> list[Candidate]:
         tried = history.tried_sources()

@@ -414,3 +414,24 @@ class WorkerPool:
             w, self._spare = self._spare, None
         if w is not None:
             w.close()
+
+    def map(self, tasks: list[dict], on_event=None, on_done=None) -> list:
+        """Run ``tasks`` one after another, each in a fresh worker; a task's slot holds
+        its result, or the :class:`WorkerFailure` that ended it (the others still run).
+        ``on_event(i, event)`` gets task ``i``'s events as they happen, ``on_done(i,
+        outcome)`` its outcome as soon as it is known."""
+        out = []
+        for i, task in enumerate(tasks):
+            forward = None if on_event is None else (lambda e, i=i: on_event(i, e))
+            try:
+                out.append(self.run(task, forward))
+            except WorkerFailure as e:
+                out.append(e)
+            if on_done is not None:
+                on_done(i, out[-1])
+        return out
+
+    @property
+    def description(self) -> dict:
+        """How candidates run, for the event log and the report."""
+        return {"executor": "local", "isolation": self.level.value, "text": self.level.text}

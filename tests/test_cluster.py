@@ -1,0 +1,238 @@
+"""Candidate workers on Ray (``workers = "ray"``): a round's candidates run in parallel
+as Ray tasks, each starting the same sandboxed worker on its node; a worker killed
+mid-tune is retried and the run ends with the same result as the local run; retries
+are bounded; a SIGKILLed driver resumes from its folder to the same result.
+
+A local Ray instance with 2 CPUs (``ray.init(num_cpus=2)``) stands in for a cluster.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+ray = pytest.importorskip("ray")
+
+import gencontrol_jax as gc  # noqa: E402
+from gencontrol_jax.search import DesignSettings, RulePolicy, design, resume  # noqa: E402
+from gencontrol_jax.search.cluster import RayPool, Workers  # noqa: E402
+
+SMALL = dict(
+    population=8, generations=3, max_attempts=3, extra_rounds=2, verify=False, baselines=()
+)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield
+    ray.shutdown()
+
+
+def _outcome(result):
+    return [(a.id, a.round, a.class_name, a.ok, a.cost) for a in result.history.attempts]
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory):
+    """The reference: the same design with local worker processes."""
+    plant, scenario = gc.paper_case()
+    return design(
+        plant,
+        scenario,
+        run_dir=tmp_path_factory.mktemp("local") / "run",
+        policy=RulePolicy(n_candidates=2),
+        settings=DesignSettings(**SMALL),
+    )
+
+
+def _events(run: Path) -> list[dict]:
+    path = run / "events.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+
+def _relays() -> list[int]:
+    """Ray worker processes executing a relay task right now (Ray titles them)."""
+    out = []
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                if (p / "cmdline").read_bytes().startswith(b"ray::_relay"):
+                    out.append(int(p.name))
+            except OSError:
+                pass
+    return out
+
+
+def _kill_one_relay_when(run: Path, ready, killed: list, timeout=240.0):
+    """Once ``ready(events)`` holds, SIGKILL one Ray worker that is running a task."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if ready(_events(run)):
+            time.sleep(1.0)  # inside the task: tracing, compiling or tuning
+            pids = _relays()
+            if pids:
+                os.kill(pids[0], signal.SIGKILL)
+                killed.append(pids[0])
+                return
+        time.sleep(0.1)
+
+
+def _round_one_started(events):
+    return any(e["type"] == "proposal" and e["id"] == 1 for e in events)
+
+
+def test_ray_round_runs_in_parallel_and_survives_a_killed_worker(cluster, local_run, tmp_path):
+    """Two candidates per round on two Ray workers; one worker is SIGKILLed mid-tune:
+    Ray retries its task and the run ends with exactly the local run's attempts."""
+    run = tmp_path / "run"
+    killed: list[int] = []
+    watcher = threading.Thread(
+        target=_kill_one_relay_when, args=(run, _round_one_started, killed), daemon=True
+    )
+    watcher.start()
+    plant, scenario = gc.paper_case()
+    res = design(
+        plant,
+        scenario,
+        run_dir=run,
+        policy=RulePolicy(n_candidates=2),
+        settings=DesignSettings(**SMALL, workers="ray", worker_retries=2),
+    )
+    watcher.join()
+    assert killed, "no Ray worker was running a task to kill"
+    assert _outcome(res) == _outcome(local_run)
+    assert [a.round for a in res.history.attempts] == [0, 1, 1]
+    assert res.best.id == local_run.best.id and res.best.cost == local_run.best.cost
+    events = _events(run)
+    workers = next(e for e in events if e["type"] == "workers")
+    assert workers["executor"] == Workers.RAY and workers["isolation"] in ("bubblewrap", "process")
+    ran_on = {e["id"]: e["pid"] for e in events if e["type"] == "ran_on"}
+    assert sorted(ran_on) == [0, 1, 2]
+    # the killed worker answered nothing in round 1 (it may have run round 0 before)
+    assert killed[0] not in (ran_on[1], ran_on[2])
+    # the round's two tasks were in flight together: both proposals before either result
+    seq = [(e["type"], e.get("id")) for e in events]
+    assert seq.index(("proposal", 2)) < seq.index(("ran_on", 1))
+
+
+def test_ray_retries_are_bounded(cluster, tmp_path):
+    """With no retries, a killed worker's candidate is a failed attempt naming the lost
+    worker, and the run goes on to its next candidate."""
+    run = tmp_path / "run"
+    killed: list[int] = []
+    watcher = threading.Thread(
+        target=_kill_one_relay_when, args=(run, _round_one_started, killed), daemon=True
+    )
+    watcher.start()
+    plant, scenario = gc.paper_case()
+    res = design(
+        plant,
+        scenario,
+        run_dir=run,
+        policy=RulePolicy(n_candidates=2),
+        settings=DesignSettings(**SMALL, workers="ray", worker_retries=0),
+    )
+    watcher.join()
+    assert killed
+    failed = [a for a in res.history.attempts if not a.ok]
+    assert len(failed) == 1 and "Ray worker lost after 0 retries" in failed[0].failure
+    assert failed[0].round == 1
+    assert len(res.history.attempts) == 3 and res.best is not None
+
+
+DRIVER = """
+import sys
+import gencontrol_jax as gc
+from gencontrol_jax.search import DesignSettings, RulePolicy, design
+plant, scenario = gc.paper_case()
+design(plant, scenario, run_dir=sys.argv[1], policy=RulePolicy(n_candidates=2),
+       settings=DesignSettings(**{SMALL!r}, workers="ray"))
+"""
+
+
+def test_sigkilled_ray_driver_resumes_to_the_local_result(cluster, local_run, tmp_path):
+    """The design process is SIGKILLed while a round runs on Ray; `resume` continues
+    from the folder (finished attempts reused, not re-run) and ends with the local
+    run's attempts."""
+    run = tmp_path / "run"
+    env = {**os.environ, "RAY_ADDRESS": ""}  # the driver starts its own local instance
+    proc = subprocess.Popen(
+        [sys.executable, "-c", DRIVER.replace("{SMALL!r}", repr(SMALL)), str(run)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 300 and proc.poll() is None:
+            if _round_one_started(_events(run)):
+                break
+            time.sleep(0.1)
+        assert proc.poll() is None, "the driver ended before its second round"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    before = _events(run)
+    assert not any(e["type"] == "finished" for e in before)
+    res = resume(run)  # the run's own settings: Ray workers, two candidates per round
+    assert _outcome(res) == _outcome(local_run)
+    after = _events(run)[len(before) :]
+    assert any(e["type"] == "resumed" for e in after)
+    assert not any(e["type"] == "proposal" and e["id"] == 0 for e in after)  # reused
+
+
+def test_ray_pool_reports_a_candidate_failure_without_retrying(cluster):
+    """A worker task that fails for the candidate's own reason (here: a worker told to
+    run an unknown task answers with an error) is passed back as the worker's reply,
+    and a wall-time limit is a WorkerFailure, not a retry."""
+    from gencontrol_jax.search.worker import Limits, WorkerFailure
+
+    plant, scenario = gc.paper_case()
+    problem = gc.Problem.build(plant, scenario)
+    pool = RayPool(
+        {"problems": {"nominal": problem, "batch": None}, "nominal": {}},
+        limits=Limits(wall_time=0.5),
+        retries=1,
+    )
+    try:
+        out = pool.map([{"task": "leaves", "controller": {"source": "x", "unit_point": []}}])
+        assert isinstance(out[0], WorkerFailure) and "timed out after" in str(out[0])
+        assert pool.description["executor"] == "ray" and pool.slots == 2
+    finally:
+        pool.close()
+
+
+def test_ray_missing_is_one_line(monkeypatch):
+    """Without Ray installed, workers = "ray" fails with what to install."""
+    import builtins
+
+    from gencontrol_jax.search import cluster as cl
+
+    real = builtins.__import__
+
+    def no_ray(name, *a, **k):
+        if name == "ray":
+            raise ImportError("No module named 'ray'")
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_ray)
+    with pytest.raises(ImportError, match=r"pip install -e '\.\[cluster\]'"):
+        cl.import_ray()
+
+
+def test_workers_setting_is_checked():
+    with pytest.raises(ValueError, match="workers must be one of local, ray"):
+        DesignSettings(workers="slurm")
+    assert DesignSettings(workers="ray").workers is Workers.RAY
