@@ -17,7 +17,7 @@ from _toy_plants import ConstantInput
 
 import gencontrol_jax as gc
 from gencontrol_jax.analysis import analyse, linearise, loop_figures, operating_point
-from gencontrol_jax.analysis.linear import solve_small, spectral_radius
+from gencontrol_jax.analysis.linearise import solve_small, spectral_radius
 from gencontrol_jax.controllers import AbstractController, Bound, gain
 from gencontrol_jax.metrics import step_response_metrics
 from gencontrol_jax.plants import TransferFunctionPlant
@@ -296,7 +296,7 @@ def test_adaptation_state_pole_is_set_aside_not_called_unstable(paper, nominal):
     operating point: its eigenvalue z = 1 is its own (the loop does not feed it back).
     The linear analysis names it and judges the stability of the rest."""
     from gencontrol_jax.analysis import analyse, linearise, operating_point
-    from gencontrol_jax.analysis.linear import _raw_matrix
+    from gencontrol_jax.analysis.linearise import _raw_matrix
 
     plant, scenario = paper
     ctrl = gc.get_template("adaptive_smc").default(nominal)

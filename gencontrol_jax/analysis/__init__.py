@@ -1,14 +1,16 @@
-"""Linear analysis of a designed loop: linearisation, margins, poles, Bode and Nyquist."""
+"""Linear analysis of a designed loop: the jittable linearisation and loop figures
+(:mod:`.linearise`), the host-side analysis (:mod:`.linear`); Bode and Nyquist plots
+are re-exported from :mod:`gencontrol_jax.report.plots`."""
 
-from .linear import LinearLoop as LinearLoop
+from ..report.plots import plot_bode as plot_bode
+from ..report.plots import plot_nyquist as plot_nyquist
 from .linear import LoopAnalysis as LoopAnalysis
-from .linear import LoopFigures as LoopFigures
-from .linear import OperatingPoint as OperatingPoint
 from .linear import analyse as analyse
-from .linear import frequency_grid as frequency_grid
-from .linear import linearise as linearise
-from .linear import loop_figures as loop_figures
-from .linear import operating_point as operating_point
-from .linear import plot_bode as plot_bode
-from .linear import plot_nyquist as plot_nyquist
-from .linear import spectral_radius as spectral_radius
+from .linearise import LinearLoop as LinearLoop
+from .linearise import LoopFigures as LoopFigures
+from .linearise import OperatingPoint as OperatingPoint
+from .linearise import frequency_grid as frequency_grid
+from .linearise import linearise as linearise
+from .linearise import loop_figures as loop_figures
+from .linearise import operating_point as operating_point
+from .linearise import spectral_radius as spectral_radius

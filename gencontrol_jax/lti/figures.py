@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..analysis.linear import spectral_radius
+from ..analysis.linearise import spectral_radius
 from .systems import PlantModel, balance, closed_loop, realise
 
 PLANT_STATES = 16  # plant order + Pade order, padded

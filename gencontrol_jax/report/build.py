@@ -185,8 +185,8 @@ def _transfer_text(data: dict | None) -> str | None:
 def _linear(data: dict | None):
     """Bode + Nyquist PNG and the figures of the final loop (computed in a worker), or a
     one-line reason."""
-    from ..analysis import plot_bode, plot_nyquist
     from ..analysis.linear import LoopAnalysis
+    from .plots import plot_bode, plot_nyquist
 
     if not data or "error" in data:
         return None, None, (data or {}).get("error", "linear analysis unavailable")

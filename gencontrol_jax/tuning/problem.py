@@ -112,7 +112,7 @@ class Problem(eqx.Module):
         when the spec sets no linear limit)."""
         if not self.objective.spec.needs_linear:
             return None
-        from ..analysis.linear import linearise, loop_figures, op_from_result
+        from ..analysis.linearise import linearise, loop_figures, op_from_result
 
         r, w = scenario.signals(scenario.n_periods - 1)
         # the period map is differentiated forward-mode; an adaptive diffrax solve is
