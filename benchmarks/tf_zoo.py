@@ -38,7 +38,7 @@ import numpy as np
 import gencontrol_jax as gc
 from gencontrol_jax.lti.design import LinearSettings, LinearSpec, design_linear
 from gencontrol_jax.plants import TransferFunctionPlant
-from gencontrol_jax.search.loop import DesignSettings, design
+from gencontrol_jax.search import DesignSettings, design
 from gencontrol_jax.tracking import CATEGORIES, generate_cases, tracking_case
 
 RESULTS = Path(__file__).parent / "results"

@@ -129,7 +129,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_prompt(args) -> int:
-    from .search.loop import next_prompts
+    from .search.context import next_prompts
 
     for m in next_prompts(args.run_dir):
         print(f"===== {m['role']}")

@@ -62,7 +62,7 @@ def _field_kinds(fields_: dict, skip: frozenset = frozenset()) -> dict:
 def _design_keys() -> dict:
     import typing
 
-    from .search.loop import DesignSettings
+    from .search.settings import DesignSettings
 
     return _field_kinds(typing.get_type_hints(DesignSettings))
 
@@ -253,7 +253,7 @@ def build_config(raw: dict) -> DesignConfig:
                 raise ConfigError(f"design.{k} must be a list of strings, got {v!r}")
             design[k] = tuple(v)
     try:
-        from .search.loop import DesignSettings
+        from .search.settings import DesignSettings
 
         DesignSettings(**design)  # every range check lives in the class
     except (ValueError, TypeError) as e:

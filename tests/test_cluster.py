@@ -21,7 +21,7 @@ ray = pytest.importorskip("ray")
 
 import gencontrol_jax as gc  # noqa: E402
 from gencontrol_jax.search import DesignSettings, RulePolicy, design, resume  # noqa: E402
-from gencontrol_jax.search.cluster import RayPool, Workers  # noqa: E402
+from gencontrol_jax.search.cluster import RayPool, Workers, init_ray  # noqa: E402
 
 SMALL = dict(
     population=8, generations=3, max_attempts=3, extra_rounds=2, verify=False, baselines=()
@@ -30,7 +30,7 @@ SMALL = dict(
 
 @pytest.fixture(scope="module")
 def cluster():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    init_ray(num_cpus=2)
     yield
     ray.shutdown()
 

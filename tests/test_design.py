@@ -152,8 +152,8 @@ def test_rule_policy_grows_the_next_branch_when_the_best_has_no_move_left(paper_
     """The rule policy works on the same pool as the LLM policy: once every move from
     the best structure has been tried, it moves from the next-best structure."""
     from gencontrol_jax.search import History, RulePolicy
+    from gencontrol_jax.search.context import context_of
     from gencontrol_jax.search.history import Attempt, Candidate
-    from gencontrol_jax.search.loop import context_of
     from gencontrol_jax.tuning import Problem
 
     plant, scenario = gc.paper_case()

@@ -12,8 +12,8 @@ from llm_server import FakeOpenAI
 
 import gencontrol_jax as gc
 from gencontrol_jax.search import DesignSettings, History, design
+from gencontrol_jax.search.context import context_of
 from gencontrol_jax.search.llm import LLMError, LLMPolicy, extract_code
-from gencontrol_jax.search.loop import context_of
 from gencontrol_jax.tuning import Problem
 
 REPLIES = Path(__file__).parent / "llm_replies"

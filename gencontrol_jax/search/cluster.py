@@ -50,6 +50,16 @@ def import_ray():
     return ray
 
 
+def init_ray(**options) -> None:
+    """``ray.init(**options)`` (quiet: no dashboard, no worker logs on the driver's
+    console). Ray starts its processes with fork + exec, so JAX's warning about forking
+    a multithreaded process does not apply and is silenced for the call."""
+    ray = import_ray()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
+        ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False, **options)
+
+
 # -- the node side: a Ray task relays to a warm local worker pool ----------------------
 _NODE_POOLS: dict[str, WorkerPool] = {}
 
@@ -116,16 +126,7 @@ class RayPool:
         self._owns = False
         if not ray.is_initialized():
             address = address or os.environ.get("RAY_ADDRESS") or None
-            with warnings.catch_warnings():
-                # Ray starts its processes with fork + exec: JAX's warning about fork in
-                # a multithreaded process does not apply to them
-                warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
-                ray.init(
-                    address=address,
-                    include_dashboard=False,
-                    log_to_driver=False,
-                    configure_logging=False,
-                )
+            init_ray(address=address)
             self._owns = True
         self.address = address or "local"
         blob = pickle.dumps(setup, protocol=pickle.HIGHEST_PROTOCOL)

@@ -7,87 +7,31 @@ is appended to the run's event log as it happens; the per-attempt PRNG key is
 as an uninterrupted one without repeating finished attempts.
 """
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-import jax.numpy as jnp
-import numpy as np
-
 from ..controllers import TEMPLATES, template_source, templates_for
 from ..implementation import Implementation
 from ..objective import Objective
-from ..scenario import InitialCondition, nominal_values
+from ..scenario import nominal_values
 from ..tuning import Problem
-from ..verdict import Check, CheckKind, planned_checks
+from ..verdict import planned_checks
 from .attempt import AttemptJob
+from .budget import Budget
 from .cluster import Workers, executor
+from .context import context_of
 from .diagnosis import Diagnosis
 from .errors import sanitize
 from .history import Attempt, Candidate, History, rank
 from .llm import LLMPolicy
-from .policies import AbstractPolicy, DesignContext, RulePolicy, default_start
+from .policies import AbstractPolicy, RulePolicy, default_start
 from .restricted import check_source
+from .settings import DesignSettings
 from .store import RunStore, load_best
+from .verification import tune_baselines, verification_of, verify_late
 from .worker import Limits, WorkerFailure
-
-
-@dataclass(frozen=True)
-class DesignSettings:
-    """Budgets and tuning sizes of a design run (every field has a sensible default)."""
-
-    start: str | None = None  # a template name or controller source; None: the family's first
-    population: int = 32
-    generations: int = 20
-    polish_steps: int = 0
-    max_attempts: int = 8
-    extra_rounds: int = 2  # keep improving this many rounds after the spec is met
-    patience: int = 3  # stop after this many rounds without a better J
-    wall_time: float | None = None  # seconds
-    max_tokens: int | None = None
-    max_cost_usd: float | None = None
-    sandbox_timeout: float = 900.0  # s: wall-time limit of one candidate's worker
-    sandbox_memory_mb: int = 3000  # resident-memory limit of one candidate's worker
-    verify: bool = True  # finalist checks: switched model, reference solver, agreement
-    precision: str = "float32"  # "float64": finalists are also re-run in float64
-    agreement_tolerance: float = 0.05  # fixed-step vs reference-solver J, relative
-    baselines: tuple[str, ...] = ("cascaded_pi", "pi_voltage")  # templates tuned for comparison
-    retune_near_miss: bool = True  # a second, seeded swarm when the spec is narrowly missed
-    seed: int = 0
-    workers: Workers = Workers.LOCAL  # "ray": candidate workers as tasks on a Ray cluster
-    ray_address: str | None = None  # None: RAY_ADDRESS, else a local Ray instance
-    worker_retries: int = 2  # Ray: a task whose worker or node dies is retried this often
-
-    def __post_init__(self):
-        try:
-            object.__setattr__(self, "workers", Workers(self.workers))
-        except ValueError:
-            raise ValueError(
-                f"DesignSettings: workers must be one of {', '.join(Workers)}, got {self.workers!r}"
-            ) from None
-        if self.worker_retries < 0:
-            raise ValueError("DesignSettings: worker_retries must be >= 0")
-        for name in ("population", "generations", "max_attempts"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"DesignSettings: {name} must be >= 1, got {getattr(self, name)}")
-        if self.start is not None and "\n" not in self.start and self.start not in TEMPLATES:
-            raise ValueError(
-                f"DesignSettings: start {self.start!r} is neither a template name "
-                f"({', '.join(TEMPLATES)}) nor controller source code"
-            )
-        if self.extra_rounds < 0 or self.patience < 1:
-            raise ValueError("DesignSettings: extra_rounds must be >= 0 and patience >= 1")
-        if self.precision not in ("float32", "float64"):
-            raise ValueError(
-                f"DesignSettings: precision must be 'float32' or 'float64', got {self.precision!r}"
-            )
-        if not 0 < self.agreement_tolerance < 1:
-            raise ValueError(
-                "DesignSettings: agreement_tolerance must be a fraction in (0, 1), "
-                f"got {self.agreement_tolerance}"
-            )
 
 
 @dataclass
@@ -109,112 +53,6 @@ class DesignResult:
             chain.append(a)
             a = by_id.get(a.candidate.parent) if a.candidate.parent is not None else None
         return chain[::-1]
-
-
-def batch_description(batch_problem: Problem | None) -> str:
-    """Which nominal values vary over the uncertainty batch and over what ranges."""
-    if batch_problem is None or batch_problem.batch_size <= 1:
-        return "none (the nominal plant only)"
-    members = [nominal_values(*batch_problem.member(i)) for i in range(batch_problem.batch_size)]
-    rows = []
-    for k, v0 in members[0].items():
-        if not isinstance(v0, float):
-            continue
-        vals = np.array([m[k] for m in members], float)
-        if np.ptp(vals) > 1e-9 * max(abs(v0), 1e-30):
-            rows.append(f"{k} {vals.min():.4g} .. {vals.max():.4g} (nominal {v0:.4g})")
-    return (
-        f"{len(members)} members (member 0 the nominal plant), every one simulated for every "
-        "candidate; J aggregates them and every limit must hold on each: " + "; ".join(rows)
-    )
-
-
-def context_of(
-    nominal_problem: Problem,
-    nominal: dict,
-    objective: Objective,
-    batch_problem: Problem | None = None,
-) -> DesignContext:
-    plant, scenario = nominal_problem.member(0)
-    from ..simulate import initial_state
-
-    r0, w0 = scenario.signals(0)
-    x0 = np.asarray(initial_state(plant, scenario))
-    meas = plant.measure(jnp.asarray(x0), w0)
-    physics = plant.physics()
-    units = [u for u, _ in physics.states.values()]
-    names = list(physics.states) or list(plant.state_names)
-    initial = ", ".join(
-        f"{n} = {float(v):.4g}{(' ' + u) if u else ''}"
-        for n, v, u in zip(names, x0, units + [""] * len(x0), strict=False)
-    ) + (
-        " (the steady state at the first reference)"
-        if scenario.initial is InitialCondition.STEADY_STATE
-        else " (rest: the plant before the controller starts)"
-    )
-    steps = ", ".join(
-        f"{name} "
-        + " -> ".join(f"{float(v):g}" for v in np.atleast_1d(s.values))
-        + f" at t = {', '.join(f'{k * scenario.control_period:g}' for k in s.steps)} s"
-        for name, s in scenario.exogenous.items()
-    )
-    spec = objective.spec
-    ops = spec.operations_per_step
-    spec_text = "; ".join(
-        [spec.describe(r.key) for r in spec.limits()]
-        + ([f"fewer than {ops} operations per control step in the law"] if ops else [])
-    ) + (
-        "; robust over the uncertainty batch; verified on every finalist check (switched "
-        "model, reference solver); J = sum of weighted terms, each limited quantity as "
-        "value / limit (1.0 at its bound), plus settling, ITAE, chattering and a penalty "
-        "on every violated limit (lower is better)"
-    )
-    return DesignContext(
-        plant_description=plant.describe(),
-        plant_class=type(plant).__name__,
-        plant_type=type(plant),
-        measurements=tuple(k for k in meas if k != "y") or ("y",),
-        input_name=plant.input_name,
-        input_bounds=tuple(float(b) for b in plant.input_bounds()),
-        control_period=scenario.control_period,
-        scenario_description=f"{scenario.t_end:g} s, reference {float(r0):g}; {steps}",
-        nominal=nominal,
-        spec_text=spec_text,
-        templates=templates_for(plant),
-        physics=physics.text(),
-        initial=initial,
-        batch=batch_description(batch_problem),
-    )
-
-
-def history_of(store: RunStore) -> History:
-    """The attempts of a run folder's finished rounds (with their finalist checks)."""
-    done = {e["round"] for e in store.events("round_done")}
-    return History([a for a in store.attempts() if a.round in done])
-
-
-def next_prompts(run_dir: Path | str) -> list[dict]:
-    """The messages a language model would get next in the run at ``run_dir`` (its
-    system prompt and the propose, modify or repair prompt its history calls for):
-    what a model sees, inspectable without one."""
-    store = RunStore(run_dir)
-    probs = store.problem()
-    ctx = context_of(
-        probs["nominal"], store.config["nominal"], probs["nominal"].objective, probs["batch"]
-    )
-    settings = store.config.get("policy_settings", {})
-    policy = LLMPolicy(  # builds text, never calls
-        "openai/inspection-only",
-        api_key="none",
-        **{k: settings[k] for k in ("pool_size", "explore_after") if k in settings},
-    )
-    history = history_of(store)
-    kind, target = policy.plan(history)[0]  # the run's first request of its next round
-    arg = {"repair": {"repair": target}, "propose": {"fresh": True}}.get(kind, {"parent": target})
-    return [
-        {"role": "system", "content": policy.system_prompt(ctx)},
-        {"role": "user", "content": policy.user_prompt(history, ctx, **arg)},
-    ]
 
 
 def _start_candidate(start: str) -> Candidate:
@@ -423,6 +261,26 @@ class _Runner:
             self.leaves[a.id] = self.pool.run({"task": "leaves", "controller": spec})["leaves"]
         return self.leaves[a.id]
 
+    def record(self, a: Attempt) -> None:
+        """A finished attempt into the history and the event log (and the run's best
+        controller files when it is the best design so far)."""
+        prev = self.history.best
+        self.history.attempts.append(a)
+        self.emit("attempt", attempt=a.to_dict())
+        if a.ok and (prev is None or rank(a) < rank(prev)):
+            self.store.save_best(
+                a.candidate.source,
+                self.leaves_of(a),
+                {
+                    "id": a.id,
+                    "class": a.class_name,
+                    "cost": a.cost,
+                    "gains": a.gains,
+                    "summary": a.summary,
+                    "diagnosis": a.diagnosis.to_dict(),
+                },
+            )
+
     def run(self) -> DesignResult:
         try:
             return self._run()
@@ -433,39 +291,13 @@ class _Runner:
         s = self.settings
         self.emit("workers", **self.pool.description)
         t0 = time.monotonic()
-        stop = ""
-        best_key, stale, passed_rounds = (True, math.inf), 0, 0
-        for a in self.history.successful:
-            best_key = min(best_key, rank(a))
-        # recompute the counters of the replayed rounds
-        for r in range(self.rounds_done):
-            round_best = min(
-                [rank(a) for a in self.history.successful if a.round == r] or [(True, math.inf)]
-            )
-            so_far = [rank(a) for a in self.history.successful if a.round <= r]
-            stale = 0 if round_best <= min(so_far or [(True, math.inf)]) else stale + 1
-            best = min([a for a in self.history.successful if a.round <= r], default=None, key=rank)
-            passed_rounds = passed_rounds + 1 if best and best.diagnosis.passed else 0
+        budget = Budget(s)
+        for r in range(self.rounds_done):  # the replayed rounds, counted as they ran
+            budget.close_round(self.history, r)
         round_ = self.rounds_done
         while True:
             elapsed = self.elapsed_before + time.monotonic() - t0
-            usage = self.policy.usage()
-            best = self.history.best
-            if best is not None and best.diagnosis.passed and passed_rounds > s.extra_rounds:
-                stop = "spec met"
-            elif len(self.history.attempts) >= s.max_attempts:
-                stop = f"attempt budget ({s.max_attempts}) used"
-            elif s.wall_time is not None and elapsed >= s.wall_time:
-                stop = f"wall-time budget ({s.wall_time:g} s) used"
-            elif (
-                s.max_tokens is not None
-                and usage["prompt_tokens"] + usage["completion_tokens"] >= s.max_tokens
-            ):
-                stop = f"token budget ({s.max_tokens}) used"
-            elif s.max_cost_usd is not None and usage["cost_usd"] >= s.max_cost_usd:
-                stop = f"cost budget (${s.max_cost_usd:g}) used"
-            elif stale >= s.patience:
-                stop = f"no improvement for {s.patience} rounds"
+            stop = budget.stop_reason(self.history, elapsed, self.policy.usage())
             if stop:
                 break
             if round_ == 0:
@@ -479,32 +311,9 @@ class _Runner:
                     met = self.history.best is not None and self.history.best.diagnosis.passed
                     stop = ("spec met; " if met else "") + "the policy has no further move"
                     break
-            room = max(1, s.max_attempts - len(self.history.attempts))
-            improved = False
-
-            def done(a: Attempt) -> None:
-                nonlocal best_key, improved
-                self.history.attempts.append(a)
-                self.emit("attempt", attempt=a.to_dict())
-                if a.ok and rank(a) < best_key:
-                    best_key, improved = rank(a), True
-                    self.store.save_best(
-                        a.candidate.source,
-                        self.leaves_of(a),
-                        {
-                            "id": a.id,
-                            "class": a.class_name,
-                            "cost": a.cost,
-                            "gains": a.gains,
-                            "summary": a.summary,
-                            "diagnosis": a.diagnosis.to_dict(),
-                        },
-                    )
-
-            self.attempts(cands[:room], round_, done)
-            stale = 0 if improved else stale + 1
+            self.attempts(cands[: budget.room(self.history)], round_, self.record)
+            budget.close_round(self.history, round_)
             best = self.history.best
-            passed_rounds = passed_rounds + 1 if best and best.diagnosis.passed else 0
             self.emit(
                 "round_done",
                 round=round_,
@@ -517,9 +326,11 @@ class _Runner:
         if best is not None and best.diagnosis.verdict.pending:
             # the best design never reached the finalist checks (it failed the averaged
             # ones): run them anyway, so the report shows how it does on each model
-            best = self.verify_late(best)
-        verification = self.verification_of(best)
-        self.tune_baselines()
+            best = verify_late(self.pool, s, best, self.emit, self.worker_event)
+            self.history.attempts[best.id] = best
+        verification = verification_of(best)
+        done = {e["template"] for e in self.store.events("baseline")}
+        tune_baselines(self.pool, s, self.context.templates, done, self.emit)
         self.emit(
             "finished",
             stop_reason=stop,
@@ -536,76 +347,6 @@ class _Runner:
         return DesignResult(
             self.store.root, self.history, best, controller, stop, verification, self.policy.usage()
         )
-
-    def verify_late(self, best: Attempt) -> Attempt:
-        s = self.settings
-        job = AttemptJob(
-            source=best.candidate.source,
-            aid=best.id,
-            seed=s.seed,
-            population=s.population,
-            generations=s.generations,
-            precision=s.precision,
-            agreement_tolerance=s.agreement_tolerance,
-        )
-        spec = {"source": best.candidate.source, "unit_point": list(best.unit_point)}
-        try:
-            res = self.pool.run(
-                {"task": "verify", "controller": spec, "job": asdict(job)}, self.worker_event
-            )
-        except WorkerFailure as e:
-            self.emit("check", id=best.id, ok=False, stage="verification", reason=str(e))
-            return best
-        if not res.get("ok"):
-            return best
-        checks = [Check.from_dict(c) for c in res["checks"]]
-        best = replace(best, diagnosis=best.diagnosis.with_checks(checks))
-        self.history.attempts[best.id] = best
-        self.emit("attempt_verified", attempt=best.to_dict())
-        return best
-
-    def tune_baselines(self) -> None:
-        """Tune library templates with the same budget, for the report's comparison."""
-        done = {e["template"] for e in self.store.events("baseline")}
-        fits = self.context.templates
-        asked = self.settings.baselines
-        # boost baselines on another plant: that plant's first two templates instead
-        names = [n for n in asked if n in fits] or (list(fits[:2]) if asked else [])
-        todo = [(i, n) for i, n in enumerate(names) if n not in done and n in TEMPLATES]
-        tasks = [
-            {
-                "task": "baseline",
-                "template": name,
-                "seed": self.settings.seed,
-                "offset": 10_000 + i,
-                "population": self.settings.population,
-                "generations": self.settings.generations,
-            }
-            for i, name in todo
-        ]
-        for (_, name), res in zip(todo, self.pool.map(tasks), strict=True):
-            if isinstance(res, WorkerFailure):
-                self.emit("baseline_failed", template=name, reason=str(res))
-                continue
-            res.pop("ok", None)
-            self.emit("baseline", **res)
-
-    @staticmethod
-    def verification_of(best) -> dict:
-        """The finalist checks of ``best`` as ``{kind: {"J", "passed", "summary", ...}}``."""
-        if best is None:
-            return {}
-        out = {}
-        for c in best.diagnosis.verdict.checks:
-            if c.kind in (CheckKind.NOMINAL, CheckKind.BATCH):
-                continue
-            out[c.kind.value] = {
-                "J": c.cost,
-                "passed": c.passed,
-                "summary": c.summary,
-                "text": c.describe(),
-            }
-        return out
 
 
 def design(
