@@ -50,6 +50,10 @@ class ConstantInput(AbstractController):
 
     u: jax.Array
 
+    @classmethod
+    def default(cls, nominal):
+        return cls(u=jnp.asarray(0.0))
+
     def bounds(self):
         return {"u": Bound(-1e3, 1e3)}
 

@@ -147,6 +147,10 @@ class CStep(AbstractController):
     unused: jax.Array  # a controller declares at least one bounded gain
     driver: CDriver = eqx.field(static=True)
 
+    @classmethod
+    def default(cls, nominal):
+        raise NotImplementedError("CStep wraps a compiled C step: build it with its driver")
+
     def bounds(self):
         return {"unused": Bound(0.0, 1.0)}
 
@@ -259,6 +263,10 @@ class Kitchen(AbstractController):
     k: jax.Array
     w: jax.Array  # a vector gain
 
+    @classmethod
+    def default(cls, nominal):
+        return cls(k=gain(2.0), w=gain([0.2, -0.5, 0.7]))
+
     def bounds(self):
         return {"k": Bound(0.1, 10.0), "w": Bound(-1.0, 1.0)}
 
@@ -341,6 +349,10 @@ def test_double_precision_compiles_and_tracks_the_float32_controller(tmp_path):
 
 class Sorted(AbstractController):
     k: jax.Array
+
+    @classmethod
+    def default(cls, nominal):
+        return cls(k=gain(1.0))
 
     def bounds(self):
         return {"k": Bound(0.1, 10.0)}

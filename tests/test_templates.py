@@ -96,3 +96,38 @@ def test_unknown_template_is_a_clear_error():
 def test_missing_nominal_value_is_named():
     with pytest.raises(ValueError, match="needs the nominal value 'load_resistance'"):
         gc.get_template("smc").default({"input_voltage": 50.0, "reference": 100.0})
+
+
+def test_default_is_part_of_the_controller_interface():
+    """``default(nominal)`` is an abstract classmethod of AbstractController: every
+    template defines it, a class without it cannot be built, and a candidate without it
+    fails at its construct stage with a one-line reason."""
+    import jax
+    import jax.numpy as jnp
+
+    from gencontrol_jax.controllers import AbstractController, Bound
+    from gencontrol_jax.search.attempt import CandidateFailure, smoke
+
+    assert "default" in AbstractController.__abstractmethods__
+    for name, cls in gc.TEMPLATES.items():
+        assert not getattr(cls.default, "__isabstractmethod__", False), name
+
+    class NoDefault(AbstractController):
+        k: jax.Array
+
+        def bounds(self):
+            return {"k": Bound(0.0, 1.0)}
+
+        def init_state(self, meas, ref):
+            return jnp.zeros(())
+
+        def __call__(self, meas, ref, state, dt):
+            return self.k, state
+
+    with pytest.raises(TypeError, match="abstract method default"):
+        NoDefault(k=jnp.asarray(0.5))
+    plant, scenario = gc.paper_case()
+    with pytest.raises(CandidateFailure, match=r"defines no default\(cls, nominal\)"):
+        smoke(
+            NoDefault, gc.nominal_values(plant, scenario), plant, scenario, periods=1, n_gain_sets=1
+        )

@@ -209,6 +209,10 @@ def test_constant_controller_states_are_not_marginal_poles():
     class HoldsY0(AbstractController):
         kp: jax.Array
 
+        @classmethod
+        def default(cls, nominal):
+            return cls(kp=gain(1.0))
+
         def bounds(self):
             return {"kp": Bound(0.0, 10.0)}
 

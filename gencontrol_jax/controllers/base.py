@@ -92,6 +92,13 @@ class AbstractController(eqx.Module):
         kind = plant if isinstance(plant, type) else type(plant)
         return issubclass(kind, cls.family)
 
+    @classmethod
+    @abc.abstractmethod
+    def default(cls, nominal: dict) -> "AbstractController":
+        """An instance for the case whose nominal values are ``nominal`` (plant
+        parameters, reference, input, ...: ``gencontrol_jax.nominal_values``): gains at a
+        sensible start, from which the swarm's search space and scale are taken."""
+
     @abc.abstractmethod
     def bounds(self) -> dict[str, Bound]:
         """``{gain_name: Bound}`` for every tunable gain field."""

@@ -67,6 +67,10 @@ def smoke(cls, nominal: dict, plant, scenario, *, periods: int, n_gain_sets: int
     """Construct, one control step, short simulations at a few gain sets."""
     stage = "construct"
     try:
+        if getattr(cls.default, "__isabstractmethod__", False):
+            raise CandidateFailure(
+                stage, f"{cls.__name__} defines no default(cls, nominal) classmethod"
+            )
         ctrl = cls.default(nominal)
         if not isinstance(ctrl, AbstractController):
             raise CandidateFailure(stage, "default(nominal) did not return a controller")
