@@ -220,7 +220,7 @@ def lane_inputs(problem, controllers):
     import jax.numpy as jnp
 
     from gencontrol_jax.metrics import SegmentTable
-    from gencontrol_jax.simulate import initial_state
+    from gencontrol_jax.simulation import initial_state
 
     kv, big_k, phi = (
         np.atleast_1d(np.asarray(getattr(controllers, g))) for g in ("kv", "K", "phi")

@@ -44,7 +44,7 @@ import numpy as np
 
 import gencontrol_jax as gc
 from gencontrol_jax.integrators import RK4
-from gencontrol_jax.simulate import advance
+from gencontrol_jax.simulation import advance
 from gencontrol_jax.tuning import ParameterSpace, Problem, swarm_cost
 from gencontrol_jax.tuning.pso import device_mesh
 

@@ -60,7 +60,7 @@ from .scenario import nominal_values as nominal_values
 from .scenario import paper_case as paper_case
 from .scenario import step_scenario as step_scenario
 from .scenario import uncertainty_batch as uncertainty_batch
-from .simulate import simulate as simulate
+from .simulation import simulate as simulate
 from .tracking import tracking_case as tracking_case
 from .tuning import Problem as Problem
 from .tuning import evaluate as evaluate

@@ -150,7 +150,7 @@ def cmd_simulate(args) -> int:
     from .controllers import TEMPLATES, get_template
     from .scenario import nominal_values
     from .search.sandbox import load_controller_class, smoke_test
-    from .simulate import simulate
+    from .simulation import simulate
 
     cfg = load_config(args.config)
     nominal = nominal_values(cfg.plant, cfg.scenario)

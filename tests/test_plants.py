@@ -6,7 +6,7 @@ import pytest
 
 import gencontrol_jax as gc
 from gencontrol_jax.controllers import OpenLoop, gain
-from gencontrol_jax.simulate import open_loop_waveform
+from gencontrol_jax.simulation import open_loop_waveform
 
 W50 = {"input_voltage": 50.0, "load_resistance": 50.0}
 

@@ -27,3 +27,13 @@ def test_commands_are_saturated_and_counted(paper, nominal):
     assert u.min() >= 0.0 and u.max() <= 0.95
     outside = np.sum((cmd < 0.0) | (cmd > 0.95)) * scenario.control_period
     assert float(res.metrics.saturation_time) == np.float32(outside)
+
+
+def test_the_simulate_function_does_not_shadow_its_module():
+    """``gc.simulate`` is the function; the module is ``gencontrol_jax.simulation``."""
+    import importlib
+    import types
+
+    module = importlib.import_module("gencontrol_jax.simulation")
+    assert isinstance(module, types.ModuleType) and callable(gc.simulate)
+    assert gc.simulate is module.simulate and gc.simulation is module

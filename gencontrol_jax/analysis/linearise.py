@@ -37,7 +37,7 @@ from ..controllers import AbstractController
 from ..integrators import RK4, AbstractIntegrator
 from ..plants import AbstractPlant
 from ..scenario import Scenario
-from ..simulate import advance, delay_split, rollout
+from ..simulation import advance, delay_split, rollout
 
 
 class OperatingPoint(eqx.Module):

@@ -118,7 +118,7 @@ def measurements_read(controller: AbstractController, dt: float) -> tuple[str, .
 def measurement_names(plant, scenario) -> tuple[str, ...]:
     """The names ``plant.measure`` gives at the start of ``scenario`` (the C struct's
     fields)."""
-    from ..simulate import initial_state
+    from ..simulation import initial_state
 
     _, w0 = scenario.signals(0)
     return tuple(plant.measure(initial_state(plant, scenario), w0))

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..controllers import AbstractController, check_gains
 from ..scenario import truncated
-from ..simulate import initial_state, rollout
+from ..simulation import initial_state, rollout
 from ..tuning import evaluate, tune
 from ..tuning.space import ParameterSpace
 from ..verdict import Check, CheckKind, Failure, verify

@@ -41,7 +41,7 @@ def context_of(
     batch_problem: Problem | None = None,
 ) -> DesignContext:
     plant, scenario = nominal_problem.member(0)
-    from ..simulate import initial_state
+    from ..simulation import initial_state
 
     r0, w0 = scenario.signals(0)
     x0 = np.asarray(initial_state(plant, scenario))

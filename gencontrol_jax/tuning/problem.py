@@ -18,7 +18,7 @@ from ..metrics import Metrics, MetricsConfig, SegmentTable
 from ..objective import Objective
 from ..plants import AbstractPlant
 from ..scenario import Scenario, batch_size_of, stack
-from ..simulate import rollout
+from ..simulation import rollout
 
 
 class Problem(eqx.Module):
