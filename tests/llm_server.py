@@ -3,6 +3,9 @@
 It serves the recorded replies under ``tests/llm_replies/`` in the order a test queues
 them; a queued integer is answered as that HTTP error status instead. It counts the
 requests it receives. Bounded: it only answers what a test queues, on loopback.
+:func:`recorded_conversation` reads the recorded design conversation of
+``tests/llm_replies/conversation/`` (its README says who wrote it and how), and
+:func:`comparable` puts a prompt in the form in which it is compared with the recorded one.
 """
 
 import json
@@ -11,6 +14,32 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 REPLIES = Path(__file__).parent / "llm_replies"
+CONVERSATION = REPLIES / "conversation"
+
+
+def recorded_conversation() -> dict:
+    """The recorded conversation: its system prompt and, in the order they were asked,
+    the exchanges (``reply``: the reply file's name, ``queue``: what to queue on the
+    server for it, ``round``, ``request``: modify or repair, ``target``: the attempt the
+    prompt is about, ``parent``: the parent recorded for the new attempt, ``prompt``:
+    the user prompt as it was sent)."""
+    data = json.loads((CONVERSATION / "conversation.json").read_text())
+    for e in data["exchanges"]:
+        e["queue"] = f"conversation/{e['reply']}"
+    return data
+
+
+def comparable(prompt: str) -> str:
+    """``prompt`` with the items of its nominal-values line sorted. The config loader
+    builds the exogenous signals from a set, so the order of ``load_resistance`` and
+    ``input_voltage`` in that line follows the process's string hashing (PYTHONHASHSEED);
+    nothing else in a prompt depends on it."""
+    head = "Nominal values the controller may use as constants: "
+    lines = [
+        head + ", ".join(sorted(line[len(head) :].split(", "))) if line.startswith(head) else line
+        for line in prompt.splitlines()
+    ]
+    return "\n".join(lines)
 
 
 class FakeOpenAI:
