@@ -146,11 +146,11 @@ def build_config(raw: dict) -> DesignConfig:
     tracking = isinstance(plant, TransferFunctionPlant)
 
     s = dict(raw.get("scenario", {}))
-    exo_names = set(plant.exogenous_names)
+    exo_names = tuple(plant.exogenous_names)  # in the plant's order (a set varied per process)
     for k in s:
         if k not in SCENARIO_KEYS and k not in exo_names:
             raise ConfigError(
-                f"unknown key scenario.{k}; allowed: {sorted(set(SCENARIO_KEYS) | exo_names)}"
+                f"unknown key scenario.{k}; allowed: {sorted(set(SCENARIO_KEYS) | set(exo_names))}"
             )
     spec_early = raw.get("spec", {})
     try:

@@ -165,3 +165,30 @@ def test_design_and_llm_keys_are_the_classes_fields():
     assert {"model", "api_base", "n_candidates", "temperature", "max_history"} <= set(_llm_keys())
     cfg = build_config({"design": {"max_cost_usd": 0.5, "retune_near_miss": False}})
     assert DesignSettings(**cfg.design).max_cost_usd == 0.5
+
+
+def test_exogenous_signals_keep_the_plants_order():
+    """The scenario's exogenous signals follow the plant's own order in every process
+    (they were built from a set, so the prompt's line changed with the hash seed)."""
+    import subprocess
+    import sys
+
+    code = (
+        "from gencontrol_jax.config import load_config\n"
+        "print(list(load_config(None).scenario.exogenous))\n"
+    )
+    outs = {
+        subprocess.run(
+            [sys.executable, "-c", code],
+            env={**__import__("os").environ, "PYTHONHASHSEED": str(seed)},
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        for seed in range(6)
+    }
+    assert len(outs) == 1, outs
+    from gencontrol_jax.config import load_config
+
+    plant = load_config(None).plant
+    assert outs.pop() == str([n for n in plant.exogenous_names])
