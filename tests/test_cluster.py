@@ -20,7 +20,7 @@ import pytest
 ray = pytest.importorskip("ray")
 
 import gencontrol_jax as gc  # noqa: E402
-from gencontrol_jax.search import DesignSettings, RulePolicy, design, resume  # noqa: E402
+from gencontrol_jax.search import DesignSettings, RulePolicy, RunStore, design, resume  # noqa: E402
 from gencontrol_jax.search.cluster import RayPool, Workers, init_ray  # noqa: E402
 
 SMALL = dict(
@@ -53,10 +53,7 @@ def local_run(tmp_path_factory):
 
 
 def _events(run: Path) -> list[dict]:
-    path = run / "events.jsonl"
-    if not path.exists():
-        return []
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    return RunStore(run).events()  # a torn last line (a killed writer) is skipped
 
 
 def _relays() -> list[int]:
@@ -73,17 +70,18 @@ def _relays() -> list[int]:
 
 
 def _kill_one_relay_when(run: Path, ready, killed: list, timeout=240.0):
-    """Once ``ready(events)`` holds, SIGKILL one Ray worker that is running a task."""
+    """Once ``ready(events)`` holds, SIGKILL the first Ray worker seen running a task
+    (its title is ray::_relay from the task's start to its reply, which includes the
+    sandboxed worker's start: seconds)."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         if ready(_events(run)):
-            time.sleep(1.0)  # inside the task: tracing, compiling or tuning
             pids = _relays()
             if pids:
                 os.kill(pids[0], signal.SIGKILL)
                 killed.append(pids[0])
                 return
-        time.sleep(0.1)
+        time.sleep(0.02)
 
 
 def _round_one_started(events):
@@ -119,9 +117,13 @@ def test_ray_round_runs_in_parallel_and_survives_a_killed_worker(cluster, local_
     assert sorted(ran_on) == [0, 1, 2]
     # the killed worker answered nothing in round 1 (it may have run round 0 before)
     assert killed[0] not in (ran_on[1], ran_on[2])
-    # the round's two tasks were in flight together: both proposals before either result
-    seq = [(e["type"], e.get("id")) for e in events]
-    assert seq.index(("proposal", 2)) < seq.index(("ran_on", 1))
+    # the round's two tasks ran at the same time on two Ray workers
+    spans = {e["id"]: (e["t_start"], e["t_end"]) for e in events if e["type"] == "ran_on"}
+    (a0, a1), (b0, b1) = spans[1], spans[2]
+    assert a0 < b1 and b0 < a1, spans
+    from gencontrol_jax.report.build import _ran_on_text
+
+    assert "task(s) on" in _ran_on_text(events)
 
 
 def test_ray_retries_are_bounded(cluster, tmp_path):
@@ -182,8 +184,10 @@ def test_sigkilled_ray_driver_resumes_to_the_local_result(cluster, local_run, tm
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)  # whatever the driver left behind
+        except ProcessLookupError:
+            pass
     before = _events(run)
     assert not any(e["type"] == "finished" for e in before)
     res = resume(run)  # the run's own settings: Ray workers, two candidates per round
@@ -193,10 +197,59 @@ def test_sigkilled_ray_driver_resumes_to_the_local_result(cluster, local_run, tm
     assert not any(e["type"] == "proposal" and e["id"] == 0 for e in after)  # reused
 
 
-def test_ray_pool_reports_a_candidate_failure_without_retrying(cluster):
-    """A worker task that fails for the candidate's own reason (here: a worker told to
-    run an unknown task answers with an error) is passed back as the worker's reply,
-    and a wall-time limit is a WorkerFailure, not a retry."""
+def test_interrupted_round_resumes_without_duplicates(local_run, tmp_path):
+    """A run stopped after the first of a round's two attempts was logged: the resume
+    reuses it (logged once, not again), runs the second, and ends with the local run's
+    attempts; a second resume of the finished run changes nothing."""
+    import shutil
+
+    from gencontrol_jax.search import RunStore
+
+    run = tmp_path / "run"
+    shutil.copytree(local_run.run_dir, run)
+    lines = (run / "events.jsonl").read_text().splitlines(keepends=True)
+    cut = next(
+        i
+        for i, x in enumerate(lines)
+        if json.loads(x)["type"] == "attempt" and json.loads(x)["attempt"]["id"] == 1
+    )
+    (run / "events.jsonl").write_text("".join(lines[: cut + 1]))
+    res = resume(run)
+    assert _outcome(res) == _outcome(local_run)
+    events = _events(run)
+    assert [e["id"] for e in events if e["type"] == "attempt_reused"] == [1]
+    assert [e["attempt"]["id"] for e in events if e["type"] == "attempt"] == [0, 1, 2]
+    assert [a.id for a in RunStore(run).attempts()] == [0, 1, 2]
+    again = resume(run)
+    assert _outcome(again) == _outcome(local_run)
+    assert [a.id for a in RunStore(run).attempts()] == [0, 1, 2]
+
+
+def test_a_weaker_node_refuses_the_task(monkeypatch):
+    """A node whose sandbox is weaker than the design process's runs nothing and says
+    what to do; the numeric environment of the design process reaches the node's
+    workers in place of the node's own."""
+    from gencontrol_jax.search import cluster as cl
+    from gencontrol_jax.search import worker as wk
+
+    monkeypatch.setattr(wk, "isolation", lambda prefer="auto": wk.Isolation.PROCESS)
+    cl._close_node_pools()
+    reply = cl._relay("k", {}, {"task": "leaves"}, wk.Limits(), {}, "bubblewrap")
+    cl._close_node_pools()
+    assert (
+        reply["node_refused"]
+        and "weaker than the design process's bubblewrap" in (reply["failure"])
+    )
+    env = wk.scrubbed_environment(
+        Path("/tmp"), {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    )
+    assert env["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2"
+    assert "GENCONTROL_HOST_DEVICES" not in env and env["JAX_PLATFORMS"] == "cpu"
+
+
+def test_ray_pool_reports_a_worker_limit_as_the_tasks_failure(cluster):
+    """A limit the sandboxed worker hits on its node (here: a 0.5 s wall-time limit,
+    shorter than the worker's start) comes back as that task's WorkerFailure."""
     from gencontrol_jax.search.worker import Limits, WorkerFailure
 
     plant, scenario = gc.paper_case()

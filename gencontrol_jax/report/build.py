@@ -166,6 +166,20 @@ def _envelope(plant, env: dict, reference) -> bytes:
     return _png(fig)
 
 
+def _ran_on_text(events: list[dict]) -> str:
+    """Where a cluster ran the worker tasks, with each node's isolation as it ran."""
+    ran = [e for e in events if e["type"] == "ran_on"]
+    if not ran:
+        return ""
+    counts: dict[tuple, int] = {}
+    for e in ran:
+        key = (e.get("host", "?"), e.get("isolation", "?"))
+        counts[key] = counts.get(key, 0) + 1
+    return "; as run: " + ", ".join(
+        f"{n} task(s) on {host} ({level})" for (host, level), n in sorted(counts.items())
+    )
+
+
 def _transfer_text(data: dict | None) -> str | None:
     """The transfer functions a worker computed, printed here from their numbers."""
     from ..lti.export import TransferFunctions
@@ -415,6 +429,7 @@ def build_report(run_dir: Path | str) -> dict:
             if isolation
             else "not recorded (a run from an older version)"
         )
+        + _ran_on_text(events)
         + ".",
         "",
         f"**Final controller: {best.class_name}, J = {best.cost:.4g}; "

@@ -30,6 +30,7 @@ import socket
 import time
 import warnings
 
+from .errors import sanitize
 from .worker import Isolation, Limits, WorkerFailure, WorkerPool
 
 
@@ -62,6 +63,7 @@ def init_ray(**options) -> None:
 
 # -- the node side: a Ray task relays to a warm local worker pool ----------------------
 _NODE_POOLS: dict[str, WorkerPool] = {}
+_STRENGTH = {Isolation.PROCESS: 0, Isolation.BUBBLEWRAP: 1}
 
 
 def _close_node_pools() -> None:
@@ -73,27 +75,39 @@ def _close_node_pools() -> None:
 atexit.register(_close_node_pools)
 
 
-def _node_pool(key: str, setup: dict, limits: Limits) -> WorkerPool:
-    """This Ray worker process's pool for the run ``key`` (kept warm between tasks: the
-    next sandboxed worker is started while the current one works)."""
+def _node_pool(key: str, setup: dict, limits: Limits, numeric: dict) -> WorkerPool:
+    """This Ray worker process's pool for the run ``key`` (its problems, limits and
+    numeric environment; kept warm between tasks: the next sandboxed worker is started
+    while the current one works)."""
     pool = _NODE_POOLS.get(key)
     if pool is None:
         _close_node_pools()  # one run at a time per Ray worker process
-        pool = _NODE_POOLS[key] = WorkerPool(setup, limits=limits)
+        pool = _NODE_POOLS[key] = WorkerPool(setup, limits=limits, numeric=numeric)
     return pool
 
 
-def _relay(key: str, setup: dict, task: dict, limits: Limits) -> dict:
+def _relay(key: str, setup: dict, task: dict, limits: Limits, numeric: dict, need: str) -> dict:
     """Runs on a cluster node: ``task`` in a sandboxed worker; its events and result
-    (JSON data from the worker), or the reason the worker failed."""
+    (JSON data from the worker), or the reason the worker failed. A node whose sandbox
+    is weaker than ``need`` (the design process's own) runs nothing."""
+    t_start = time.time()
     events: list[dict] = []
-    pool = _node_pool(key, setup, limits)
+    pool = _node_pool(key, setup, limits, numeric)
     node = {"host": socket.gethostname(), "pid": os.getpid(), "isolation": pool.level.value}
+    if _STRENGTH[pool.level] < _STRENGTH[Isolation(need)]:
+        return {
+            "failure": f"node {node['host']} has {pool.level.value} isolation, weaker than the "
+            f"design process's {need} (install bubblewrap there, or start the run with "
+            "GENCONTROL_ISOLATION=process to accept plain processes)",
+            "events": [],
+            "node_refused": True,
+            **node,
+        }
     try:
         result = pool.run(task, events.append)
     except WorkerFailure as e:
         return {"failure": str(e), "events": events, **node}
-    return {"result": result, "events": events, **node}
+    return {"result": result, "events": events, "t_start": t_start, "t_end": time.time(), **node}
 
 
 def _probe() -> dict:
@@ -107,7 +121,12 @@ def _probe() -> dict:
 class RayPool:
     """Runs worker tasks as Ray tasks: same interface as :class:`WorkerPool` (``run``,
     ``map``, ``close``, ``level``, ``description``), but ``map`` runs its tasks in
-    parallel on the cluster's workers."""
+    parallel on the cluster's workers.
+
+    Every task carries the design process's numeric environment (``XLA_FLAGS``, host
+    devices, platform: the same numbers on every node) and its isolation level, which
+    no node may weaken: a node without bubblewrap refuses the task when the design
+    process has it (``GENCONTROL_ISOLATION=process`` accepts plain processes)."""
 
     def __init__(
         self,
@@ -119,6 +138,8 @@ class RayPool:
         num_cpus: float = 1.0,
         margin: float = 120.0,
     ):
+        from .worker import isolation, numeric_environment
+
         if retries < 0 or num_cpus <= 0:
             raise ValueError("RayPool: retries >= 0 and num_cpus > 0")
         ray = import_ray()
@@ -129,12 +150,25 @@ class RayPool:
             init_ray(address=address)
             self._owns = True
         self.address = address or "local"
-        blob = pickle.dumps(setup, protocol=pickle.HIGHEST_PROTOCOL)
+        self.level = isolation()  # what this machine's own workers would have
+        self._numeric = numeric_environment()
+        blob = pickle.dumps((setup, limits, self._numeric), protocol=pickle.HIGHEST_PROTOCOL)
         self._key = hashlib.sha256(blob).hexdigest()[:16]
-        self._setup = ray.put(setup)
-        self._relay = ray.remote(num_cpus=num_cpus, max_retries=retries)(_relay)
-        probe = ray.get(ray.remote(num_cpus=0)(_probe).remote(), timeout=300)
-        self.level = Isolation(probe["isolation"])
+        try:
+            self._setup = ray.put(setup)
+            self._relay = ray.remote(
+                num_cpus=num_cpus, memory=limits.memory_mb * 2**20, max_retries=retries
+            )(_relay)
+            probe = ray.get(ray.remote(num_cpus=0)(_probe).remote(), timeout=300)
+        except Exception as e:  # a cluster that cannot run our code: one line, no leak
+            self.close()
+            first = sanitize((str(e).strip().splitlines() or [""])[0], 200)
+            raise RuntimeError(
+                f"the Ray cluster at {self.address} cannot run gencontrol_jax tasks "
+                f"({type(e).__name__}: {first}); every node needs the same Python and "
+                "gencontrol_jax installed"
+            ) from None
+        self.probe_isolation = probe["isolation"]
         resources = ray.cluster_resources()
         self.nodes = sum(1 for k in resources if k.startswith("node:") and "__internal" not in k)
         self.slots = int(resources.get("CPU", 1) // num_cpus) or 1
@@ -149,68 +183,85 @@ class RayPool:
             "retries": self.retries,
             "isolation": self.level.value,
             "text": f"Ray tasks ({self.nodes} node(s), {self.slots} at a time, a lost worker "
-            f"retried {self.retries} time(s)), each starting a sandboxed worker on its node: "
-            + self.level.text,
+            f"retried {self.retries} time(s)), each starting a sandboxed worker on its node "
+            f"that must be at least as isolated as this machine's: " + self.level.text,
         }
 
     def _submit(self, task: dict):
-        return self._relay.remote(self._key, self._setup, task, self.limits)
+        return self._relay.remote(
+            self._key, self._setup, task, self.limits, self._numeric, self.level.value
+        )
 
-    def _collect(self, ref, deadline: float, on_event) -> dict:
+    def _per_try(self) -> float:
+        return (self.limits.wall_time + self.margin) * (self.retries + 1)
+
+    def _collect(self, ref, deadline: float, t0: float, on_event) -> dict:
         ray = self.ray
         try:
             ready, _ = ray.wait([ref], timeout=max(0.0, deadline - time.monotonic()))
             if not ready:
                 ray.cancel(ref, force=True)
                 raise WorkerFailure(
-                    f"no answer from the Ray worker within {deadline - self._t0:.0f} s"
+                    f"no answer from the Ray cluster within {time.monotonic() - t0:.0f} s "
+                    "(the task was cancelled)"
                 )
             reply = ray.get(ref)
-        except ray.exceptions.RayError as e:
-            first = (str(e).strip().splitlines() or [""])[0][:200]
+        except ray.exceptions.RayTaskError as e:  # an error in the relay itself: no retry
+            first = sanitize((str(e).strip().splitlines() or [""])[-1], 200)
+            raise WorkerFailure(f"the Ray task failed ({first})") from None
+        except ray.exceptions.RayError as e:  # the process or node died, retries spent
+            first = sanitize((str(e).strip().splitlines() or [""])[0], 200)
             raise WorkerFailure(
                 f"Ray worker lost after {self.retries} retries ({type(e).__name__}: {first})"
             ) from None
         if on_event is not None:
             for event in reply.get("events", []):
                 on_event(event)
-            on_event({"type": "ran_on", **{k: reply[k] for k in ("host", "pid", "isolation")}})
+            keys = ("host", "pid", "isolation", "t_start", "t_end")
+            on_event({"type": "ran_on", **{k: reply[k] for k in keys if k in reply}})
         if "failure" in reply:
             raise WorkerFailure(reply["failure"])
         return reply["result"]
 
     def run(self, task: dict, on_event=None) -> dict:
         """Run ``task`` on the cluster and wait for it (raises :class:`WorkerFailure`)."""
-        self._t0 = time.monotonic()
-        deadline = self._t0 + (self.limits.wall_time + self.margin) * (self.retries + 1)
-        return self._collect(self._submit(task), deadline, on_event)
+        t0 = time.monotonic()
+        return self._collect(self._submit(task), t0 + self._per_try(), t0, on_event)
 
     def map(self, tasks: list[dict], on_event=None, on_done=None) -> list:
         """Run ``tasks`` in parallel; slot ``i`` holds task ``i``'s result or its
         :class:`WorkerFailure`. As each task finishes (in any order), its events reach
-        ``on_event(i, event)`` and its outcome ``on_done(i, outcome)``."""
-        self._t0 = time.monotonic()
+        ``on_event(i, event)`` and its outcome ``on_done(i, outcome)``. The wait for the
+        next result is bounded by one task's limits (each try: the worker's wall time
+        plus a margin) from the last result or the start, times the queue's waves."""
+        t0 = time.monotonic()
         waves = -(-len(tasks) // self.slots)  # tasks beyond the slots wait for a free one
-        deadline = self._t0 + (self.limits.wall_time + self.margin) * waves * (self.retries + 1)
+        deadline = t0 + self._per_try() * waves
         refs = [self._submit(t) for t in tasks]
         index = {ref: i for i, ref in enumerate(refs)}
         out: list = [None] * len(tasks)
         waiting = list(refs)
-        while waiting:
-            ready, waiting = self.ray.wait(
-                waiting, num_returns=1, timeout=max(0.0, deadline - time.monotonic())
-            )
-            if not ready:  # the deadline passed: what is left is lost
-                ready, waiting = waiting, []
-            for ref in ready:
-                i = index[ref]
-                forward = None if on_event is None else (lambda e, i=i: on_event(i, e))
-                try:
-                    out[i] = self._collect(ref, deadline, forward)
-                except WorkerFailure as e:
-                    out[i] = e
-                if on_done is not None:
-                    on_done(i, out[i])
+        try:
+            while waiting:
+                ready, waiting = self.ray.wait(
+                    waiting, num_returns=1, timeout=max(0.0, deadline - time.monotonic())
+                )
+                if not ready:  # the deadline passed: what is left is lost
+                    ready, waiting = waiting, []
+                for ref in ready:
+                    i = index[ref]
+                    forward = None if on_event is None else (lambda e, i=i: on_event(i, e))
+                    try:
+                        out[i] = self._collect(ref, deadline, t0, forward)
+                    except WorkerFailure as e:
+                        out[i] = e
+                    if on_done is not None:
+                        on_done(i, out[i])
+                # a result came: the rest get a task's time from now
+                deadline = max(deadline, time.monotonic() + self._per_try())
+        finally:
+            for ref in waiting:  # an early exit (interrupt, an error in a callback)
+                self.ray.cancel(ref, force=True)
         return out
 
     def close(self) -> None:

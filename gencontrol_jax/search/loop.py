@@ -99,6 +99,7 @@ class _Runner:
         )
         self.history = History()
         self.cache = {}  # (round, source) -> Attempt, from an interrupted previous session
+        self.logged: set[int] = set()  # ids of the cached attempts whose record is logged
         self.rounds_done = 0
         self.elapsed_before = 0.0
 
@@ -110,12 +111,18 @@ class _Runner:
     def replay(self):
         """Rebuild the history of finished rounds from the event log."""
         done = {e["round"]: e for e in self.store.events("round_done")}
-        for e in self.store.events("attempt"):
-            a = Attempt.from_dict(e["attempt"])
-            if a.round in done:
-                self.history.attempts.append(a)
-            else:
-                self.cache[(a.round, a.candidate.source)] = a
+        finished: dict[int, Attempt] = {}
+        for e in self.store.events():
+            if e["type"] in ("attempt", "attempt_result"):  # the result: as its task ended
+                a = Attempt.from_dict(e["attempt"])
+                if a.round in done:
+                    if e["type"] == "attempt":
+                        finished[a.id] = a  # one per id (older folders may hold two)
+                else:
+                    self.cache[(a.round, a.candidate.source)] = a
+                    if e["type"] == "attempt":
+                        self.logged.add(a.id)
+        self.history.attempts.extend(finished[i] for i in sorted(finished))
         for e in self.store.events("attempt_verified"):  # checks run after the rounds
             a = Attempt.from_dict(e["attempt"])
             if a.id < len(self.history.attempts):
@@ -153,6 +160,8 @@ class _Runner:
         def finished(i, res):
             k, static, _ = pending[i]
             slots[k] = self._finish(cands[k], round_, base + k, static, res)
+            if cursor < k:  # kept for a resume until the attempts before it are done
+                self.emit("attempt_result", attempt=slots[k].to_dict())
             flush()
 
         def event(i, e):
@@ -266,7 +275,8 @@ class _Runner:
         controller files when it is the best design so far)."""
         prev = self.history.best
         self.history.attempts.append(a)
-        self.emit("attempt", attempt=a.to_dict())
+        if a.id not in self.logged:  # a reused attempt is in the log already
+            self.emit("attempt", attempt=a.to_dict())
         if a.ok and (prev is None or rank(a) < rank(prev)):
             self.store.save_best(
                 a.candidate.source,
@@ -433,7 +443,11 @@ def resume(
     if policy is None and store.config.get("policy") == RulePolicy.name:
         policy = RulePolicy(**store.config.get("policy_settings", {}))
     runner = _Runner(store, policy or RulePolicy(), progress)
-    runner.replay()
+    try:
+        runner.replay()
+    except BaseException:
+        runner.pool.close()
+        raise
     if finished and runner.rounds_done:
         runner.emit("resumed_finished_run")
     return runner.run()

@@ -91,11 +91,12 @@ class RunStore:
         from .history import Attempt
 
         events = self.events()
-        attempts = [Attempt.from_dict(e["attempt"]) for e in events if e["type"] == "attempt"]
-        for e in events:
-            if e["type"] == "attempt_verified" and e["attempt"]["id"] < len(attempts):
-                attempts[e["attempt"]["id"]] = Attempt.from_dict(e["attempt"])
-        return attempts
+        by_id = {}  # one per id, the last logged (a folder written before resumes logged
+        for e in events:  # a reused attempt once only may hold it twice)
+            if e["type"] in ("attempt", "attempt_verified"):
+                if e["type"] == "attempt" or e["attempt"]["id"] in by_id:
+                    by_id[e["attempt"]["id"]] = Attempt.from_dict(e["attempt"])
+        return [by_id[i] for i in sorted(by_id)]
 
     def save_best(self, source: str, leaves: str, summary: dict) -> None:
         """Write the best controller: its source, its serialised gains (``leaves``: the

@@ -64,12 +64,15 @@ def tune_baselines(
         }
         for i, name in todo
     ]
-    for (_, name), res in zip(todo, pool.map(tasks), strict=True):
+
+    def done(i, res):  # logged as each finishes: a killed run keeps the finished ones
+        name = todo[i][1]
         if isinstance(res, WorkerFailure):
             emit("baseline_failed", template=name, reason=str(res))
-            continue
-        res.pop("ok", None)
-        emit("baseline", **res)
+        else:
+            emit("baseline", **{k: v for k, v in res.items() if k != "ok"})
+
+    pool.map(tasks, None, done)
 
 
 def verification_of(best: Attempt | None) -> dict:

@@ -145,8 +145,19 @@ def isolation(prefer: str = "auto") -> Isolation:
     return Isolation.PROCESS
 
 
-def scrubbed_environment(scratch: Path) -> dict:
-    """What a worker sees of the environment: nothing secret."""
+# what a run's workers must see the same on every machine for the same numbers
+NUMERIC_ENVIRONMENT = (
+    "XLA_FLAGS",
+    "JAX_NUM_CPU_DEVICES",
+    "JAX_PLATFORMS",
+    "GENCONTROL_HOST_DEVICES",
+)
+
+
+def scrubbed_environment(scratch: Path, numeric: dict | None = None) -> dict:
+    """What a worker sees of the environment: nothing secret. ``numeric`` (names of
+    :data:`NUMERIC_ENVIRONMENT` only) replaces this machine's values of those, so a
+    worker on a cluster node computes as the design process's own workers would."""
     keep = {}
     names = (
         "PATH",
@@ -167,7 +178,18 @@ def scrubbed_environment(scratch: Path) -> dict:
         PYTHONDONTWRITEBYTECODE="1",
         PYTHONHASHSEED="0",
     )
+    if numeric is not None:
+        for name in NUMERIC_ENVIRONMENT:
+            keep.pop(name, None)
+            if name in numeric:
+                keep[name] = str(numeric[name])
+        keep.setdefault("JAX_PLATFORMS", "cpu")
     return keep
+
+
+def numeric_environment() -> dict:
+    """This process's values of :data:`NUMERIC_ENVIRONMENT` (for workers elsewhere)."""
+    return {n: os.environ[n] for n in NUMERIC_ENVIRONMENT if n in os.environ}
 
 
 @dataclass(frozen=True)
@@ -224,6 +246,7 @@ class Worker:
         limits: Limits = Limits(),
         level: Isolation | None = None,
         cache_dir: Path | str | None = "default",
+        numeric: dict | None = None,
     ):
         if cache_dir == "default":
             cache_dir = compilation_cache_dir()
@@ -243,7 +266,7 @@ class Worker:
         cmd = [sys.executable, "-m", "gencontrol_jax.search._worker", str(os.getpid())]
         if self.level is Isolation.BUBBLEWRAP:
             cmd = [*_bwrap_prefix(self.scratch, writable), *cmd]
-        env = scrubbed_environment(self.scratch)
+        env = scrubbed_environment(self.scratch, numeric)
         env["GENCONTROL_WORKER_LIMITS"] = json.dumps(
             {"cpu_seconds": limits.cpu_seconds, "file_mb": 2048}
         )
@@ -363,8 +386,16 @@ class Worker:
 class WorkerPool:
     """Hands out fresh workers, one per candidate, keeping the next one warming up."""
 
-    def __init__(self, setup: dict, *, limits: Limits = Limits(), cache_dir="default"):
+    def __init__(
+        self,
+        setup: dict,
+        *,
+        limits: Limits = Limits(),
+        cache_dir="default",
+        numeric: dict | None = None,
+    ):
         self.setup, self.limits, self.cache_dir = setup, limits, cache_dir
+        self.numeric = numeric
         self.level = isolation()
         self._spare: Worker | None = None
         self._lock = threading.Lock()
@@ -373,7 +404,13 @@ class WorkerPool:
 
     def _new(self) -> Worker:
         self.started += 1
-        return Worker(self.setup, limits=self.limits, level=self.level, cache_dir=self.cache_dir)
+        return Worker(
+            self.setup,
+            limits=self.limits,
+            level=self.level,
+            cache_dir=self.cache_dir,
+            numeric=self.numeric,
+        )
 
     def _prespawn(self) -> None:
         def start():
