@@ -21,9 +21,15 @@ and writes ``benchmarks/results/tf_zoo.json``.
 
     python benchmarks/tf_zoo.py [--per-class 50] [--seed 0] [--classes fo_unstable ...]
     python benchmarks/tf_zoo.py --design-loop [--per-category 10]   # the offline design loop
+    python benchmarks/tf_zoo.py --per-class 4 --workers ray [--ray-workers 1 2]
+
+``--workers ray`` (either mode) then runs every task again as a Ray task on 1 and 2
+worker slots and prints tasks per minute beside the in-process rate, and whether every
+row equals its in-process row (``benchmarks/across_workers.py``).
 """
 
 import argparse
+import functools
 import json
 import math
 import tempfile
@@ -31,6 +37,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import across_workers
 import control
 import jax
 import numpy as np
@@ -38,6 +45,7 @@ import numpy as np
 import gencontrol_jax as gc
 from gencontrol_jax.lti.design import LinearSettings, LinearSpec, design_linear
 from gencontrol_jax.plants import TransferFunctionPlant
+from gencontrol_jax.search.cluster import Workers
 from gencontrol_jax.search.loop import DesignSettings, design
 from gencontrol_jax.tracking import CATEGORIES, generate_cases, tracking_case
 
@@ -183,7 +191,8 @@ def draw_task(cls: str, i: int, rng):
 def tasks(per_class: int, seed: int, classes=CLASSES):
     rng = np.random.default_rng(seed)
     out = []
-    for cls in CLASSES:
+    last = max(CLASSES.index(c) for c in classes)  # later classes would not be kept
+    for cls in CLASSES[: last + 1]:
         for i in range(per_class):
             task = draw_task(cls, i, rng)
             if cls in classes:
@@ -252,48 +261,70 @@ def grid_search(plant: TransferFunctionPlant, spec: LinearSpec):
 # --- the run ------------------------------------------------------------------------------
 
 
-def run_suite(args) -> dict:
-    settings = LinearSettings(population=args.population, generations=args.generations)
+def suite_task(task, settings: LinearSettings) -> dict:
+    """One task's row: the designer and the grid search, both graded by python-control."""
+    cls, plant, spec = task
+    _, hi = spec.settling_window
+    t0 = time.perf_counter()
+    d = design_linear(plant, spec, settings)
+    t_design = time.perf_counter() - t0
+    tfs = d.transfer_functions()
+    g = grade(plant, *tfs.c, 3.0 * hi)
+    t0 = time.perf_counter()
+    cg = grid_search(plant, spec)
+    t_grid = time.perf_counter() - t0
+    gg = grade(plant, *cg, 3.0 * hi) if cg is not None else {"stable": False}
+    return {
+        "class": cls,
+        "plant": plant.describe(),
+        "spec": {
+            "phase_margin": spec.phase_margin,
+            "settling_time": list(spec.settling_window),
+            "overshoot": spec.overshoot,
+        },
+        "passed": passes(g, spec),
+        "library_says_met": d.met,
+        "structure": d.structure,
+        "graded": g,
+        "design_s": t_design,
+        "discrete_pm_lost": d.phase_margin_lost,
+        "grid_passed": passes(gg, spec) if gg["stable"] else False,
+        "grid_s": t_grid,
+        "C": [list(map(float, v)) for v in tfs.c],
+    }
+
+
+SUITE_TIMING = ("design_s", "grid_s")  # the fields of a row that are not results
+
+
+def suite_settings(args) -> LinearSettings:
+    return LinearSettings(population=args.population, generations=args.generations)
+
+
+def suite_rows(drawn, settings: LinearSettings) -> tuple[list[dict], float]:
+    """Every task in this process (printing a line per task), and the loop's wall time."""
     rows = []
-    for n, (cls, plant, spec) in enumerate(tasks(args.per_class, args.seed, args.classes)):
-        _, hi = spec.settling_window
-        t0 = time.perf_counter()
-        d = design_linear(plant, spec, settings)
-        t_design = time.perf_counter() - t0
-        tfs = d.transfer_functions()
-        g = grade(plant, *tfs.c, 3.0 * hi)
-        t0 = time.perf_counter()
-        cg = grid_search(plant, spec)
-        t_grid = time.perf_counter() - t0
-        gg = grade(plant, *cg, 3.0 * hi) if cg is not None else {"stable": False}
-        row = {
-            "class": cls,
-            "plant": plant.describe(),
-            "spec": {
-                "phase_margin": spec.phase_margin,
-                "settling_time": list(spec.settling_window),
-                "overshoot": spec.overshoot,
-            },
-            "passed": passes(g, spec),
-            "library_says_met": d.met,
-            "structure": d.structure,
-            "graded": g,
-            "design_s": t_design,
-            "discrete_pm_lost": d.phase_margin_lost,
-            "grid_passed": passes(gg, spec) if gg["stable"] else False,
-            "grid_s": t_grid,
-            "C": [list(map(float, v)) for v in tfs.c],
-        }
+    t_all = time.perf_counter()
+    for n, task in enumerate(drawn):
+        row = suite_task(task, settings)
         rows.append(row)
+        g, spec = row["graded"], task[2]
         print(
-            f"[{n + 1:3d}] {cls:12s} {'PASS' if row['passed'] else 'FAIL'} "
-            f"({'met' if d.met else 'not met'} by the library) {d.structure:10s} "
+            f"[{n + 1:3d}] {row['class']:12s} {'PASS' if row['passed'] else 'FAIL'} "
+            f"({'met' if row['library_says_met'] else 'not met'} by the library) "
+            f"{row['structure']:10s} "
             f"PM {g.get('phase_margin', np.nan):5.1f} (>={spec.phase_margin:.0f}) "
             f"Ts {g.get('settling_time', np.nan):.3g} in [{spec.settling_window[0]:.3g}, "
-            f"{hi:.3g}]  {t_design:5.2f} s | grid {'PASS' if row['grid_passed'] else 'FAIL'} "
-            f"{t_grid:5.2f} s",
+            f"{spec.settling_window[1]:.3g}]  {row['design_s']:5.2f} s | grid "
+            f"{'PASS' if row['grid_passed'] else 'FAIL'} {row['grid_s']:5.2f} s",
             flush=True,
         )
+    return rows, time.perf_counter() - t_all
+
+
+def run_suite(args, rows=None) -> dict:
+    if rows is None:
+        rows, _ = suite_rows(tasks(args.per_class, args.seed, args.classes), suite_settings(args))
     by = defaultdict(list)
     for r in rows:
         by[r["class"]].append(r)
@@ -372,8 +403,8 @@ def run_case(case, settings: DesignSettings, root: Path) -> dict:
     }
 
 
-def run_design_loop(args) -> dict:
-    settings = DesignSettings(
+def loop_settings(args) -> DesignSettings:
+    return DesignSettings(
         start="pi",
         population=args.population,
         generations=args.generations,
@@ -382,6 +413,19 @@ def run_design_loop(args) -> dict:
         verify=False,
         baselines=(),
     )
+
+
+def loop_task(task, settings: DesignSettings) -> dict:
+    """One generated case's row in a folder of its own (a Ray task's unit)."""
+    i, case = task
+    with tempfile.TemporaryDirectory() as tmp:
+        row = run_case(case, settings, Path(tmp) / f"case{i:02d}")
+    jax.clear_caches()
+    return row
+
+
+def run_design_loop(args) -> dict:
+    settings = loop_settings(args)
     cases = generate_cases(args.per_category, args.seed)
     rows = []
     t_all = time.perf_counter()
@@ -452,17 +496,43 @@ def main(argv=None) -> dict:
     )
     ap.add_argument("--per-category", type=int, default=10, help="with --design-loop")
     ap.add_argument("--max-attempts", type=int, default=4, help="with --design-loop")
+    across_workers.add_arguments(ap)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
+    ray = args.workers == Workers.RAY
     if args.design_loop:
         if args.population == LinearSettings.population:
             args.population = 32
         if args.generations == LinearSettings.generations:
             args.generations = 20
         out = run_design_loop(args)
+        if ray:
+            cases = list(enumerate(generate_cases(args.per_category, args.seed)))
+            out["workers"] = across_workers.measure(
+                functools.partial(loop_task, settings=loop_settings(args)),
+                cases,
+                out["cases"],
+                out["wall_s"],
+                slots=args.ray_workers,
+                timing=("wall_s",),
+                label=lambda t: f"{t[1].category} {t[1].kind}",
+            )
         path = args.out or RESULTS / "tf_zoo_design_loop.json"
     else:
-        out = run_suite(args)
+        drawn = tasks(args.per_class, args.seed, args.classes)
+        settings = suite_settings(args)
+        rows, wall = suite_rows(drawn, settings)
+        out = run_suite(args, rows)
+        if ray:
+            out["workers"] = across_workers.measure(
+                functools.partial(suite_task, settings=settings),
+                drawn,
+                rows,
+                wall,
+                slots=args.ray_workers,
+                timing=SUITE_TIMING,
+                label=lambda t: t[0],
+            )
         path = args.out or RESULTS / "tf_zoo.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=1, default=float))

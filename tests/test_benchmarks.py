@@ -72,3 +72,40 @@ def test_paper_case_script(tmp_path, capsys):
     assert {r["tuned_on"] for r in rows} == {"nominal", "batch"}
     assert "cascaded_pi" in capsys.readouterr().out
     assert json.loads(out.read_text())["rows"][0]["template"] == "cascaded_pi"
+
+
+def test_tf_zoo_tasks_on_ray_equal_the_local_ones(tmp_path, capsys):
+    """``--workers ray``: every task again as a Ray task (1 worker slot); each row, less
+    its timing fields, equals the in-process row, and the rate is printed."""
+    pytest.importorskip("ray")
+    import across_workers
+    import tf_zoo
+
+    row = {"passed": True, "design_s": 1.0, "graded": {"overshoot": float("nan")}}
+    same = across_workers.comparable({**row, "design_s": 2.0}, tf_zoo.SUITE_TIMING)
+    assert same == across_workers.comparable(row, tf_zoo.SUITE_TIMING)
+    assert across_workers.comparable({**row, "passed": False}, ()) != same
+
+    out = tmp_path / "z.json"
+    report = tf_zoo.main(
+        [
+            "--per-class",
+            "2",
+            "--classes",
+            "fo_unstable",  # its grid search is the quickest (about 0.4 s a task)
+            "--workers",
+            "ray",
+            "--ray-workers",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
+    assert len(report["tasks"]) == 2
+    local, on_ray = report["workers"]["runs"]
+    assert local["executor"] == "local" and on_ray["executor"] == "ray"
+    assert on_ray["slots"] == 1 and on_ray["tasks"] == 2 and on_ray["processes"] == 1
+    assert on_ray["equal_to_local"] and on_ray["differ"] == [] and report["workers"]["all_equal"]
+    assert on_ray["tasks_per_min"] > 0 and local["tasks_per_min"] > 0
+    assert json.loads(out.read_text())["workers"]["runs"][1]["equal_to_local"]
+    assert "Tasks per minute" in capsys.readouterr().out
