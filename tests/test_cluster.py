@@ -88,10 +88,9 @@ def _round_one_started(events):
     return any(e["type"] == "proposal" and e["id"] == 1 for e in events)
 
 
-def test_ray_round_runs_in_parallel_and_survives_a_killed_worker(cluster, local_run, tmp_path):
-    """Two candidates per round on two Ray workers; one worker is SIGKILLed mid-tune:
-    Ray retries its task and the run ends with exactly the local run's attempts."""
-    run = tmp_path / "run"
+def _design_killing_one_worker(run: Path, retries: int):
+    """The small design with two candidates per round on Ray, one Ray worker SIGKILLed
+    as soon as round 1 has started: ``(result, [killed pid])``."""
     killed: list[int] = []
     watcher = threading.Thread(
         target=_kill_one_relay_when, args=(run, _round_one_started, killed), daemon=True
@@ -103,9 +102,17 @@ def test_ray_round_runs_in_parallel_and_survives_a_killed_worker(cluster, local_
         scenario,
         run_dir=run,
         policy=RulePolicy(n_candidates=2),
-        settings=DesignSettings(**SMALL, workers="ray", worker_retries=2),
+        settings=DesignSettings(**SMALL, workers="ray", worker_retries=retries),
     )
     watcher.join()
+    return res, killed
+
+
+def test_ray_round_runs_in_parallel_and_survives_a_killed_worker(cluster, local_run, tmp_path):
+    """Two candidates per round on two Ray workers; one worker is SIGKILLed mid-tune:
+    Ray retries its task and the run ends with exactly the local run's attempts."""
+    run = tmp_path / "run"
+    res, killed = _design_killing_one_worker(run, retries=2)
     assert killed, "no Ray worker was running a task to kill"
     assert _outcome(res) == _outcome(local_run)
     assert [a.round for a in res.history.attempts] == [0, 1, 1]
@@ -130,20 +137,7 @@ def test_ray_retries_are_bounded(cluster, tmp_path):
     """With no retries, a killed worker's candidate is a failed attempt naming the lost
     worker, and the run goes on to its next candidate."""
     run = tmp_path / "run"
-    killed: list[int] = []
-    watcher = threading.Thread(
-        target=_kill_one_relay_when, args=(run, _round_one_started, killed), daemon=True
-    )
-    watcher.start()
-    plant, scenario = gc.paper_case()
-    res = design(
-        plant,
-        scenario,
-        run_dir=run,
-        policy=RulePolicy(n_candidates=2),
-        settings=DesignSettings(**SMALL, workers="ray", worker_retries=0),
-    )
-    watcher.join()
+    res, killed = _design_killing_one_worker(run, retries=0)
     assert killed
     failed = [a for a in res.history.attempts if not a.ok]
     assert len(failed) == 1 and "Ray worker lost after 0 retries" in failed[0].failure

@@ -159,7 +159,8 @@ class RayPool:
             self._relay = ray.remote(
                 num_cpus=num_cpus, memory=limits.memory_mb * 2**20, max_retries=retries
             )(_relay)
-            probe = ray.get(ray.remote(num_cpus=0)(_probe).remote(), timeout=300)
+            # a node can run our code at all (same Python, gencontrol_jax installed)
+            ray.get(ray.remote(num_cpus=0)(_probe).remote(), timeout=300)
         except Exception as e:  # a cluster that cannot run our code: one line, no leak
             self.close()
             first = sanitize((str(e).strip().splitlines() or [""])[0], 200)
@@ -168,7 +169,6 @@ class RayPool:
                 f"({type(e).__name__}: {first}); every node needs the same Python and "
                 "gencontrol_jax installed"
             ) from None
-        self.probe_isolation = probe["isolation"]
         resources = ray.cluster_resources()
         self.nodes = sum(1 for k in resources if k.startswith("node:") and "__internal" not in k)
         self.slots = int(resources.get("CPU", 1) // num_cpus) or 1
