@@ -26,7 +26,7 @@ UNCERTAINTY = {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2}
 
 
 def problems():
-    plant, scenario = gc.paper_case()
+    plant, scenario, _ = gc.paper_case()
     nominal = Problem.build(plant, scenario)
     batch = Problem.build(*gc.uncertainty_batch(plant, scenario, UNCERTAINTY))
     return gc.nominal_values(plant, scenario), {"nominal": nominal, "batch": batch}

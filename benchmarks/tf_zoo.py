@@ -378,7 +378,7 @@ def run_suite(args, rows=None) -> dict:
 
 
 def run_case(case, settings: DesignSettings, root: Path) -> dict:
-    scenario, objective = tracking_case(case.plant, case.spec)
+    _, scenario, objective = tracking_case(case.plant, case.spec)
     t0 = time.perf_counter()
     res = design(case.plant, scenario, run_dir=root, objective=objective, settings=settings)
     wall = time.perf_counter() - t0

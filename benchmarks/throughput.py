@@ -301,7 +301,7 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=RESULTS / "throughput.json")
     args = ap.parse_args(argv)
 
-    plant, scenario = gc.paper_case()
+    plant, scenario, _ = gc.paper_case()
     nominal = gc.nominal_values(plant, scenario)
     template = gc.get_template("smc_boundary_layer").default(nominal)
     mesh = device_mesh()

@@ -8,6 +8,9 @@ candidate. See README.md for the tour.
 from . import controllers as controllers
 from . import plants as plants
 from ._devices import use_host_devices as use_host_devices
+from .cases import Case as Case
+from .cases import paper_case as paper_case
+from .cases import tracking_case as tracking_case
 from .codegen import controller_cost as controller_cost
 from .codegen import export_c as export_c
 from .codegen import generate_c as generate_c
@@ -57,11 +60,9 @@ from .plants import TransferFunctionPlant as TransferFunctionPlant
 from .precision import enable_float64 as enable_float64
 from .scenario import Scenario as Scenario
 from .scenario import nominal_values as nominal_values
-from .scenario import paper_case as paper_case
 from .scenario import step_scenario as step_scenario
 from .scenario import uncertainty_batch as uncertainty_batch
 from .simulation import simulate as simulate
-from .tracking import tracking_case as tracking_case
 from .tuning import Problem as Problem
 from .tuning import evaluate as evaluate
 from .tuning import tune as tune

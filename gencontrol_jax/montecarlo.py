@@ -14,7 +14,7 @@ cluster), so every process returns the same :class:`DrawVerification`.
 
 Example::
 
-    plant, scenario = gc.paper_case()
+    plant, scenario, _ = gc.paper_case()
     res = gc.verify_draws(
         gc.Problem.build(plant, scenario), controller,
         {"inductance": 0.3, "capacitance": 0.3, "input_voltage": (40, 60)}, draws=10_000)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .metrics import SegmentKind
-from .plants import AbstractConverter, AbstractPlant, BoostAveraged
+from .plants import AbstractConverter, AbstractPlant
 
 ScheduleLike = float | Sequence[tuple[float, float]]
 
@@ -217,28 +217,6 @@ class Scenario(eqx.Module):
         for k in self.segment_starts:
             ref, w = self.signals(k)
             plant.check_operating_point(ref, w)
-
-
-def paper_case(*, inductor_resistance: float = 0.0, t_end: float = 0.75):
-    """The paper's boost case: 50 V -> 100 V, L = 1 mH, C = 1100 uF, 20 kHz.
-
-    Load steps R = 50 -> 100 ohm at 0.25 s and back to 50 ohm at 0.5 s; start-up
-    from the rest state (v_C = V_in, i_L = 0). Returns ``(plant, scenario)``.
-    """
-    case = BoostAveraged.default_case  # the one place the paper's numbers live
-    plant = BoostAveraged(**case.parameters, inductor_resistance=inductor_resistance)
-    steps = [tuple(s) for s in case.scenario["load_resistance"]]
-    scenario = Scenario.build(
-        t_end=t_end,
-        control_period=1 / float(plant.switching_frequency),
-        reference=case.scenario["reference"],
-        exogenous={
-            "input_voltage": case.scenario["input_voltage"],
-            "load_resistance": [s for s in steps if s[0] < t_end],
-        },
-    )
-    scenario.check(plant)
-    return plant, scenario
 
 
 def step_scenario(

@@ -218,7 +218,7 @@ def simulate(
 
     Example::
 
-        plant, scenario = paper_case()
+        plant, scenario, _ = paper_case()
         ctrl = get_template("smc_boundary_layer").default(nominal_values(plant, scenario))
         res = simulate(plant, ctrl, scenario, record=True)
         res.metrics.summary()["overshoot"]

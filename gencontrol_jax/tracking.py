@@ -1,17 +1,18 @@
 """Reference-tracking problems on transfer-function plants, and a generator of test plants.
 
-:func:`tracking_case` turns a :class:`~gencontrol_jax.plants.TransferFunctionPlant` and
-a :class:`~gencontrol_jax.objective.Spec` into a unit-step scenario and an objective
-with scale-free weights. :func:`generate_cases` draws the plant families of the
-``benchmarks/tf_zoo.py`` benchmark (first-, second- and higher-order; stable,
-unstable, with delay) with random phase-margin and settling-time specs, seeded.
+:func:`tracking_scenario` and :func:`scale_free_weights` size a unit-step scenario and
+its weights to a :class:`~gencontrol_jax.plants.TransferFunctionPlant` and a spec
+(:func:`gencontrol_jax.cases.tracking_case` puts them together). :func:`generate_cases`
+draws the plant families of the ``benchmarks/tf_zoo.py`` benchmark (first-, second- and
+higher-order; stable, unstable, with delay) with random phase-margin and settling-time
+specs, seeded.
 """
 
 from dataclasses import dataclass
 
 import numpy as np
 
-from .objective import Objective, Spec, Weights
+from .objective import Spec, Weights
 from .plants import TransferFunctionPlant
 from .scenario import step_scenario
 
@@ -80,28 +81,6 @@ def scale_free_weights(plant, scenario, *, input_floor: float = 0.0, **overrides
     lo, hi = plant.input_bounds()
     steady = ref * plant.design_values()["input_per_output"]
     return Weights.for_tracking(scenario, max(steady, input_floor * (hi - lo)), **overrides)
-
-
-def tracking_case(
-    plant: TransferFunctionPlant,
-    spec: Spec,
-    *,
-    t_end: float | None = None,
-    control_period: float | None = None,
-    max_periods: int = 2000,
-    reference: float = 1.0,
-):
-    """``(scenario, objective)`` for a reference step on ``plant`` under ``spec``:
-    :func:`tracking_scenario` and :func:`scale_free_weights`."""
-    scenario = tracking_scenario(
-        plant,
-        settling_time=spec.value("settling_time"),
-        t_end=t_end,
-        control_period=control_period,
-        max_periods=max_periods,
-        reference=reference,
-    )
-    return scenario, Objective(spec=spec, weights=scale_free_weights(plant, scenario))
 
 
 # --- the generated plant families ---------------------------------------------------------

@@ -26,4 +26,4 @@ def paper_rl():
 
 @pytest.fixture(scope="session")
 def nominal(paper):
-    return gc.nominal_values(*paper)
+    return paper.nominal_values()

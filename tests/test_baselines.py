@@ -12,7 +12,7 @@ from baselines import numpy_loop, paper_case_inputs, scipy_loop
 
 
 def test_numpy_and_scipy_loops_match_jax(paper, nominal):
-    plant, scenario = paper
+    plant, scenario, _ = paper
     ctrl = gc.get_template("smc_boundary_layer").default(nominal)
     y_jax = np.asarray(gc.simulate(plant, ctrl, scenario, record=True).trajectory["output"])
     p, g, sched, x0 = paper_case_inputs(nominal, ctrl)

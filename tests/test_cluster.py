@@ -42,7 +42,7 @@ def _outcome(result):
 @pytest.fixture(scope="module")
 def local_run(tmp_path_factory):
     """The reference: the same design with local worker processes."""
-    plant, scenario = gc.paper_case()
+    plant, scenario, _ = gc.paper_case()
     return design(
         plant,
         scenario,
@@ -96,7 +96,7 @@ def _design_killing_one_worker(run: Path, retries: int):
         target=_kill_one_relay_when, args=(run, _round_one_started, killed), daemon=True
     )
     watcher.start()
-    plant, scenario = gc.paper_case()
+    plant, scenario, _ = gc.paper_case()
     res = design(
         plant,
         scenario,
@@ -149,7 +149,7 @@ DRIVER = """
 import sys
 import gencontrol_jax as gc
 from gencontrol_jax.search import DesignSettings, RulePolicy, design
-plant, scenario = gc.paper_case()
+plant, scenario, _ = gc.paper_case()
 design(plant, scenario, run_dir=sys.argv[1], policy=RulePolicy(n_candidates=2),
        settings=DesignSettings(**{SMALL!r}, workers="ray"))
 """
@@ -246,7 +246,7 @@ def test_ray_pool_reports_a_worker_limit_as_the_tasks_failure(cluster):
     shorter than the worker's start) comes back as that task's WorkerFailure."""
     from gencontrol_jax.search.worker import Limits, WorkerFailure
 
-    plant, scenario = gc.paper_case()
+    plant, scenario, _ = gc.paper_case()
     problem = gc.Problem.build(plant, scenario)
     pool = RayPool(
         {"problems": {"nominal": problem, "batch": None}, "nominal": {}},

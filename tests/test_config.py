@@ -11,7 +11,7 @@ from gencontrol_jax.config import PAPER_CASE, ConfigError, build_config, load_co
 
 def test_paper_case_config_matches_the_builtin_case(paper):
     cfg = load_config()
-    plant, scenario = paper
+    plant, scenario, _ = paper
     assert cfg.scenario.n_periods == scenario.n_periods
     assert cfg.scenario.segment_starts == scenario.segment_starts
     assert float(cfg.plant.capacitance) == pytest.approx(float(plant.capacitance))

@@ -23,7 +23,7 @@ def events(run_dir):
 
 @pytest.fixture(scope="module")
 def paper_run(tmp_path_factory, paper):
-    plant, scenario = paper
+    plant, scenario, _ = paper
     run_dir = tmp_path_factory.mktemp("design") / "paper"
     res = design(
         plant,
@@ -132,7 +132,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, paper):
     assert any(e["type"] == "resumed" for e in after)
     assert sum(e["type"] == "tuned" and e["id"] == 0 for e in after) == 1  # not repeated
 
-    plant, scenario = paper
+    plant, scenario, _ = paper
     fresh = design(
         plant,
         scenario,
@@ -156,7 +156,7 @@ def test_rule_policy_grows_the_next_branch_when_the_best_has_no_move_left(paper_
     from gencontrol_jax.search.history import Attempt, Candidate
     from gencontrol_jax.tuning import Problem
 
-    plant, scenario = gc.paper_case()
+    plant, scenario, _ = gc.paper_case()
     ctx = context_of(Problem.build(plant, scenario), gc.nominal_values(plant, scenario),
                      gc.Objective())  # fmt: skip
     history = History(list(paper_run.history.attempts))

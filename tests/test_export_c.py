@@ -244,7 +244,7 @@ def test_every_template_in_c_is_the_jax_controller(name, tmp_path):
 
 @needs_cc
 def test_paper_case_design_in_c_is_the_jax_controller(paper, nominal, tmp_path):
-    plant, scenario = paper
+    plant, scenario, _ = paper
     ctrl = gc.get_template("adaptive_smc").default(nominal)
     ctrl = eqx.tree_at(lambda c: [getattr(c, k) for k in PAPER_GAINS], ctrl,
                        [gain(v) for v in PAPER_GAINS.values()])  # fmt: skip
@@ -401,7 +401,7 @@ def test_cli_exports_the_best_design_of_a_run(paper, tmp_path, capsys):
     from gencontrol_jax.cli import main
     from gencontrol_jax.search import DesignSettings, RunStore, design, load_best
 
-    plant, scenario = paper
+    plant, scenario, _ = paper
     short = truncated(scenario, 2000)
     run = tmp_path / "run"
     design(
@@ -450,7 +450,7 @@ def test_a_spec_can_limit_the_operations_per_step(tmp_path):
     from gencontrol_jax.config import ConfigError
     from gencontrol_jax.search import DesignSettings, design
 
-    plant, scenario = gc.paper_case(t_end=0.05)
+    plant, scenario, _ = gc.paper_case(t_end=0.05)
     settings = DesignSettings(population=8, generations=2, max_attempts=1, verify=False)
     runs = {}
     for limit in (10, 100):

@@ -125,7 +125,7 @@ def test_a_candidate_for_another_family_is_rejected_with_its_reason(paper):
     )
     problems = {"nominal": Problem.build(*paper), "batch": None}
     job = AttemptJob(source=source, aid=0, seed=0, population=4, generations=1)
-    out = run_attempt(job, problems, gc.nominal_values(*paper), lambda *a, **k: None)
+    out = run_attempt(job, problems, paper.nominal_values(), lambda *a, **k: None)
     assert not out["ok"] and out["stage"] == "smoke"
     assert (
         out["reason"] == "PIVoltage is written for AbstractBuck plants; the plant is a "

@@ -14,7 +14,7 @@ from gencontrol_jax.integrators import RK4, Diffrax
 
 @pytest.fixture(scope="module")
 def short_case():
-    plant, _ = gc.paper_case()
+    plant, _, _ = gc.paper_case()
     sc = gc.Scenario.build(
         t_end=0.3,
         control_period=50e-6,
@@ -67,7 +67,7 @@ def test_switched_rk4_against_fixed_step_diffrax(short_case, nominal):
 def test_float64_switch_changes_j_little():
     script = textwrap.dedent("""
         import jax, gencontrol_jax as gc
-        plant, sc = gc.paper_case()
+        plant, sc, _ = gc.paper_case()
         c = gc.get_template("smc_boundary_layer").default(gc.nominal_values(plant, sc))
         p = gc.Problem.build(plant, sc)
         print(gc.evaluate(p, c).cost, jax.numpy.zeros(()).dtype)

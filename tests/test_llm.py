@@ -32,7 +32,7 @@ def server():
 
 @pytest.fixture(scope="module")
 def context():
-    plant, sc = gc.paper_case()
+    plant, sc, _ = gc.paper_case()
     return context_of(Problem.build(plant, sc), gc.nominal_values(plant, sc), gc.Objective())
 
 
@@ -90,7 +90,7 @@ def test_design_loop_with_llm_replies(server, tmp_path):
     """Rounds: start (SMC) -> a reply with no code -> (repair prompt) code that fails
     to trace -> (repair prompt) a good structure. Every step is recorded; the run goes on."""
     server.queue += ["no_code", "fails_to_trace", "good"]
-    plant, scenario = gc.paper_case()
+    plant, scenario, _ = gc.paper_case()
     policy = LLMPolicy(
         "openai/fake-model", api_base=server.url, api_key="test", cache_dir=tmp_path / "cache"
     )
@@ -139,7 +139,7 @@ def test_resume_rebuilds_the_policy_with_the_runs_own_server(server, tmp_path):
     from gencontrol_jax.search import RunStore
 
     server.queue += ["good"]
-    plant, scenario = gc.paper_case()
+    plant, scenario, _ = gc.paper_case()
     policy = LLMPolicy(
         "openai/fake-model",
         api_base=server.url,
@@ -196,7 +196,7 @@ def test_the_prompt_carries_the_physics_the_batch_and_the_checkers_rules():
     checker's own allow-list (so they cannot disagree)."""
     from gencontrol_jax.search.capabilities import rules_text
 
-    plant, sc = gc.paper_case()
+    plant, sc, _ = gc.paper_case()
     batch = Problem.build(
         *gc.uncertainty_batch(
             plant, sc, {"inductance": 0.3, "capacitance": 0.3, "input_voltage": (40, 60)}
@@ -289,7 +289,7 @@ def test_a_round_of_parallel_proposals_grows_a_tree(server, tmp_path):
     """Two candidates per round through the loopback server: both are tuned, each
     records the branch it modifies, and the second round repairs the broken one."""
     server.queue += ["good", "no_code", "fails_to_trace", "good"]
-    plant, scenario = gc.paper_case()
+    plant, scenario, _ = gc.paper_case()
     policy = LLMPolicy(
         "openai/fake-model",
         api_base=server.url,
@@ -342,7 +342,7 @@ def test_a_vision_model_is_shown_the_waveforms(server, tmp_path, vision):
     import base64 as b64
 
     server.queue += ["good"]
-    plant, scenario = gc.paper_case(t_end=0.1)
+    plant, scenario, _ = gc.paper_case(t_end=0.1)
     policy = LLMPolicy(
         "openai/gpt-4o",
         api_base=server.url,

@@ -238,7 +238,7 @@ def test_divergence_is_finite_and_flagged():
 
 @pytest.mark.parametrize("name", sorted(templates_for(gc.BoostAveraged)))
 def test_online_metrics_match_trajectory(paper, nominal, name):
-    plant, scenario = paper
+    plant, scenario, _ = paper
     ctrl = gc.get_template(name).default(nominal)
     cfg = MetricsConfig(settling_bands=(0.02, 0.01, "0.5 V"))
     res = gc.simulate(plant, ctrl, scenario, record=True, config=cfg)
@@ -260,14 +260,14 @@ def test_online_metrics_match_trajectory(paper, nominal, name):
 
 
 def test_paper_case_segments(paper):
-    _, scenario = paper
+    _, scenario, _ = paper
     assert scenario.segment_starts == (0, 5000, 10000)
     assert scenario.reference_steps == (True, False, False)
     assert scenario.segment_kinds[1:] == (SegmentKind.DISTURBANCE,) * 2
 
 
 def test_spec_check_and_objective_terms(paper, nominal):
-    plant, scenario = paper
+    plant, scenario, _ = paper
     res = gc.simulate(plant, gc.get_template("smc").default(nominal), scenario)
     spec = gc.Spec()
     check = spec.check(res.metrics)

@@ -20,7 +20,7 @@ RANGES = {"inductance": 0.3, "capacitance": 0.3, "input_voltage": (40, 60)}
 
 @pytest.fixture(scope="module")
 def case():
-    plant, scenario = gc.paper_case(t_end=0.05)
+    plant, scenario, _ = gc.paper_case(t_end=0.05)
     ctrl = gc.get_template("adaptive_smc").default(gc.nominal_values(plant, scenario))
     return plant, scenario, ctrl
 
@@ -91,7 +91,7 @@ jax.config.update("jax_cpu_collectives_implementation", "gloo")
 jax.distributed.initialize(f"127.0.0.1:{sys.argv[1]}", num_processes=2, process_id=int(sys.argv[2]))
 import gencontrol_jax as gc
 from gencontrol_jax.tuning import Problem
-plant, scenario = gc.paper_case(t_end=0.05)
+plant, scenario, _ = gc.paper_case(t_end=0.05)
 ctrl = gc.get_template("adaptive_smc").default(gc.nominal_values(plant, scenario))
 r = gc.verify_draws(Problem.build(plant, scenario), ctrl,
                     {"inductance": 0.3, "capacitance": 0.3, "input_voltage": (40, 60)},

@@ -23,7 +23,7 @@ GAINS = np.array([[1.0, 0.05, 1.0], [0.5, 0.02, 2.0], [2.0, 0.1, 0.5]])
 
 def _lanes_and_jax():
     """Two batch members (nominal, L C V_in all low) x three gain sets, both ways."""
-    plant, scenario = gc.paper_case()
+    plant, scenario, _ = gc.paper_case()
     template = gc.get_template("smc_boundary_layer").default(gc.nominal_values(plant, scenario))
     plants, scenarios = gc.uncertainty_batch(
         plant, scenario, {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2}

@@ -15,7 +15,7 @@ from gencontrol_jax.search import DesignSettings, design
 
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory, paper):
-    plant, scenario = paper
+    plant, scenario, _ = paper
     run_dir = tmp_path_factory.mktemp("report") / "run"
     design(
         plant,

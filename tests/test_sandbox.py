@@ -194,7 +194,7 @@ def process_pool(paper, nominal):
     old = os.environ.get("GENCONTROL_ISOLATION")
     os.environ["GENCONTROL_ISOLATION"] = "process"
     isolation.cache_clear()
-    plant, scenario = paper
+    plant, scenario, _ = paper
     problems = {"nominal": gc.Problem.build(plant, scenario), "batch": None}
     pool = WorkerPool(
         {"problems": problems, "nominal": nominal}, limits=Limits(wall_time=20, memory_mb=2500)
@@ -242,7 +242,7 @@ def test_late_misbehaviour_passes_the_check_but_touches_nothing(name, process_po
 
 
 def test_templates_and_model_written_controllers_pass_unchanged(paper, nominal):
-    plant, scenario = paper
+    plant, scenario, _ = paper
     res = smoke_test(gc.template_source("adaptive_smc"), plant, scenario, nominal)
     assert res.ok and res.info["gains"] == ["kv", "K0", "phi", "gamma_K", "gamma_i"]
     cls = load_controller_class(gc.template_source("adaptive_smc"))
@@ -285,7 +285,7 @@ def test_design_run_contains_hostile_candidates(tmp_path, monkeypatch):
     monkeypatch.setenv("GENCONTROL_TEST_API_KEY", "sk-test-5f0c1e9a7b3d2c4e6a8b")
     monkeypatch.setenv("GENCONTROL_ISOLATION", "process")
     isolation.cache_clear()
-    plant, scenario = gc.paper_case(t_end=0.1)  # late_nan turns at 0.05 s
+    plant, scenario, _ = gc.paper_case(t_end=0.1)  # late_nan turns at 0.05 s
     nominal = gc.nominal_values(plant, scenario)
     names = ["jnp_clip_patch", "jax_config_x64", "late_nan", "hang_in_default"]
     names += ["error_message_channel"]
@@ -339,7 +339,7 @@ def test_killed_design_process_leaves_no_worker(tmp_path):
         "import sys\n"
         "import gencontrol_jax as gc\n"
         "from gencontrol_jax.search import DesignSettings, design\n"
-        "plant, scenario = gc.paper_case(t_end=0.05)\n"
+        "plant, scenario, _ = gc.paper_case(t_end=0.05)\n"
         f"design(plant, scenario, run_dir={str(tmp_path / 'run')!r}, settings=DesignSettings("
         f"start={hang!r}, sandbox_timeout=600, verify=False, baselines=()))\n"
     )

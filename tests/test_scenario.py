@@ -71,7 +71,7 @@ def test_bad_scenarios_name_the_problem(kw, match):
 
 
 def test_scenario_must_fit_the_plant(paper):
-    plant, _ = paper
+    plant = paper.plant
     with pytest.raises(ValueError, match="needs exogenous schedules"):
         build(exogenous={"input_voltage": 50.0}).check(plant)
     with pytest.raises(ValueError, match="has no exogenous input"):
@@ -81,7 +81,7 @@ def test_scenario_must_fit_the_plant(paper):
 
 
 def test_uncertainty_corners_and_monte_carlo(paper, nominal):
-    plant, sc = paper
+    plant, sc, _ = paper
     rel = {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2}
     plants, scs = gc.uncertainty_batch(plant, sc, rel)
     assert plants.inductance.shape == (9,)
@@ -114,7 +114,7 @@ def test_uncertainty_corners_and_monte_carlo(paper, nominal):
 
 def test_absolute_uncertainty_ranges(paper):
     """V_in 40-70 V around 50 V (not centred) and L +-30 %: corners at the range ends."""
-    plant, sc = paper
+    plant, sc, _ = paper
     plants, scs = gc.uncertainty_batch(plant, sc, {"inductance": 0.3, "input_voltage": (40, 70)})
     vin = np.asarray(scs.exogenous["input_voltage"].values[:, 0])
     np.testing.assert_allclose(vin, [50, 40, 70, 40, 70], rtol=1e-6)
@@ -144,7 +144,7 @@ def test_each_member_starts_at_its_own_steady_state(paper):
     """initial_state = "steady_state": each member starts where its own plant rests at the
     reference (i_L = P / V_in with the member's V_in), so off-nominal members start on
     their equilibrium, not on the nominal one."""
-    plant, _ = paper
+    plant = paper.plant
     sc = gc.Scenario.build(
         t_end=0.05,
         control_period=5e-5,

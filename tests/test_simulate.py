@@ -6,7 +6,7 @@ import gencontrol_jax as gc
 
 
 def test_one_period_delay_applies_the_previous_command(paper, nominal):
-    plant, scenario = paper
+    plant, scenario, _ = paper
     ctrl = gc.get_template("cascaded_pi").default(nominal)
     now = gc.simulate(plant, ctrl, scenario, record=True).trajectory
     late = gc.simulate(plant, ctrl, scenario, record=True, delay=True).trajectory
@@ -21,7 +21,7 @@ def test_one_period_delay_applies_the_previous_command(paper, nominal):
 
 
 def test_commands_are_saturated_and_counted(paper, nominal):
-    plant, scenario = paper
+    plant, scenario, _ = paper
     res = gc.simulate(plant, gc.get_template("smc").default(nominal), scenario, record=True)
     u, cmd = np.asarray(res.trajectory["input"]), np.asarray(res.trajectory["command"])
     assert u.min() >= 0.0 and u.max() <= 0.95

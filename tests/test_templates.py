@@ -126,7 +126,7 @@ def test_default_is_part_of_the_controller_interface():
 
     with pytest.raises(TypeError, match="abstract method default"):
         NoDefault(k=jnp.asarray(0.5))
-    plant, scenario = gc.paper_case()
+    plant, scenario, _ = gc.paper_case()
     with pytest.raises(CandidateFailure, match=r"defines no default\(cls, nominal\)"):
         smoke(
             NoDefault, gc.nominal_values(plant, scenario), plant, scenario, periods=1, n_gain_sets=1

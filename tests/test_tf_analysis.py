@@ -272,7 +272,7 @@ def test_online_step_metrics_of_a_closed_loop_agree_with_step_info():
 def test_phase_margin_spec_drives_the_tuning(key):
     plant = TransferFunctionPlant(num=[2.0], den=[1.0, 3.0, 2.0], delay=0.1)
     spec = gc.Spec(overshoot=0.3, phase_margin=65.0, gain_margin=8.0, max_pole_real=-0.05)
-    sc, objective = gc.tracking_case(plant, spec, t_end=15.0)
+    _, sc, objective = gc.tracking_case(plant, spec, t_end=15.0)
     problem = gc.Problem.build(plant, sc, objective=objective)
     template = gc.get_template("pi").default(nominal_values(plant, sc))
     # the template's default gains are stable but short of the margin limit
@@ -302,7 +302,7 @@ def test_adaptation_state_pole_is_set_aside_not_called_unstable(paper, nominal):
     from gencontrol_jax.analysis import analyse, linearise, operating_point
     from gencontrol_jax.analysis.linearise import _raw_matrix
 
-    plant, scenario = paper
+    plant, scenario, _ = paper
     ctrl = gc.get_template("adaptive_smc").default(nominal)
     a = analyse(plant, ctrl, scenario)
     assert a.stable

@@ -189,7 +189,7 @@ def test_rule_policy_climbs_the_linear_ladder(tmp_path):
     """A lightly damped plant with a tight settling limit: PI cannot, PID can."""
     plant = gc.TransferFunctionPlant(num=[1.0], den=[1.0, 0.4, 1.0])
     spec = gc.Spec(overshoot=0.2, phase_margin=50.0, settling_time=6.0)
-    scenario, objective = gc.tracking_case(plant, spec, t_end=30.0)
+    _, scenario, objective = gc.tracking_case(plant, spec, t_end=30.0)
     res = design(
         plant,
         scenario,

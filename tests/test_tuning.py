@@ -122,7 +122,7 @@ import gencontrol_jax as gc
 from gencontrol_jax.tuning import Problem, tune
 assert gc.use_host_devices(8) == 8
 problem = Problem.build(*gc.paper_case())
-ctrl = gc.get_template("cascaded_pi").default(gc.nominal_values(*gc.paper_case()))
+ctrl = gc.get_template("cascaded_pi").default(gc.paper_case().nominal_values())
 res = tune(problem, ctrl, key=jax.random.key(7), population=5, generations=3, chunk=3)
 print(json.dumps({"devices": res.devices, "n": len(jax.devices()),
                   "point": [float(v) for v in res.unit_point],

@@ -362,10 +362,10 @@ class _Runner:
 def design(
     plant,
     scenario,
+    objective: Objective | None = None,
     *,
     run_dir: Path | str,
     policy: AbstractPolicy | None = None,
-    objective: Objective | None = None,
     batch=None,
     settings: DesignSettings = DesignSettings(),
     progress: Callable[[dict], None] | None = None,
@@ -377,9 +377,10 @@ def design(
     **Arguments:**
 
     - ``plant``, ``scenario``: the nominal case.
+    - ``objective``: spec + weights (default: the paper's spec); ``design(*case, ...)``
+      takes all three from a :class:`~gencontrol_jax.Case`.
     - ``run_dir``: the run folder (created; must not hold a run already).
     - ``policy``: :class:`RulePolicy` (default, offline) or an ``LLMPolicy``.
-    - ``objective``: spec + weights (default: the paper's spec).
     - ``batch``: ``(plants, scenarios)`` from ``uncertainty_batch`` to tune and check on
       (the nominal case is always checked too).
     - ``settings``: :class:`DesignSettings` (budgets, swarm size, seed, start).
@@ -390,9 +391,10 @@ def design(
 
     Example::
 
-        plant, scenario = gc.paper_case()
-        result = design(plant, scenario, run_dir="runs/paper", batch=gc.uncertainty_batch(
-            plant, scenario, {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2}))
+        plant, scenario, objective = gc.paper_case()
+        batch = gc.uncertainty_batch(
+            plant, scenario, {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2})
+        result = design(plant, scenario, objective, run_dir="runs/paper", batch=batch)
         result.best.class_name, result.best.diagnosis.passed
     """
     policy = policy or RulePolicy()

@@ -40,14 +40,17 @@ class Problem(eqx.Module):
         cls,
         plant: AbstractPlant,
         scenario: Scenario,
-        *,
         objective=None,
+        *,
         integrator: AbstractIntegrator = RK4(),
         delay: bool = False,
         metrics: MetricsConfig | None = None,
         implementation: Implementation | None = None,
     ) -> "Problem":
         """Accepts a single (plant, scenario) or a batch from ``uncertainty_batch``.
+
+        ``Problem.build(*gc.paper_case())`` builds a :class:`~gencontrol_jax.Case`'s
+        problem (plant, scenario, objective, in that order).
 
         ``metrics`` defaults to what the objective's spec needs (its bands and
         steady-state window, :meth:`Spec.metrics_config`). ``implementation``: the

@@ -299,7 +299,7 @@ def tune(
     Example::
 
         problem = Problem.build(*paper_case())
-        template = get_template("cascaded_pi").default(nominal_values(*paper_case()))
+        template = get_template("cascaded_pi").default(paper_case().nominal_values())
         result = tune(problem, template, key=jax.random.key(0), population=32, generations=20)
     """
     if isinstance(problem, AbstractController) or not isinstance(problem, Problem):

@@ -1,0 +1,65 @@
+"""The public facade: one shape for every ready-made case, every plant and registry
+exported, and no exported name hiding a module of the package."""
+
+import importlib
+import inspect
+import pkgutil
+import types
+
+import numpy as np
+import pytest
+
+import gencontrol_jax as gc
+
+
+def test_no_facade_name_shadows_a_module_of_the_package():
+    for info in pkgutil.walk_packages(gc.__path__, prefix="gencontrol_jax."):
+        name = info.name.removeprefix("gencontrol_jax.")
+        if "." in name:
+            continue
+        importlib.import_module(info.name)
+        value = getattr(gc, name, None)
+        assert value is None or isinstance(value, types.ModuleType), (
+            f"gc.{name} is {value!r}, which hides the module gencontrol_jax.{name}"
+        )
+
+
+def test_the_facade_exports_every_registered_plant_and_the_registries():
+    for cls in gc.PLANTS.values():
+        assert getattr(gc, cls.__name__) is cls
+    assert gc.TEMPLATES and gc.get_template("smc") is not None
+    assert all(getattr(gc, name, None) is not None for name in ("PLANTS", "TEMPLATES"))
+
+
+def test_paper_and_tracking_cases_have_one_shape():
+    paper = gc.paper_case()
+    spec = gc.Spec(overshoot=0.2, settling_time=4.0)
+    tf = gc.TransferFunctionPlant(num=[2.0], den=[1.0, 3.0, 2.0])
+    tracking = gc.tracking_case(tf, spec)
+    for case in (paper, tracking):
+        assert isinstance(case, gc.Case)
+        plant, scenario, objective = case
+        assert isinstance(plant, gc.AbstractPlant) and isinstance(scenario, gc.Scenario)
+        assert isinstance(objective, gc.Objective)
+        assert case.nominal_values() == gc.nominal_values(plant, scenario)
+    assert tracking.plant is tf and tracking.objective.spec == spec
+    assert paper.objective == gc.Objective()  # the paper's spec and weights
+
+
+def test_a_case_unpacks_into_the_problem_and_design_arguments(key):
+    case = gc.paper_case(t_end=0.02)
+    ctrl = gc.get_template("cascaded_pi").default(case.nominal_values())
+    a = gc.evaluate(gc.Problem.build(*case), ctrl)
+    b = gc.evaluate(case.problem(), ctrl)
+    assert np.array_equal(np.asarray(a.cost), np.asarray(b.cost))
+    from gencontrol_jax.search import design
+
+    params = list(inspect.signature(design).parameters)
+    assert params[:3] == ["plant", "scenario", "objective"]
+    build = list(inspect.signature(gc.Problem.build).parameters)
+    assert build[:3] == ["plant", "scenario", "objective"]
+
+
+@pytest.mark.parametrize("fn", [gc.evaluate, gc.tune])
+def test_evaluate_and_tune_take_the_problem_first(fn):
+    assert list(inspect.signature(fn).parameters)[:2] == ["problem", "controller"]
