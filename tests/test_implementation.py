@@ -22,7 +22,7 @@ def short():
 
 @pytest.fixture(scope="module")
 def short_nominal(short):
-    return gc.nominal_values(*short)
+    return short.nominal_values()
 
 
 def _grid(lo, hi, bits):
@@ -54,7 +54,7 @@ GOLDEN = {
 
 @pytest.mark.parametrize("name,delay", list(GOLDEN))
 def test_ideal_loop_gives_the_previous_numbers(short, short_nominal, name, delay):
-    plant, scenario = short
+    plant, scenario, _ = short
     ctrl = gc.get_template(name).default(short_nominal)
     ev = gc.evaluate(gc.Problem.build(plant, scenario, delay=delay), ctrl)
     j, overshoot, ess = GOLDEN[(name, delay)]
@@ -74,7 +74,7 @@ def test_ideal_loop_gives_the_previous_numbers(short, short_nominal, name, delay
 
 
 def test_adc_takes_only_values_on_its_grid(short, short_nominal):
-    plant, scenario = short
+    plant, scenario, _ = short
     sensors = {
         "v_out": Sensor(bits=8, full_scale=(0.0, 150.0)),
         "i_L": Sensor(bits=6, full_scale=(0.0, 5.0)),  # clips the start-up peak
@@ -105,7 +105,7 @@ def test_adc_takes_only_values_on_its_grid(short, short_nominal):
 
 
 def test_noise_has_the_rms_asked_and_is_seeded(short):
-    plant, scenario = short
+    plant, scenario, _ = short
     ol = gc.get_template("open_loop").default(gc.nominal_values(plant, scenario))
 
     def noise(seed, rms=0.5):
@@ -124,7 +124,7 @@ def test_noise_has_the_rms_asked_and_is_seeded(short):
 
 
 def test_noise_is_common_to_a_swarm_and_differs_between_members(short, short_nominal):
-    plant, scenario = short
+    plant, scenario, _ = short
     # noise alone: with an ADC or PWM in the loop a float32 rounding difference between
     # a swarm's and a lone evaluation can flip a quantisation level (J differs ~1e-4)
     impl = Implementation.build(plant, {"v_out": Sensor(noise_rms=0.5)})
@@ -153,7 +153,7 @@ def eqx_inexact(a):
 
 
 def test_pwm_quantises_the_applied_input(short, short_nominal):
-    plant, scenario = short
+    plant, scenario, _ = short
     impl = Implementation.build(plant, pwm_bits=7)
     traj = _run(
         plant, scenario, gc.get_template("cascaded_pi").default(short_nominal), impl, delay=True
@@ -187,7 +187,7 @@ def test_filter_step_response_is_the_analytic_first_order_one():
 
 
 def test_filter_in_the_loop_matches_a_numpy_filter(short, short_nominal):
-    plant, scenario = short
+    plant, scenario, _ = short
     tau = 2e-4
     impl = Implementation.build(plant, {"v_out": Sensor(filter_tau=tau)})
     traj = _run(
@@ -209,7 +209,7 @@ def test_filter_in_the_loop_matches_a_numpy_filter(short, short_nominal):
 
 
 def test_the_verdict_says_which_loop_it_judged(short, short_nominal):
-    plant, scenario = short
+    plant, scenario, _ = short
     cfg = load_config(IMPLEMENTED)
     ctrl = gc.get_template("cascaded_pi").default(short_nominal)
     ev = gc.evaluate(gc.Problem.build(plant, scenario, implementation=cfg.implementation), ctrl)
@@ -289,7 +289,7 @@ def test_pwm_needs_finite_input_bounds():
 
 
 def test_a_short_tune_runs_with_the_effects_on(short, short_nominal):
-    plant, scenario = short
+    plant, scenario, _ = short
     cfg = load_config(IMPLEMENTED)
     plants, scenarios = uncertainty_batch(plant, scenario, {"inductance": 0.3})
     problem = gc.Problem.build(plants, scenarios, implementation=cfg.implementation)
@@ -312,7 +312,7 @@ def test_a_design_with_the_effects_on_is_judged_and_reported_as_implemented(shor
     from gencontrol_jax.report import build_report
     from gencontrol_jax.search import DesignSettings, RunStore, design
 
-    plant, scenario = short
+    plant, scenario, _ = short
     impl = load_config(IMPLEMENTED).implementation
     result = design(
         plant,
@@ -362,7 +362,7 @@ def test_new_noise_levels_ranges_and_seeds_do_not_retrace(short, short_nominal):
     value reuses the compiled swarm cost; other bits (static) are a new program."""
     from gencontrol_jax.tuning import pso as pso_mod
 
-    plant, scenario = short
+    plant, scenario, _ = short
     tmpl = gc.get_template("cascaded_pi").default(short_nominal)
     kw = dict(key=jax.random.key(0), population=8, generations=2, chunk=2)
 
