@@ -16,9 +16,15 @@ persistent compilation cache: first cold (every structure compiled), then warm (
 compiled programs loaded from the cache, as on a second run on the same machine), and
 prints both breakdowns side by side with their ratio.
 
+With ``--loop-kernels-baseline`` it runs the design twice, each with a fresh cache: first
+with the candidate workers' XLA running each simulation loop's fused kernels one by one
+(``GENCONTROL_LOOP_KERNELS=0``, the workers' ``XLA_FLAGS`` without the loop option), then
+as by default (each loop one kernel, :func:`gencontrol_jax.use_host_devices`).
+
 Writes ``benchmarks/results/design_time.json``.
 
-    python benchmarks/design_time.py [--report] [--cold-and-warm] [--out runs/design_time]
+    python benchmarks/design_time.py [--report] [--cold-and-warm | --loop-kernels-baseline]
+        [--out runs/design_time]
 """
 
 import argparse
@@ -92,6 +98,40 @@ def run_once(cfg, out: Path, report: bool) -> dict:
     return row
 
 
+def compare(a: dict, b: dict, labels: tuple[str, str]) -> dict:
+    """Print two breakdowns side by side with their ratio ``b / a``."""
+    print(f"{'phase':14s} {labels[0]:>10s} {labels[1]:>10s} {'ratio':>7s}")
+    for k, v in a.items():
+        if isinstance(v, float):
+            ratio = b[k] / v if v > 0 else float("nan")
+            print(f"{k:14s} {v:10.1f} {b[k]:10.1f} {ratio:7.2f}")
+    same = a["lineage"] == b["lineage"]
+    print(f"lineage        {a['lineage']} ({labels[1]}: {'identical' if same else 'DIFFERS'})")
+    print(f"verdict        {a['verdict']}")
+    return {"identical_lineage": same}
+
+
+def without_loop_option(flags: str) -> str:
+    """``XLA_FLAGS`` less the small-while-loop threshold that ``use_host_devices`` adds."""
+    from gencontrol_jax._devices import _LOOP
+
+    parts = []
+    for part in flags.split():
+        if part.startswith("--xla_backend_extra_options="):
+            opts = [o for o in part.split("=", 1)[1].split(",") if not o.startswith(_LOOP)]
+            if not opts:
+                continue
+            part = "--xla_backend_extra_options=" + ",".join(opts)
+        parts.append(part)
+    return " ".join(parts)
+
+
+def fresh_cache() -> Path:
+    cache = Path(tempfile.mkdtemp(prefix="gencontrol-xla-"))
+    os.environ["GENCONTROL_COMPILATION_CACHE"] = str(cache)  # read by every worker
+    return cache
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--report", action="store_true", help="also tune the baselines and report")
@@ -100,30 +140,43 @@ def main() -> None:
         action="store_true",
         help="two runs with a fresh compilation cache: cold, then warm",
     )
+    ap.add_argument(
+        "--loop-kernels-baseline",
+        action="store_true",
+        help="two runs, fresh caches: loop kernels one by one, then one kernel per loop",
+    )
     ap.add_argument("--out", default="runs/design_time")
     args = ap.parse_args()
     cfg = load_config()
     out = Path(args.out)
-    if not args.cold_and_warm:
+    if args.loop_kernels_baseline:
+        flags = os.environ.get("XLA_FLAGS", "")
+        runs = {}
+        for label, worker_flags in (
+            ("one_by_one", without_loop_option(flags)),
+            ("one_kernel", flags),
+        ):
+            os.environ["XLA_FLAGS"] = worker_flags  # what the candidate workers start with
+            cache = fresh_cache()
+            runs[label] = run_once(cfg, out / label, args.report)
+            shutil.rmtree(cache, ignore_errors=True)
+        os.environ["XLA_FLAGS"] = flags
+        result = {
+            **runs,
+            **compare(runs["one_by_one"], runs["one_kernel"], ("one by one", "one kernel")),
+        }
+        result["worker_xla_flags"] = {"one_by_one": without_loop_option(flags), "one_kernel": flags}
+    elif not args.cold_and_warm:
         row = run_once(cfg, out, args.report)
         for k, v in row.items():
             print(f"{k:14s} {v:8.1f} s" if isinstance(v, float) else f"{k:14s} {v}")
         result = row
     else:
-        cache = Path(tempfile.mkdtemp(prefix="gencontrol-xla-"))
-        os.environ["GENCONTROL_COMPILATION_CACHE"] = str(cache)  # read by every worker
+        cache = fresh_cache()
         cold = run_once(cfg, out / "cold", args.report)
         warm = run_once(cfg, out / "warm", args.report)
         shutil.rmtree(cache, ignore_errors=True)
-        print(f"{'phase':14s} {'cold':>8s} {'warm':>8s} {'warm/cold':>9s}")
-        for k, v in cold.items():
-            if isinstance(v, float):
-                ratio = warm[k] / v if v > 0 else float("nan")
-                print(f"{k:14s} {v:8.1f} {warm[k]:8.1f} {ratio:9.2f}")
-        same = cold["lineage"] == warm["lineage"]
-        print(f"lineage        {cold['lineage']} (warm run {'identical' if same else 'DIFFERS'})")
-        print(f"verdict        {cold['verdict']}")
-        result = {"cold": cold, "warm": warm, "identical_lineage": same}
+        result = {"cold": cold, "warm": warm, **compare(cold, warm, ("cold", "warm"))}
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "design_time.json").write_text(json.dumps(result, indent=2))
 

@@ -163,6 +163,26 @@ def compile_times(plant, scenario, nominal, names, shape, repeats, mesh):
     return rows
 
 
+def xla_flags():
+    return os.environ.get("XLA_FLAGS", "")
+
+
+def loop_kernels_baseline(shapes, repeats):
+    """The design shapes' JAX rows from a child process with ``GENCONTROL_LOOP_KERNELS=0``
+    (XLA runs each scan iteration's fused kernels one by one), in this run."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "rows.json"
+        cmd = [sys.executable, __file__, "--design-only", "--repeats", str(repeats)]
+        cmd += ["--design-shapes", *(f"{p}x{m}" for p, m in shapes), "--out", str(out)]
+        env = {**os.environ, "GENCONTROL_LOOP_KERNELS": "0"}
+        env["XLA_FLAGS"] = os.environ.get("GENCONTROL_PARENT_XLA_FLAGS", "")
+        subprocess.run(cmd, env=env, check=True)
+        return json.loads(out.read_text())
+
+
 def while_body_ops(hlo_text):
     """Op kinds of the largest ``while`` body in optimised HLO text (the scan over control
     periods): each fusion, copy or other non-trivial op is one kernel launch per period."""
@@ -298,8 +318,23 @@ def main(argv=None):
         help="time a trivial scan body against the full one at these lane counts "
         "(multiples of 9, the paper batch; e.g. 36 288)",
     )
+    ap.add_argument(
+        "--loop-kernels-baseline",
+        action="store_true",
+        help="also time the design shapes in a child process with GENCONTROL_LOOP_KERNELS=0 "
+        "(each scan iteration's fused kernels run one by one) and print the ratio",
+    )
+    ap.add_argument("--design-only", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, default=RESULTS / "throughput.json")
     args = ap.parse_args(argv)
+    if args.design_only:  # the child of --loop-kernels-baseline
+        plant, scenario, _ = gc.paper_case()
+        template = gc.get_template("smc_boundary_layer").default(gc.nominal_values(plant, scenario))
+        rows = design_shapes(
+            plant, scenario, template, args.design_shapes, args.repeats, device_mesh(), False
+        )
+        args.out.write_text(json.dumps({"design_shapes": rows, "xla_flags": xla_flags()}))
+        return rows
 
     plant, scenario, _ = gc.paper_case()
     nominal = gc.nominal_values(plant, scenario)
@@ -343,6 +378,15 @@ def main(argv=None):
     compiles = compile_times(
         plant, scenario, nominal, args.compile_templates, args.compile_shape, args.repeats, mesh
     )
+    baseline = (
+        loop_kernels_baseline(args.design_shapes, args.repeats)
+        if (args.loop_kernels_baseline and design)
+        else None
+    )
+    if baseline:
+        for r, b in zip(design, baseline["design_shapes"]):
+            r["loop_kernels_off_sims_per_s"] = b["sims_per_s"]
+            r["loop_kernels_on_over_off"] = r["sims_per_s"] / b["sims_per_s"]
     overhead = []
     if args.loop_overhead:
         batch = Problem.build(*gc.uncertainty_batch(plant, scenario, PAPER_BATCH))
@@ -390,6 +434,15 @@ def main(argv=None):
                 f"{shape:>8s} {r['lanes']:6d} {r['sims_per_s']:11.0f} {numba_cols} "
                 f"{r['compile_s']:10.2f}"
             )
+        if baseline:
+            print("\nthe same shapes with XLA running each loop iteration's kernels one by one")
+            print(f"{'shape':>8s} {'one kernel':>11s} {'one by one':>11s} {'ratio':>7s}")
+            for r in design:
+                print(
+                    f"{r['particles']}x{r['members']:<6d} {r['sims_per_s']:11.0f} "
+                    f"{r['loop_kernels_off_sims_per_s']:11.0f} "
+                    f"{r['loop_kernels_on_over_off']:6.2f}x"
+                )
     if compiles:
         particles, members = args.compile_shape
         print(f"\ncompile time per structure at {particles}x{members} (first call - steady state)")
@@ -430,6 +483,7 @@ def main(argv=None):
             "jax": jax.__version__,
             "cpu_mhz": mhz,
             "fp32_peak_gflops": peak,
+            "xla_flags": xla_flags(),
         },
         "scenario": {"control_periods": n, "controller": "smc_boundary_layer"},
         "averaged": averaged,
@@ -450,5 +504,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    os.environ.setdefault("GENCONTROL_PARENT_XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
     gc.use_host_devices()  # every core a JAX device (GENCONTROL_HOST_DEVICES=n to choose)
     main()

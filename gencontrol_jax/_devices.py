@@ -5,8 +5,9 @@ that wants the swarm sharded over its cores calls ``gc.use_host_devices()`` (eve
 core) or ``gc.use_host_devices(n)`` before its first JAX computation; the ``gencontrol``
 command and the benchmarks do (``GENCONTROL_HOST_DEVICES=n`` sets their count). On CPUs
 with AVX-512 it also asks XLA for 512-bit vectors (measured 25 % more simulations per
-second in ``benchmarks/throughput.py``). Both only affect the CPU platform; on a GPU
-machine the GPUs are used as usual. Results for a seed do not depend on the count (the
+second in ``benchmarks/throughput.py``), and it has XLA compile each simulation loop
+into one kernel (``loop_kernels``, below). All of it only affects the CPU platform; on a
+GPU machine the GPUs are used as usual. Results for a seed do not depend on the count (the
 swarm is padded with masked particles; tested).
 """
 
@@ -16,7 +17,16 @@ import jax
 
 _COUNT = "--xla_force_host_platform_device_count"
 _WIDTH = "--xla_cpu_prefer_vector_width"
+_EXTRA = "--xla_backend_extra_options"
+_LOOP = "xla_cpu_small_while_loop_byte_threshold"
+#: XLA:CPU compiles a ``while`` loop whose iteration touches fewer bytes than this into
+#: one kernel (its small-while-loop hoisting; XLA's own default is 1 KiB, which the
+#: simulator's loop over a swarm never is). Each iteration of the closed-loop scan is a few
+#: dozen small fused kernels; run one by one, their dispatch was most of a control period
+#: at the design loop's shape.
+LOOP_KERNEL_BYTES = 1 << 30
 ENV = "GENCONTROL_HOST_DEVICES"
+LOOP_ENV = "GENCONTROL_LOOP_KERNELS"
 
 
 def _has_avx512() -> bool:
@@ -36,13 +46,35 @@ def _backend_started() -> bool:
         return True
 
 
-def use_host_devices(count: int | None = None) -> int:
+def _with_loop_kernels(flags: str) -> str:
+    """``flags`` with XLA's small-while-loop threshold raised to :data:`LOOP_KERNEL_BYTES`
+    (kept as it is where the flags already set one)."""
+    if _LOOP in flags:
+        return flags
+    option = f"{_LOOP}={LOOP_KERNEL_BYTES}"
+    parts = flags.split()
+    for i, part in enumerate(parts):
+        if part.startswith(_EXTRA + "="):
+            parts[i] = f"{part},{option}"
+            return " ".join(parts)
+    return f"{flags} {_EXTRA}={option}".strip()
+
+
+def use_host_devices(count: int | None = None, *, loop_kernels: bool | None = None) -> int:
     """Expose ``count`` CPU cores (default: ``$GENCONTROL_HOST_DEVICES``, else every core)
     as JAX host devices, over which the tuner shards a swarm. Call it before the first
     JAX computation of the process (JAX fixes its devices then): once JAX has started, a
     different count is refused with a ``RuntimeError`` that says so. Worker processes
     the library starts inherit the count. Returns the number of CPU devices.
+
+    ``loop_kernels`` (default: on, ``GENCONTROL_LOOP_KERNELS=0`` turns it off): XLA
+    compiles each closed-loop simulation's ``while`` loop into a single kernel instead of
+    running the loop body's fused kernels one by one (the same numbers; measured in
+    ``benchmarks/throughput.py --loop-kernels``). Such a loop runs on one thread per
+    device, which is why it comes with the host devices.
     """
+    if loop_kernels is None:
+        loop_kernels = os.environ.get(LOOP_ENV, "1").strip().lower() not in ("0", "false", "off")
     if count is None:
         wanted = os.environ.get(ENV, "").strip()
         try:
@@ -64,7 +96,11 @@ def use_host_devices(count: int | None = None) -> int:
             )
         return have
     if _WIDTH not in flags and _has_avx512():
-        os.environ["XLA_FLAGS"] = f"{flags} {_WIDTH}=512".strip()
+        flags = f"{flags} {_WIDTH}=512".strip()
+    if loop_kernels:
+        flags = _with_loop_kernels(flags)
+    if flags != os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = flags
     if _COUNT not in flags:
         jax.config.update("jax_num_cpu_devices", count)
         os.environ["JAX_NUM_CPU_DEVICES"] = str(count)  # for child processes

@@ -14,6 +14,8 @@ sensed measurements (noise, filter, ADC; the filters' state rides in the carry) 
 plant gets the PWM-quantised input; the metrics are always of the true output.
 """
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -71,6 +73,7 @@ def initial_state(plant: AbstractPlant, scenario: Scenario) -> jax.Array:
     if scenario.initial is InitialCondition.STEADY_STATE:
         return plant.equilibrium(r0, w0, scenario.control_period)[0]
     return plant.rest_state(w0)
+
 
 
 def rollout(
@@ -132,9 +135,12 @@ def rollout(
             solver_ok = ok1 & ok2
         else:
             x_next, solver_ok = advance_checked(plant, integrator, x, u, w, dt)
-        state_finite = jnp.all(jnp.isfinite(x_next))
+        # per component from here on: XLA then reads the two halves of the stacked
+        # state where the step wrote them instead of recomputing the step per use
+        next_parts = [x_next[i] for i in range(n_x)]
+        state_finite = functools.reduce(jnp.logical_and, [jnp.isfinite(c) for c in next_parts])
         run = run.after_step(state_finite, solver_ok)
-        x_next = jnp.where(run.diverged, x, x_next)
+        next_parts = [jnp.where(run.diverged, a, b) for a, b in zip(x_parts, next_parts)]
         acc = eqx.tree_at(lambda a: a.run, acc, run)
         out = None
         if record:
@@ -150,7 +156,7 @@ def rollout(
             }
             if impl is not None:  # what the controller saw
                 out["sensed"] = {n: jnp.asarray(v, f) for n, v in sensed.items()}
-        carry = (tuple(x_next[i] for i in range(n_x)), cstate, hist[:n_keep], acc, sstate)
+        carry = (tuple(next_parts), cstate, hist[:n_keep], acc, sstate)
         return carry, out
 
     m, frac = delay_split(plant, dt, delay)
@@ -189,7 +195,28 @@ def rollout(
     )
 
 
-_rollout_jit = eqx.filter_jit(rollout)
+#: how many times each jitted simulation entry point was traced (tests count retraces)
+TRACE_COUNTS = {"single": 0, "batch": 0}
+
+
+@eqx.filter_jit
+def _rollout_single(plant, controller, scenario, implementation, kwargs):
+    TRACE_COUNTS["single"] += 1
+    return rollout(plant, controller, scenario, implementation=implementation, **kwargs)
+
+
+@eqx.filter_jit
+def _rollout_batch(plant, controller, scenario, implementation, kwargs):
+    """Every member of a batch in one vmapped call; module level, so a second call with the
+    same shapes and static settings reuses the compiled program."""
+    TRACE_COUNTS["batch"] += 1
+    n = scenario.reference.values.shape[0]
+
+    def member(p, s, i):
+        m = implementation.for_member(i) if implementation is not None else None
+        return rollout(p, controller, s, implementation=m, **kwargs)
+
+    return jax.vmap(member)(plant, scenario, jnp.arange(n))
 
 
 def simulate(
@@ -227,15 +254,9 @@ def simulate(
     kwargs = dict(integrator=integrator, delay=delay, record=record, config=config)
     impl = implementation
     if _is_batched(plant, scenario):
-        n = scenario.reference.values.shape[0]
-
-        def member(p, s, i):
-            m = impl.for_member(i) if impl is not None else None
-            return rollout(p, controller, s, implementation=m, **kwargs)
-
-        return eqx.filter_jit(eqx.filter_vmap(member))(plant, scenario, jnp.arange(n))
+        return _rollout_batch(plant, controller, scenario, impl, kwargs)
     m = impl.for_member(0) if impl is not None else None
-    return _rollout_jit(plant, controller, scenario, implementation=m, **kwargs)
+    return _rollout_single(plant, controller, scenario, m, kwargs)
 
 
 def _is_batched(plant, scenario) -> bool:

@@ -1,5 +1,6 @@
 """Simulator options: one-period computation delay, ZOH saturation, batched calls."""
 
+import equinox as eqx
 import numpy as np
 
 import gencontrol_jax as gc
@@ -37,3 +38,25 @@ def test_the_simulate_function_does_not_shadow_its_module():
     module = importlib.import_module("gencontrol_jax.simulation")
     assert isinstance(module, types.ModuleType) and callable(gc.simulate)
     assert gc.simulate is module.simulate and gc.simulation is module
+
+
+def test_batched_simulate_compiles_once_for_the_same_shapes(nominal):
+    """A second batched call with other gains (same structure and batch shape) reuses the
+    compiled program, like the unbatched path; a new structure traces once more."""
+    from gencontrol_jax import simulation
+
+    short = gc.paper_case(t_end=0.01)
+    plants, scenarios = gc.uncertainty_batch(short.plant, short.scenario, {"inductance": 0.3})
+    ctrl = gc.get_template("cascaded_pi").default(nominal)
+    first = gc.simulate(plants, ctrl, scenarios)
+    traces = dict(simulation.TRACE_COUNTS)
+    other = eqx.tree_at(lambda c: c.kpv, ctrl, ctrl.kpv * 2.0)
+    second = gc.simulate(plants, other, scenarios)
+    assert simulation.TRACE_COUNTS == traces
+    assert not np.array_equal(np.asarray(first.metrics.itae), np.asarray(second.metrics.itae))
+    gc.simulate(plants, gc.get_template("smc").default(nominal), scenarios)
+    assert simulation.TRACE_COUNTS["batch"] == traces["batch"] + 1
+    gc.simulate(short.plant, ctrl, short.scenario)
+    single = simulation.TRACE_COUNTS["single"]
+    gc.simulate(short.plant, other, short.scenario)
+    assert simulation.TRACE_COUNTS["single"] == single

@@ -1,0 +1,80 @@
+"""One kernel per simulation loop on a CPU: ``use_host_devices`` raises XLA:CPU's
+small-while-loop threshold, the swarm's loop is then compiled as a single kernel, and
+the numbers are the same as with the loop body's kernels run one by one."""
+
+import json
+import os
+import subprocess
+import sys
+
+import equinox as eqx
+import jax
+import pytest
+
+import gencontrol_jax as gc
+from gencontrol_jax import _devices
+from gencontrol_jax.tuning import ParameterSpace, Problem, swarm_cost
+
+OPTION = f"{_devices._LOOP}={_devices.LOOP_KERNEL_BYTES}"
+
+
+def test_the_loop_option_joins_the_xla_flags_without_overriding_the_users():
+    assert _devices._with_loop_kernels("") == f"--xla_backend_extra_options={OPTION}"
+    assert _devices._with_loop_kernels("--xla_cpu_enable_fast_math=false") == (
+        f"--xla_cpu_enable_fast_math=false --xla_backend_extra_options={OPTION}"
+    )
+    # the user's own extra options are kept, ours appended to the same flag
+    merged = _devices._with_loop_kernels("--xla_backend_extra_options=a=1 --b")
+    assert merged == f"--xla_backend_extra_options=a=1,{OPTION} --b"
+    # a threshold the user set wins
+    own = f"--xla_backend_extra_options={_devices._LOOP}=4096"
+    assert _devices._with_loop_kernels(own) == own
+
+
+# the child: J of a fixed swarm on the paper case, and whether XLA made the loop one kernel
+CHILD = """
+import json, sys
+import gencontrol_jax as gc
+gc.use_host_devices(1)
+import equinox as eqx, jax
+from gencontrol_jax.tuning import ParameterSpace, Problem, swarm_cost
+case = gc.paper_case(t_end=0.02)
+problem = Problem.build(*case)
+ctrl = gc.get_template("smc_boundary_layer").default(case.nominal_values())
+space = ParameterSpace.of(ctrl)
+z = jax.random.uniform(jax.random.key(3), (6, space.dim))
+f = eqx.filter_jit(lambda z, sp, c, pr: swarm_cost(z, sp, c, pr, None))
+text = f.lower(z, space, ctrl, problem).compile().compiled.as_text()
+print(json.dumps({"costs": [float(c) for c in f(z, space, ctrl, problem)],
+                  "one_kernel": "xla_cpu_small_call" in text}))
+"""
+
+
+def _child(loop_kernels: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    env.update(GENCONTROL_LOOP_KERNELS=loop_kernels, JAX_PLATFORMS="cpu")
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_one_kernel_per_loop_gives_the_same_costs():
+    on, off = _child("1"), _child("0")
+    assert on["one_kernel"] and not off["one_kernel"]
+    assert on["costs"] == pytest.approx(off["costs"], rel=1e-6)
+
+
+@pytest.mark.skipif(
+    os.environ.get(_devices.LOOP_ENV, "1") == "0", reason="loop kernels switched off"
+)
+def test_this_process_compiles_the_swarm_loop_as_one_kernel():
+    """conftest.py calls use_host_devices(), as the CLI and the benchmarks do."""
+    case = gc.paper_case(t_end=0.01)
+    problem = Problem.build(*case)
+    ctrl = gc.get_template("cascaded_pi").default(case.nominal_values())
+    space = ParameterSpace.of(ctrl)
+    z = jax.random.uniform(jax.random.key(0), (4, space.dim))
+    f = eqx.filter_jit(lambda z, sp, c, pr: swarm_cost(z, sp, c, pr, None))
+    assert "xla_cpu_small_call" in f.lower(z, space, ctrl, problem).compile().compiled.as_text()
