@@ -43,11 +43,12 @@ import jax
 import numpy as np
 
 import gencontrol_jax as gc
+from gencontrol_jax.cases import tracking_case
 from gencontrol_jax.lti.design import LinearSettings, LinearSpec, design_linear
 from gencontrol_jax.plants import TransferFunctionPlant
 from gencontrol_jax.search import DesignSettings, design
 from gencontrol_jax.search.cluster import Workers
-from gencontrol_jax.tracking import CATEGORIES, generate_cases, tracking_case
+from gencontrol_jax.tracking import CATEGORIES, generate_cases
 
 RESULTS = Path(__file__).parent / "results"
 CLASSES = (
