@@ -63,3 +63,13 @@ def test_a_case_unpacks_into_the_problem_and_design_arguments(key):
 @pytest.mark.parametrize("fn", [gc.evaluate, gc.tune])
 def test_evaluate_and_tune_take_the_problem_first(fn):
     assert list(inspect.signature(fn).parameters)[:2] == ["problem", "controller"]
+
+
+def test_the_facade_lists_every_re_export_in_all():
+    import re
+    from pathlib import Path
+
+    source = Path(gc.__file__).read_text()
+    imported = set(re.findall(r"^from \S+ import \S+ as (\S+)$", source, re.M))
+    assert set(gc.__all__) == imported
+    assert all(hasattr(gc, name) for name in gc.__all__)
