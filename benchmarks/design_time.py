@@ -16,14 +16,14 @@ persistent compilation cache: first cold (every structure compiled), then warm (
 compiled programs loaded from the cache, as on a second run on the same machine), and
 prints both breakdowns side by side with their ratio.
 
-With ``--loop-kernels-baseline`` it runs the design twice, each with a fresh cache: first
-with the candidate workers' XLA running each simulation loop's fused kernels one by one
-(``GENCONTROL_LOOP_KERNELS=0``, the workers' ``XLA_FLAGS`` without the loop option), then
-as by default (each loop one kernel, :func:`gencontrol_jax.use_host_devices`).
+With ``--xla-defaults-baseline`` it runs the design twice, each with a fresh cache: first
+with XLA's own defaults in the candidate workers (each simulation loop's fused kernels
+run one by one, LLVM at -O3: ``GENCONTROL_LOOP_KERNELS=0 GENCONTROL_XLA_OPT_LEVEL=3``),
+then as :func:`gencontrol_jax.use_host_devices` sets them up (each loop one kernel, -O2).
 
 Writes ``benchmarks/results/design_time.json``.
 
-    python benchmarks/design_time.py [--report] [--cold-and-warm | --loop-kernels-baseline]
+    python benchmarks/design_time.py [--report] [--cold-and-warm | --xla-defaults-baseline]
         [--out runs/design_time]
 """
 
@@ -111,12 +111,15 @@ def compare(a: dict, b: dict, labels: tuple[str, str]) -> dict:
     return {"identical_lineage": same}
 
 
-def without_loop_option(flags: str) -> str:
-    """``XLA_FLAGS`` less the small-while-loop threshold that ``use_host_devices`` adds."""
-    from gencontrol_jax._devices import _LOOP
+def xla_defaults(flags: str) -> str:
+    """``XLA_FLAGS`` less the small-while-loop threshold that ``use_host_devices`` adds, and
+    with XLA's own backend optimisation level (3)."""
+    from gencontrol_jax._devices import _LOOP, _OPT
 
     parts = []
     for part in flags.split():
+        if part.startswith(_OPT + "="):
+            part = f"{_OPT}=3"
         if part.startswith("--xla_backend_extra_options="):
             opts = [o for o in part.split("=", 1)[1].split(",") if not o.startswith(_LOOP)]
             if not opts:
@@ -141,20 +144,20 @@ def main() -> None:
         help="two runs with a fresh compilation cache: cold, then warm",
     )
     ap.add_argument(
-        "--loop-kernels-baseline",
+        "--xla-defaults-baseline",
         action="store_true",
-        help="two runs, fresh caches: loop kernels one by one, then one kernel per loop",
+        help="two runs, fresh caches: XLA's defaults in the workers, then use_host_devices' flags",
     )
     ap.add_argument("--out", default="runs/design_time")
     args = ap.parse_args()
     cfg = load_config()
     out = Path(args.out)
-    if args.loop_kernels_baseline:
+    if args.xla_defaults_baseline:
         flags = os.environ.get("XLA_FLAGS", "")
         runs = {}
         for label, worker_flags in (
-            ("one_by_one", without_loop_option(flags)),
-            ("one_kernel", flags),
+            ("xla_defaults", xla_defaults(flags)),
+            ("gencontrol", flags),
         ):
             os.environ["XLA_FLAGS"] = worker_flags  # what the candidate workers start with
             cache = fresh_cache()
@@ -163,9 +166,9 @@ def main() -> None:
         os.environ["XLA_FLAGS"] = flags
         result = {
             **runs,
-            **compare(runs["one_by_one"], runs["one_kernel"], ("one by one", "one kernel")),
+            **compare(runs["xla_defaults"], runs["gencontrol"], ("XLA default", "gencontrol")),
         }
-        result["worker_xla_flags"] = {"one_by_one": without_loop_option(flags), "one_kernel": flags}
+        result["worker_xla_flags"] = {"xla_defaults": xla_defaults(flags), "gencontrol": flags}
     elif not args.cold_and_warm:
         row = run_once(cfg, out, args.report)
         for k, v in row.items():

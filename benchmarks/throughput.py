@@ -167,9 +167,9 @@ def xla_flags():
     return os.environ.get("XLA_FLAGS", "")
 
 
-def loop_kernels_baseline(shapes, repeats):
-    """The design shapes' JAX rows from a child process with ``GENCONTROL_LOOP_KERNELS=0``
-    (XLA runs each scan iteration's fused kernels one by one), in this run."""
+def xla_defaults_baseline(shapes, repeats):
+    """The design shapes' JAX rows from a child process with XLA's defaults (each scan
+    iteration's fused kernels run one by one, LLVM -O3), in this run."""
     import subprocess
     import tempfile
 
@@ -177,7 +177,7 @@ def loop_kernels_baseline(shapes, repeats):
         out = Path(tmp) / "rows.json"
         cmd = [sys.executable, __file__, "--design-only", "--repeats", str(repeats)]
         cmd += ["--design-shapes", *(f"{p}x{m}" for p, m in shapes), "--out", str(out)]
-        env = {**os.environ, "GENCONTROL_LOOP_KERNELS": "0"}
+        env = {**os.environ, "GENCONTROL_LOOP_KERNELS": "0", "GENCONTROL_XLA_OPT_LEVEL": "3"}
         env["XLA_FLAGS"] = os.environ.get("GENCONTROL_PARENT_XLA_FLAGS", "")
         subprocess.run(cmd, env=env, check=True)
         return json.loads(out.read_text())
@@ -319,15 +319,16 @@ def main(argv=None):
         "(multiples of 9, the paper batch; e.g. 36 288)",
     )
     ap.add_argument(
-        "--loop-kernels-baseline",
+        "--xla-defaults-baseline",
         action="store_true",
-        help="also time the design shapes in a child process with GENCONTROL_LOOP_KERNELS=0 "
-        "(each scan iteration's fused kernels run one by one) and print the ratio",
+        help="also time the design shapes in a child process with XLA's defaults "
+        "(GENCONTROL_LOOP_KERNELS=0 GENCONTROL_XLA_OPT_LEVEL=3: each scan iteration's fused "
+        "kernels run one by one, LLVM -O3) and print the ratio",
     )
     ap.add_argument("--design-only", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, default=RESULTS / "throughput.json")
     args = ap.parse_args(argv)
-    if args.design_only:  # the child of --loop-kernels-baseline
+    if args.design_only:  # the child of --xla-defaults-baseline
         plant, scenario, _ = gc.paper_case()
         template = gc.get_template("smc_boundary_layer").default(gc.nominal_values(plant, scenario))
         rows = design_shapes(
@@ -379,14 +380,14 @@ def main(argv=None):
         plant, scenario, nominal, args.compile_templates, args.compile_shape, args.repeats, mesh
     )
     baseline = (
-        loop_kernels_baseline(args.design_shapes, args.repeats)
-        if (args.loop_kernels_baseline and design)
+        xla_defaults_baseline(args.design_shapes, args.repeats)
+        if (args.xla_defaults_baseline and design)
         else None
     )
     if baseline:
         for r, b in zip(design, baseline["design_shapes"]):
-            r["loop_kernels_off_sims_per_s"] = b["sims_per_s"]
-            r["loop_kernels_on_over_off"] = r["sims_per_s"] / b["sims_per_s"]
+            r["xla_defaults_sims_per_s"] = b["sims_per_s"]
+            r["over_xla_defaults"] = r["sims_per_s"] / b["sims_per_s"]
     overhead = []
     if args.loop_overhead:
         batch = Problem.build(*gc.uncertainty_batch(plant, scenario, PAPER_BATCH))
@@ -435,13 +436,14 @@ def main(argv=None):
                 f"{r['compile_s']:10.2f}"
             )
         if baseline:
-            print("\nthe same shapes with XLA running each loop iteration's kernels one by one")
-            print(f"{'shape':>8s} {'one kernel':>11s} {'one by one':>11s} {'ratio':>7s}")
+            print("\nthe same shapes with XLA's defaults (loop kernels one by one, -O3)")
+            print(f"{'shape':>8s} {'gencontrol':>11s} {'XLA default':>11s} {'ratio':>7s}")
             for r in design:
+                shape = f"{r['particles']}x{r['members']}"
                 print(
-                    f"{r['particles']}x{r['members']:<6d} {r['sims_per_s']:11.0f} "
-                    f"{r['loop_kernels_off_sims_per_s']:11.0f} "
-                    f"{r['loop_kernels_on_over_off']:6.2f}x"
+                    f"{shape:>8s} {r['sims_per_s']:11.0f} "
+                    f"{r['xla_defaults_sims_per_s']:11.0f} "
+                    f"{r['over_xla_defaults']:6.2f}x"
                 )
     if compiles:
         particles, members = args.compile_shape

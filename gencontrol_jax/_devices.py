@@ -27,6 +27,11 @@ _LOOP = "xla_cpu_small_while_loop_byte_threshold"
 LOOP_KERNEL_BYTES = 1 << 30
 ENV = "GENCONTROL_HOST_DEVICES"
 LOOP_ENV = "GENCONTROL_LOOP_KERNELS"
+_OPT = "--xla_backend_optimization_level"
+OPT_ENV = "GENCONTROL_XLA_OPT_LEVEL"
+#: LLVM optimisation level of XLA's backend (XLA's default is 3). At 2 the tuner's swarm
+#: program compiled 20-30 % faster and ran no slower (``benchmarks/design_time.py``).
+OPT_LEVEL = 2
 
 
 def _has_avx512() -> bool:
@@ -60,7 +65,20 @@ def _with_loop_kernels(flags: str) -> str:
     return f"{flags} {_EXTRA}={option}".strip()
 
 
-def use_host_devices(count: int | None = None, *, loop_kernels: bool | None = None) -> int:
+def cpu_flags(flags: str, *, loop_kernels: bool, opt_level: int, avx512: bool) -> str:
+    """``XLA_FLAGS`` with what :func:`use_host_devices` adds; a flag already set wins."""
+    if _WIDTH not in flags and avx512:
+        flags = f"{flags} {_WIDTH}=512".strip()
+    if loop_kernels:
+        flags = _with_loop_kernels(flags)
+    if _OPT not in flags:
+        flags = f"{flags} {_OPT}={opt_level}".strip()
+    return flags
+
+
+def use_host_devices(
+    count: int | None = None, *, loop_kernels: bool | None = None, opt_level: int | None = None
+) -> int:
     """Expose ``count`` CPU cores (default: ``$GENCONTROL_HOST_DEVICES``, else every core)
     as JAX host devices, over which the tuner shards a swarm. Call it before the first
     JAX computation of the process (JAX fixes its devices then): once JAX has started, a
@@ -70,9 +88,21 @@ def use_host_devices(count: int | None = None, *, loop_kernels: bool | None = No
     ``loop_kernels`` (default: on, ``GENCONTROL_LOOP_KERNELS=0`` turns it off): XLA
     compiles each closed-loop simulation's ``while`` loop into a single kernel instead of
     running the loop body's fused kernels one by one (the same numbers; measured in
-    ``benchmarks/throughput.py --loop-kernels``). Such a loop runs on one thread per
-    device, which is why it comes with the host devices.
+    ``benchmarks/throughput.py --xla-defaults-baseline``). Such a loop runs on one thread per
+    device, which is why it comes with the host devices. With fewer devices than cores
+    a large swarm may run faster without it.
+
+    ``opt_level`` (default :data:`OPT_LEVEL`, or ``$GENCONTROL_XLA_OPT_LEVEL``; 3 is XLA's
+    own default): the backend's LLVM optimisation level, unless ``XLA_FLAGS`` sets one.
     """
+    if opt_level is None:
+        wanted = os.environ.get(OPT_ENV, "").strip()
+        try:
+            opt_level = int(wanted) if wanted else OPT_LEVEL
+        except ValueError:
+            raise ValueError(f"{OPT_ENV} must be 0, 1, 2 or 3, got {wanted!r}") from None
+    if opt_level not in (0, 1, 2, 3):
+        raise ValueError(f"use_host_devices: opt_level must be 0, 1, 2 or 3, got {opt_level!r}")
     if loop_kernels is None:
         loop_kernels = os.environ.get(LOOP_ENV, "1").strip().lower() not in ("0", "false", "off")
     if count is None:
@@ -95,10 +125,7 @@ def use_host_devices(count: int | None = None, *, loop_kernels: bool | None = No
                 "computation (right after the imports)"
             )
         return have
-    if _WIDTH not in flags and _has_avx512():
-        flags = f"{flags} {_WIDTH}=512".strip()
-    if loop_kernels:
-        flags = _with_loop_kernels(flags)
+    flags = cpu_flags(flags, loop_kernels=loop_kernels, opt_level=opt_level, avx512=_has_avx512())
     if flags != os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = flags
     if _COUNT not in flags:

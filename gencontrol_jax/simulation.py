@@ -75,7 +75,6 @@ def initial_state(plant: AbstractPlant, scenario: Scenario) -> jax.Array:
     return plant.rest_state(w0)
 
 
-
 def rollout(
     plant: AbstractPlant,
     controller: AbstractController,

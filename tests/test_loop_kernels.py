@@ -78,3 +78,20 @@ def test_this_process_compiles_the_swarm_loop_as_one_kernel():
     z = jax.random.uniform(jax.random.key(0), (4, space.dim))
     f = eqx.filter_jit(lambda z, sp, c, pr: swarm_cost(z, sp, c, pr, None))
     assert "xla_cpu_small_call" in f.lower(z, space, ctrl, problem).compile().compiled.as_text()
+
+
+def test_use_host_devices_flags_keep_what_the_user_set():
+    flags = _devices.cpu_flags("", loop_kernels=False, opt_level=2, avx512=False)
+    assert flags == "--xla_backend_optimization_level=2"
+    own = "--xla_backend_optimization_level=3 --xla_cpu_prefer_vector_width=256"
+    flags = _devices.cpu_flags(own, loop_kernels=True, opt_level=2, avx512=True)
+    assert flags.startswith(own) and flags.count("optimization_level") == 1
+    assert "vector_width=512" not in flags and OPTION in flags
+
+
+def test_bad_optimisation_levels_are_refused(monkeypatch):
+    monkeypatch.setenv(_devices.OPT_ENV, "fast")
+    with pytest.raises(ValueError, match="GENCONTROL_XLA_OPT_LEVEL"):
+        gc.use_host_devices()
+    with pytest.raises(ValueError, match="opt_level"):
+        gc.use_host_devices(opt_level=5)
