@@ -29,9 +29,12 @@ ENV = "GENCONTROL_HOST_DEVICES"
 LOOP_ENV = "GENCONTROL_LOOP_KERNELS"
 _OPT = "--xla_backend_optimization_level"
 OPT_ENV = "GENCONTROL_XLA_OPT_LEVEL"
-#: LLVM optimisation level of XLA's backend (XLA's default is 3). At 2 the tuner's swarm
-#: program compiled 20-30 % faster and ran no slower (``benchmarks/design_time.py``).
-OPT_LEVEL = 2
+#: LLVM optimisation level of XLA's backend; ``None`` leaves XLA's default (3). Measured
+#: (``benchmarks/throughput.py --xla-defaults-baseline``, ``benchmarks/design_time.py``): at
+#: 2 the swarm program compiles 20-30 % faster and the paper's 32 x 9 design shape runs
+#: faster, but single-member problems ran 9x slower, so it is opt-in
+#: (``GENCONTROL_XLA_OPT_LEVEL=2``).
+OPT_LEVEL: int | None = None
 
 
 def _has_avx512() -> bool:
@@ -65,13 +68,13 @@ def _with_loop_kernels(flags: str) -> str:
     return f"{flags} {_EXTRA}={option}".strip()
 
 
-def cpu_flags(flags: str, *, loop_kernels: bool, opt_level: int, avx512: bool) -> str:
+def cpu_flags(flags: str, *, loop_kernels: bool, opt_level: int | None, avx512: bool) -> str:
     """``XLA_FLAGS`` with what :func:`use_host_devices` adds; a flag already set wins."""
     if _WIDTH not in flags and avx512:
         flags = f"{flags} {_WIDTH}=512".strip()
     if loop_kernels:
         flags = _with_loop_kernels(flags)
-    if _OPT not in flags:
+    if opt_level is not None and _OPT not in flags:
         flags = f"{flags} {_OPT}={opt_level}".strip()
     return flags
 
@@ -92,8 +95,8 @@ def use_host_devices(
     device, which is why it comes with the host devices. With fewer devices than cores
     a large swarm may run faster without it.
 
-    ``opt_level`` (default :data:`OPT_LEVEL`, or ``$GENCONTROL_XLA_OPT_LEVEL``; 3 is XLA's
-    own default): the backend's LLVM optimisation level, unless ``XLA_FLAGS`` sets one.
+    ``opt_level`` (default ``$GENCONTROL_XLA_OPT_LEVEL``, else XLA's own, 3): the backend's
+    LLVM optimisation level, unless ``XLA_FLAGS`` sets one (see :data:`OPT_LEVEL`).
     """
     if opt_level is None:
         wanted = os.environ.get(OPT_ENV, "").strip()
@@ -101,7 +104,7 @@ def use_host_devices(
             opt_level = int(wanted) if wanted else OPT_LEVEL
         except ValueError:
             raise ValueError(f"{OPT_ENV} must be 0, 1, 2 or 3, got {wanted!r}") from None
-    if opt_level not in (0, 1, 2, 3):
+    if opt_level not in (None, 0, 1, 2, 3):
         raise ValueError(f"use_host_devices: opt_level must be 0, 1, 2 or 3, got {opt_level!r}")
     if loop_kernels is None:
         loop_kernels = os.environ.get(LOOP_ENV, "1").strip().lower() not in ("0", "false", "off")
