@@ -31,22 +31,28 @@ def test_the_loop_option_joins_the_xla_flags_without_overriding_the_users():
     assert _devices._with_loop_kernels(own) == own
 
 
-# the child: J of a fixed swarm on the paper case, and whether XLA made the loop one kernel
+def swarm_program(template: str, t_end: float, n: int, seed: int):
+    """The swarm cost of ``n`` random particles on the paper case: ``(costs, one_kernel)``,
+    where ``one_kernel`` says whether XLA compiled the simulation loop as a single kernel."""
+    case = gc.paper_case(t_end=t_end)
+    problem = Problem.build(*case)
+    ctrl = gc.get_template(template).default(case.nominal_values())
+    space = ParameterSpace.of(ctrl)
+    z = jax.random.uniform(jax.random.key(seed), (n, space.dim))
+    f = eqx.filter_jit(lambda z, sp, c, pr: swarm_cost(z, sp, c, pr, None))
+    text = f.lower(z, space, ctrl, problem).compile().compiled.as_text()
+    return [float(c) for c in f(z, space, ctrl, problem)], "xla_cpu_small_call" in text
+
+
+# the child: the same function in a fresh process with its own XLA flags
 CHILD = """
 import json, sys
+sys.path.insert(0, sys.argv[1])
 import gencontrol_jax as gc
 gc.use_host_devices(1)
-import equinox as eqx, jax
-from gencontrol_jax.tuning import ParameterSpace, Problem, swarm_cost
-case = gc.paper_case(t_end=0.02)
-problem = Problem.build(*case)
-ctrl = gc.get_template("smc_boundary_layer").default(case.nominal_values())
-space = ParameterSpace.of(ctrl)
-z = jax.random.uniform(jax.random.key(3), (6, space.dim))
-f = eqx.filter_jit(lambda z, sp, c, pr: swarm_cost(z, sp, c, pr, None))
-text = f.lower(z, space, ctrl, problem).compile().compiled.as_text()
-print(json.dumps({"costs": [float(c) for c in f(z, space, ctrl, problem)],
-                  "one_kernel": "xla_cpu_small_call" in text}))
+from test_loop_kernels import swarm_program
+costs, one_kernel = swarm_program("smc_boundary_layer", 0.02, 6, 3)
+print(json.dumps({"costs": costs, "one_kernel": one_kernel}))
 """
 
 
@@ -54,7 +60,11 @@ def _child(loop_kernels: str) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
     env.update(GENCONTROL_LOOP_KERNELS=loop_kernels, JAX_PLATFORMS="cpu")
     out = subprocess.run(
-        [sys.executable, "-c", CHILD], env=env, capture_output=True, text=True, timeout=600
+        [sys.executable, "-c", CHILD, os.path.dirname(__file__)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert out.returncode == 0, out.stderr[-2000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -71,13 +81,8 @@ def test_one_kernel_per_loop_gives_the_same_costs():
 )
 def test_this_process_compiles_the_swarm_loop_as_one_kernel():
     """conftest.py calls use_host_devices(), as the CLI and the benchmarks do."""
-    case = gc.paper_case(t_end=0.01)
-    problem = Problem.build(*case)
-    ctrl = gc.get_template("cascaded_pi").default(case.nominal_values())
-    space = ParameterSpace.of(ctrl)
-    z = jax.random.uniform(jax.random.key(0), (4, space.dim))
-    f = eqx.filter_jit(lambda z, sp, c, pr: swarm_cost(z, sp, c, pr, None))
-    assert "xla_cpu_small_call" in f.lower(z, space, ctrl, problem).compile().compiled.as_text()
+    _, one_kernel = swarm_program("cascaded_pi", 0.01, 4, 0)
+    assert one_kernel
 
 
 def test_use_host_devices_flags_keep_what_the_user_set():
