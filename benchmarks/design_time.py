@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 
 import gencontrol_jax as gc
+from gencontrol_jax._devices import xla_defaults
 from gencontrol_jax.config import load_config
 from gencontrol_jax.search import DesignSettings, design
 
@@ -109,24 +110,6 @@ def compare(a: dict, b: dict, labels: tuple[str, str]) -> dict:
     print(f"lineage        {a['lineage']} ({labels[1]}: {'identical' if same else 'DIFFERS'})")
     print(f"verdict        {a['verdict']}")
     return {"identical_lineage": same}
-
-
-def xla_defaults(flags: str) -> str:
-    """``XLA_FLAGS`` less the small-while-loop threshold that ``use_host_devices`` adds, and
-    with XLA's own backend optimisation level (3)."""
-    from gencontrol_jax._devices import _LOOP, _OPT
-
-    parts = []
-    for part in flags.split():
-        if part.startswith(_OPT + "="):
-            part = f"{_OPT}=3"
-        if part.startswith("--xla_backend_extra_options="):
-            opts = [o for o in part.split("=", 1)[1].split(",") if not o.startswith(_LOOP)]
-            if not opts:
-                continue
-            part = "--xla_backend_extra_options=" + ",".join(opts)
-        parts.append(part)
-    return " ".join(parts)
 
 
 def fresh_cache() -> Path:

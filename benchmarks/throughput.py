@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import gencontrol_jax as gc
+from gencontrol_jax._devices import xla_defaults
 from gencontrol_jax.integrators import RK4
 from gencontrol_jax.simulation import advance
 from gencontrol_jax.tuning import ParameterSpace, Problem, swarm_cost
@@ -178,7 +179,7 @@ def xla_defaults_baseline(shapes, repeats):
         cmd = [sys.executable, __file__, "--design-only", "--repeats", str(repeats)]
         cmd += ["--design-shapes", *(f"{p}x{m}" for p, m in shapes), "--out", str(out)]
         env = {**os.environ, "GENCONTROL_LOOP_KERNELS": "0", "GENCONTROL_XLA_OPT_LEVEL": "3"}
-        env["XLA_FLAGS"] = os.environ.get("GENCONTROL_PARENT_XLA_FLAGS", "")
+        env["XLA_FLAGS"] = xla_defaults(xla_flags())
         subprocess.run(cmd, env=env, check=True)
         return json.loads(out.read_text())
 
@@ -506,6 +507,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("GENCONTROL_PARENT_XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
     gc.use_host_devices()  # every core a JAX device (GENCONTROL_HOST_DEVICES=n to choose)
     main()

@@ -68,6 +68,23 @@ def _with_loop_kernels(flags: str) -> str:
     return f"{flags} {_EXTRA}={option}".strip()
 
 
+def xla_defaults(flags: str) -> str:
+    """The inverse of :func:`cpu_flags` for the loop and optimisation options: ``flags``
+    less the small-while-loop threshold, with XLA's own backend optimisation level (3);
+    what the benchmarks' baselines run with."""
+    parts = []
+    for part in flags.split():
+        if part.startswith(_OPT + "="):
+            part = f"{_OPT}=3"
+        if part.startswith(_EXTRA + "="):
+            opts = [o for o in part.split("=", 1)[1].split(",") if not o.startswith(_LOOP)]
+            if not opts:
+                continue
+            part = f"{_EXTRA}=" + ",".join(opts)
+        parts.append(part)
+    return " ".join(parts)
+
+
 def cpu_flags(flags: str, *, loop_kernels: bool, opt_level: int | None, avx512: bool) -> str:
     """``XLA_FLAGS`` with what :func:`use_host_devices` adds; a flag already set wins."""
     if _WIDTH not in flags and avx512:

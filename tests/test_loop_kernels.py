@@ -100,3 +100,15 @@ def test_bad_optimisation_levels_are_refused(monkeypatch):
         gc.use_host_devices()
     with pytest.raises(ValueError, match="opt_level"):
         gc.use_host_devices(opt_level=5)
+
+
+def test_the_benchmarks_baseline_flags_undo_only_what_use_host_devices_added():
+    user = "--xla_cpu_enable_fast_math=false --xla_backend_extra_options=a=1"
+    ours = _devices.cpu_flags(user, loop_kernels=True, opt_level=2, avx512=False)
+    assert _devices.xla_defaults(ours) == f"{user} --xla_backend_optimization_level=3"
+    assert (
+        _devices.xla_defaults(
+            _devices.cpu_flags("", loop_kernels=True, opt_level=None, avx512=False)
+        )
+        == ""
+    )
