@@ -232,9 +232,10 @@ class Metrics(eqx.Module):
     def worst_segment(self, values, kinds, fill=0.0):
         """``max`` over the segments of ``kinds`` (``fill`` when none), batch axes kept."""
         mask = self.mask(kinds)
+        xp = np if isinstance(values, np.ndarray | np.generic) else jnp  # host: no compile
         if not mask.any():
-            return jnp.full(jnp.shape(values)[:-1], fill, jnp.result_type(values))
-        return jnp.max(jnp.where(mask, values, -jnp.inf), axis=-1)
+            return xp.full(xp.shape(values)[:-1], fill, xp.result_type(values))
+        return xp.max(xp.where(mask, values, -np.inf), axis=-1)
 
     def settling(self, band: Band):
         """``(settling_time, settled)`` per segment for ``band`` (``[..., segment]``)."""

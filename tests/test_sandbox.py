@@ -401,3 +401,30 @@ def test_os_sandbox_claims_hold(tmp_path):
     assert (scratch / "inside.txt").exists()  # the scratch folder is the way out
     if os.geteuid() == 0:
         assert out["uid"] == 65534
+
+
+def test_the_warm_spare_outlives_its_start_and_is_used(paper, nominal):
+    """The pool's next worker is started while the current one works and is the one the
+    next candidate gets: alive after its setup is in (Linux sends the parent-death
+    signal when the *thread* that started a child exits; a spare started from a helper
+    thread was killed with it and silently replaced by a cold start), and no worker is
+    left waiting for an orderly exit when it is retired."""
+    plant, scenario, _ = paper
+    batch = gc.uncertainty_batch(plant, scenario, {"inductance": 0.3, "capacitance": 0.3})
+    problems = {"nominal": gc.Problem.build(plant, scenario), "batch": gc.Problem.build(*batch)}
+    pool = WorkerPool({"problems": problems, "nominal": nominal}, limits=Limits(wall_time=60))
+    try:
+        for i in range(2):
+            w = pool.get()
+            res = w.request({"task": "no such task"})
+            assert "unknown task" in res["reason"]
+            t = time.monotonic()
+            w.close()
+            assert time.monotonic() - t < 0.5 and w.proc.poll() is not None
+            spare = pool._spare
+            spare._setup.join(timeout=60)  # the problems are in: it imports JAX now
+            time.sleep(1.0)
+            assert spare.proc.poll() is None, f"spare {i} died: {spare._died('')}"
+        assert pool.started == 3  # two candidates' workers and one spare, none replaced
+    finally:
+        pool.close()

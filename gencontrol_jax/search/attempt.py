@@ -11,6 +11,7 @@ import base64
 import io
 from dataclasses import dataclass, field
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -56,11 +57,27 @@ class CandidateFailure(Exception):
 
 def controller_bytes(controller) -> str:
     """The controller's leaves (``eqx.tree_serialise_leaves``) as base64 text."""
-    import equinox as eqx
 
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, controller)
     return base64.b64encode(buf.getvalue()).decode()
+
+
+@eqx.filter_jit
+def _first_step(ctrl, plant, scenario):
+    """The controller's state and first command at the scenario's start (one program:
+    run eagerly, each operation of the law would be compiled on its own)."""
+    r0, w0 = scenario.signals(0)
+    x0 = initial_state(plant, scenario)
+    meas = plant.measure(x0, w0)
+    state = ctrl.init_state(meas, r0)
+    u, state2 = ctrl(meas, r0, state, scenario.control_period)
+    return jnp.asarray(u), state, state2
+
+
+@jax.jit
+def _attempt_key(seed, aid):
+    return jax.random.fold_in(jax.random.key(seed), aid)
 
 
 def smoke(cls, nominal: dict, plant, scenario, *, periods: int, n_gain_sets: int) -> dict:
@@ -77,12 +94,7 @@ def smoke(cls, nominal: dict, plant, scenario, *, periods: int, n_gain_sets: int
         check_gains(ctrl)
         space = ParameterSpace.of(ctrl)
         stage = "first step"
-        r0, w0 = scenario.signals(0)
-        x0 = initial_state(plant, scenario)
-        meas = plant.measure(x0, w0)
-        state = ctrl.init_state(meas, r0)
-        u, state2 = ctrl(meas, r0, state, scenario.control_period)
-        u = jnp.asarray(u)
+        u, state, state2 = _first_step(ctrl, plant, scenario)
         if u.shape not in ((), (1,)):
             raise CandidateFailure(
                 stage, f"the controller returned an input of shape {u.shape}, expected a scalar"
@@ -160,8 +172,6 @@ def _expanded_names(space: ParameterSpace, controller) -> tuple[str, ...]:
 
 def _seeded(template, gains: dict) -> tuple:
     """The template with a parent's gains where the names match (clipped to bounds)."""
-    import equinox as eqx
-
     bounds = template.bounds()
     shared = {n: v for n, v in gains.items() if n in bounds}
     if not shared:
@@ -226,7 +236,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
     )
     template = checked["controller"]
     try:
-        key = jax.random.fold_in(jax.random.key(job.seed), job.aid)
+        key = _attempt_key(job.seed, job.aid)
         res = tune(
             tune_problem,
             template,

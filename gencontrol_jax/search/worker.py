@@ -283,11 +283,30 @@ class Worker:
             start_new_session=True,
         )
         self._buffer = b""
-        self._send(setup)
+        # the setup (the run's problems: larger than a pipe's buffer) goes in from a
+        # helper thread, so starting a worker never blocks on the child reading it; the
+        # process itself is started from this thread, which must outlive it: Linux sends
+        # the parent-death signal (ours and bubblewrap's) when the *thread* that started
+        # a child exits, so a worker started from a short-lived thread was killed with it
+        self._setup_error: WorkerFailure | None = None
+        self._setup = threading.Thread(target=self._send_setup, args=(setup,), daemon=True)
+        self._setup.start()
         self.started = time.monotonic()
 
     # -- protocol --------------------------------------------------------------------
+    def _send_setup(self, setup) -> None:
+        try:
+            self._write(setup)
+        except WorkerFailure as e:
+            self._setup_error = e
+
     def _send(self, obj) -> None:
+        self._setup.join()
+        if self._setup_error is not None:
+            raise self._setup_error
+        self._write(obj)
+
+    def _write(self, obj) -> None:
         data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
         try:
             self.proc.stdin.write(struct.pack("<Q", len(data)) + data)
@@ -368,13 +387,10 @@ class Worker:
             pass
 
     def close(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                self._send({"task": "exit"})
-                self.proc.wait(timeout=5)
-            except (WorkerFailure, subprocess.TimeoutExpired):
-                pass
+        """End the worker at once (SIGKILL to its process group: a retired worker has
+        nothing to flush, and an orderly exit of a JAX process takes about a second)."""
         self.kill()
+        self._setup.join(timeout=5)  # its write fails once the process is gone
         for stream in (self.proc.stdin, self.proc.stdout, self._stderr):
             try:
                 stream.close()
@@ -399,7 +415,6 @@ class WorkerPool:
         self.level = isolation()
         self._spare: Worker | None = None
         self._lock = threading.Lock()
-        self._warming: threading.Thread | None = None
         self.started = 0
 
     def _new(self) -> Worker:
@@ -412,27 +427,18 @@ class WorkerPool:
             numeric=self.numeric,
         )
 
-    def _prespawn(self) -> None:
-        def start():
-            w = self._new()
-            with self._lock:
-                self._spare = w
-
-        self._warming = threading.Thread(target=start, daemon=True)
-        self._warming.start()
-
     def get(self) -> Worker:
-        """A started worker for the next candidate (and start warming the one after)."""
-        if self._warming is not None:
-            self._warming.join()
-            self._warming = None
+        """A started worker for the next candidate, and the one after it started now
+        (it imports Python and JAX and loads the problems while this one works)."""
         with self._lock:
             w, self._spare = self._spare, None
         if w is None or w.proc.poll() is not None:
             if w is not None:
                 w.close()
             w = self._new()
-        self._prespawn()
+        spare = self._new()
+        with self._lock:
+            self._spare = spare
         return w
 
     def run(self, task: dict, on_event=None) -> dict:
@@ -444,9 +450,6 @@ class WorkerPool:
             w.close()
 
     def close(self) -> None:
-        if self._warming is not None:
-            self._warming.join()
-            self._warming = None
         with self._lock:
             w, self._spare = self._spare, None
         if w is not None:

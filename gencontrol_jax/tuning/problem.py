@@ -81,8 +81,9 @@ class Problem(eqx.Module):
         return SegmentTable.from_scenario(self.scenarios, self.metrics)
 
     def member(self, i: int):
-        """The ``i``-th (plant, scenario) pair, unbatched."""
-        return jax.tree.map(lambda a: a[i], (self.plants, self.scenarios))
+        """The ``i``-th (plant, scenario) pair, unbatched (indexed on the host: no
+        program is compiled for the slices, as eager indexing would)."""
+        return jax.tree.map(lambda a: _take(a, i), (self.plants, self.scenarios))
 
     def leads(self, other: "Problem") -> bool:
         """Is this problem's first member ``other`` (a one-member problem), with the same
@@ -303,6 +304,15 @@ class Evaluation:
             "spectral_radius": float(np.max(f.spectral_radius)),
             "bandwidth": float(np.min(f.bandwidth)),
         }
+
+
+def _take(a, i: int):
+    """``a[i]``: a concrete array is indexed in numpy and put back on the device with
+    its dtype and weak type (a tracer is indexed as usual)."""
+    if isinstance(a, jax.core.Tracer) or not isinstance(a, jax.Array):
+        return a[i]
+    out = jax.device_put(np.asarray(a)[i])
+    return out if not a.weak_type else jax.lax.convert_element_type(out, a.dtype)
 
 
 @eqx.filter_jit

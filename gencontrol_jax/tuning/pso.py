@@ -125,15 +125,27 @@ def _params(strategy, settings: PSOSettings):
 
 
 @eqx.filter_jit
-def _placeholder(key, z_first, strategy, params):
-    """The initial population and a state of the right structure (no fitness yet)."""
-    k_pop, k_init = jax.random.split(key)
+def _placeholder(key, z_first, strategy, params, shape: tuple[int, int]):
+    """The initial population, a state of the right structure (no fitness yet) and each
+    chunk's scanned inputs (step keys, first-step flags): one program for everything
+    before the swarm runs (as eager operations each would be compiled on its own)."""
+    k_init, k_run = jax.random.split(key)
+    k_pop, k_init = jax.random.split(k_init)
+    z_first = jnp.atleast_2d(jnp.asarray(z_first, jnp.result_type(float)))
     pop = jax.random.uniform(k_pop, (strategy.population_size, z_first.shape[-1]))
     pop = pop.at[: z_first.shape[0]].set(z_first)
     state = strategy.init(k_init, pop, jnp.zeros(strategy.population_size, pop.dtype), params)
     # strong types, as the scan returns them (a weak generation counter would retrace)
     state = jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), state)
-    return pop, k_init, state
+    # step 0 initialises (its key is unused), steps 1..G are the generations
+    n_chunks, length = shape
+    generations = n_chunks * length - 1
+    keys = jnp.concatenate([k_run[None], jax.random.split(k_run, generations)])
+    first = jnp.arange(n_chunks * length) == 0
+    keys = keys.reshape((n_chunks, length, *keys.shape[1:]))
+    first = first.reshape(shape)
+    chunks = tuple((keys[i], first[i]) for i in range(n_chunks))
+    return pop, k_init, state, chunks
 
 
 @eqx.filter_jit
@@ -210,30 +222,27 @@ def minimize(
         raise ValueError(
             f"PSO: population must be >= 2 and generations >= 1, got {population}, {generations}"
         )
-    z_first = jnp.atleast_2d(jnp.asarray(z_first, jnp.result_type(float)))[:population]
+    if not isinstance(z_first, jax.Array):
+        z_first = np.asarray(z_first, dtype=jnp.result_type(float))
+    if z_first.ndim == 2 and z_first.shape[0] > population:
+        z_first = z_first[:population]
     strategy = _strategy(population, int(z_first.shape[-1]))
     params = _params(strategy, settings)
-    k_init, k_run = jax.random.split(key)
-    pop0, k_pop_init, state = _placeholder(k_init, z_first, strategy, params)
+    n_steps = generations + 1
+    length = _chunk_length(n_steps, chunk)
+    shape = (n_steps // length, length)
+    pop0, k_pop_init, state, chunks = _placeholder(key, z_first, strategy, params, shape)
     replicated = None
     if mesh is not None and mesh.size > 1:
         # replicated over the mesh in and out of every chunk: the first chunk then has
         # the inputs of every later one (no second compile)
         replicated = NamedSharding(mesh, PartitionSpec())
         pop0, k_pop_init, state = jax.device_put((pop0, k_pop_init, state), replicated)
-    # step 0 initialises (its key is unused), steps 1..G are the generations
-    n_steps = generations + 1
-    keys = jnp.concatenate([k_run[None], jax.random.split(k_run, generations)])
-    first = jnp.arange(n_steps) == 0
-    length = _chunk_length(n_steps, chunk)
-    shape = (n_steps // length, length)
-    keys = keys.reshape((*shape, *keys.shape[1:]))
-    first = first.reshape(shape)
     best_hist, gen_hist = [], []
     for i in range(shape[0]):
         state, (best, gen_best) = _run_chunk(
             state,
-            (keys[i], first[i]),
+            chunks[i],
             pop0,
             k_pop_init,
             strategy,
@@ -314,7 +323,7 @@ def tune(
     swarm = minimize(
         _controller_fitness,
         (space, controller, problem, mesh),
-        jnp.stack([space.encode(c) for c in (controller, *seeds)]),
+        _encode(space, (controller, *seeds)),
         key=key,
         population=population,
         generations=generations,
@@ -334,7 +343,7 @@ def tune(
         )
         if accepted:
             z_best, cost = z_pol, j_pol
-    best = space.decode(z_best, controller)
+    best = _decode(space, z_best, controller)
     return TuneResult(
         controller=best,
         cost=cost,
@@ -348,6 +357,17 @@ def tune(
         gains=space.describe(best),
         polish=polish,
     )
+
+
+@eqx.filter_jit
+def _encode(space: ParameterSpace, controllers: tuple) -> jax.Array:
+    """The unit-cube points of ``controllers``, stacked (one program)."""
+    return jnp.stack([space.encode(c) for c in controllers])
+
+
+@eqx.filter_jit
+def _decode(space: ParameterSpace, z, template):
+    return space.decode(z, template)
 
 
 @eqx.filter_jit
