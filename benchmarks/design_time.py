@@ -6,7 +6,8 @@ wall time of each phase, measured from the events the run logs as it goes:
 
 - worker start + check: from an attempt's proposal to its check (interpreter, JAX,
   problem load when the pool had no warm worker; the candidate's load and first step);
-- tune: the PSO run (compile included), as the worker measured it;
+- tune: the PSO runs (compile included; a near miss's second swarm too), as the worker
+  measured them;
 - verification: the finalist checks (switched model, reference solver, agreement);
 - evaluation: the rest of the attempt (scoring the tuned controller, diagnosis);
 - baselines and report (with ``--report``).
@@ -21,16 +22,23 @@ with XLA's own defaults in the candidate workers (each simulation loop's fused k
 run one by one, LLVM at -O3: ``GENCONTROL_LOOP_KERNELS=0 GENCONTROL_XLA_OPT_LEVEL=3``),
 then as :func:`gencontrol_jax.use_host_devices` sets them up (each loop one kernel, -O2).
 
+With ``--against REV`` it first runs the same measurement (plain or ``--cold-and-warm``)
+from git revision ``REV`` (a temporary worktree, this environment, in a child process),
+then from this tree, and prints each phase of both with the ratio: a speed change
+measured beside its baseline in one invocation, with both lineages compared.
+
 Writes ``benchmarks/results/design_time.json``.
 
     python benchmarks/design_time.py [--report] [--cold-and-warm | --xla-defaults-baseline]
-        [--out runs/design_time]
+        [--against REV] [--out runs/design_time]
 """
 
 import argparse
 import json
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -48,13 +56,14 @@ def breakdown(events: list[dict]) -> dict:
     by_id: dict[int, dict] = {}
     out = {"check": 0.0, "tune": 0.0, "verification": 0.0, "evaluation": 0.0}
     for e in events:
-        if "id" in e and e["type"] in ("proposal", "check", "tuned", "verification"):
+        if "id" in e and e["type"] in ("proposal", "check", "tuned", "verification", "retuned"):
             by_id.setdefault(e["id"], {})[e["type"]] = e
     for a in by_id.values():
         if "proposal" in a and "check" in a:
             out["check"] += a["check"]["time"] - a["proposal"]["time"]
         if "tuned" in a and "check" in a:
-            tune = a["tuned"]["tune_s"]
+            # a near miss's second swarm is tuning too (older logs lack its time)
+            tune = a["tuned"]["tune_s"] + a.get("retuned", {}).get("tune_s", 0.0)
             verify = a.get("verification", {}).get("seconds", 0.0)
             out["tune"] += tune
             out["verification"] += verify
@@ -131,10 +140,19 @@ def main() -> None:
         action="store_true",
         help="two runs, fresh caches: XLA's defaults in the workers, then use_host_devices' flags",
     )
+    ap.add_argument(
+        "--against",
+        metavar="REV",
+        help="first measure git revision REV the same way (temporary worktree), then this tree",
+    )
     ap.add_argument("--out", default="runs/design_time")
     args = ap.parse_args()
     cfg = load_config()
     out = Path(args.out)
+    if args.against:
+        if args.xla_defaults_baseline:
+            ap.error("--against takes a plain or a --cold-and-warm measurement")
+        base = measure_revision(args.against, (out / "against").resolve(), args)
     if args.xla_defaults_baseline:
         flags = os.environ.get("XLA_FLAGS", "")
         runs = {}
@@ -163,8 +181,39 @@ def main() -> None:
         warm = run_once(cfg, out / "warm", args.report)
         shutil.rmtree(cache, ignore_errors=True)
         result = {"cold": cold, "warm": warm, **compare(cold, warm, ("cold", "warm"))}
+    if args.against:
+        mine = result
+        result = {"this_tree": mine, "against": {"revision": args.against, **base}}
+        for key in ("cold", "warm") if args.cold_and_warm else (None,):
+            ours, theirs = (mine, base) if key is None else (mine[key], base[key])
+            print(f"\n{key or 'design'}: {args.against} against this tree")
+            result[f"ratio_{key or 'design'}"] = compare(theirs, ours, (args.against, "this"))
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "design_time.json").write_text(json.dumps(result, indent=2))
+
+
+def measure_revision(rev: str, out: Path, args) -> dict:
+    """This script's measurement run from a worktree of ``rev`` (its own code, this
+    environment); returns the JSON it wrote."""
+    root = Path(__file__).resolve().parents[1]
+    tree = Path(tempfile.mkdtemp(prefix="gencontrol-rev-")) / "tree"
+    subprocess.run(
+        ["git", "-C", str(root), "worktree", "add", "--detach", "-q", str(tree), rev], check=True
+    )
+    try:
+        cmd = [sys.executable, str(tree / "benchmarks" / "design_time.py"), "--out", str(out)]
+        cmd += ["--cold-and-warm"] if args.cold_and_warm else []
+        cmd += ["--report"] if args.report else []
+        env = {
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join([str(tree), os.environ.get("PYTHONPATH", "")]),
+        }
+        print(f"measuring {rev} ({' '.join(cmd[1:])})", flush=True)
+        subprocess.run(cmd, check=True, env=env, cwd=str(tree))
+        return json.loads((tree / "benchmarks" / "results" / "design_time.json").read_text())
+    finally:
+        subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", str(tree)])
+        shutil.rmtree(tree.parent, ignore_errors=True)
 
 
 if __name__ == "__main__":
