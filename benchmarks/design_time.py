@@ -115,7 +115,7 @@ def compare(a: dict, b: dict, labels: tuple[str, str]) -> dict:
         if isinstance(v, float):
             ratio = b[k] / v if v > 0 else float("nan")
             print(f"{k:14s} {v:10.1f} {b[k]:10.1f} {ratio:7.2f}")
-    same = a["lineage"] == b["lineage"]
+    same = [list(x) for x in a["lineage"]] == [list(x) for x in b["lineage"]]  # JSON or tuples
     print(f"lineage        {a['lineage']} ({labels[1]}: {'identical' if same else 'DIFFERS'})")
     print(f"verdict        {a['verdict']}")
     return {"identical_lineage": same}
