@@ -343,7 +343,9 @@ def tune(
         )
         if accepted:
             z_best, cost = z_pol, j_pol
-    best = _decode(space, z_best, controller)
+    # eager, as every other rebuild from a unit point is (controller_from, the report):
+    # a fused decode may round a gain differently in its last bit
+    best = space.decode(z_best, controller)
     return TuneResult(
         controller=best,
         cost=cost,
@@ -363,11 +365,6 @@ def tune(
 def _encode(space: ParameterSpace, controllers: tuple) -> jax.Array:
     """The unit-cube points of ``controllers``, stacked (one program)."""
     return jnp.stack([space.encode(c) for c in controllers])
-
-
-@eqx.filter_jit
-def _decode(space: ParameterSpace, z, template):
-    return space.decode(z, template)
 
 
 @eqx.filter_jit
