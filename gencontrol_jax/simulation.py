@@ -171,6 +171,7 @@ def rollout(
         MetricState.init(table, meas0["y"], r0, config),
         impl.init_state(meas0) if impl is not None else {},
     )
+    carry = batched_like(carry, (controller, plant, scenario, impl))
     xs = (
         jnp.asarray(table.k, jnp.int32),
         jnp.asarray(table.seg, jnp.int32),
@@ -192,6 +193,35 @@ def rollout(
         final_controller_state=carry[1],
         final_input=carry[2][0],
     )
+
+
+def batched_like(carry, inputs):
+    """``carry`` unchanged in value, but batched under ``vmap`` whenever any of
+    ``inputs`` is: ``where(p, a, a)`` with ``p`` a scalar test of one floating leaf of
+    each input (``p`` is false unless that leaf is NaN; either way the result is ``a``, and
+    XLA folds the select away). ``vmap`` of a ``lax.scan`` re-batches the loop body
+    until the carry's batching stops changing; an initial carry that does not depend on
+    the vmapped inputs (the plant state under the particle axis, the metric
+    accumulators, the past inputs) cost a second pass per vmap level. Starting batched,
+    the swarm program batches the body 4 times instead of 11."""
+    probes = []
+    for tree in inputs:
+        leaves = [x for x in jax.tree.leaves(tree) if eqx.is_inexact_array(x) and x.size]
+        if leaves:
+            v = jnp.ravel(leaves[0])[0]
+            probes.append(v != v)
+    if not probes:
+        return carry
+    p = functools.reduce(jnp.logical_or, probes)
+
+    def keep(a):
+        if not isinstance(a, jax.Array) or not (
+            jnp.issubdtype(a.dtype, jnp.number) or a.dtype == jnp.bool_
+        ):
+            return a  # PRNG keys and anything else: as they are
+        return jax.lax.select(jnp.broadcast_to(p, a.shape), a, a)
+
+    return jax.tree.map(keep, carry)
 
 
 #: how many times each jitted simulation entry point was traced (tests count retraces)

@@ -60,3 +60,65 @@ def test_batched_simulate_compiles_once_for_the_same_shapes(nominal):
     single = simulation.TRACE_COUNTS["single"]
     gc.simulate(short.plant, other, short.scenario)
     assert simulation.TRACE_COUNTS["single"] == single
+
+
+def test_the_initial_carry_is_batched_with_its_inputs_and_keeps_its_values():
+    """``batched_like`` leaves every value as it is (NaN, integers, booleans; PRNG keys
+    untouched) but makes it batched under ``vmap`` when an input is (a carry that is not
+    cannot leave a ``vmap`` with ``out_axes=None``; one that is batched must)."""
+    import jax
+    import jax.numpy as jnp
+    import pytest
+
+    from gencontrol_jax.simulation import batched_like
+
+    carry = (
+        jnp.array([1.0, jnp.nan, -0.0]),
+        jnp.arange(3),
+        jnp.array(True),
+        jax.random.key(0),
+    )
+    gains = jnp.array([0.5, jnp.nan, 2.0])
+    out = jax.vmap(lambda g: batched_like(carry, (g,)))(gains)
+    for a, b in zip(out[:3], carry[:3]):
+        assert a.shape == (3, *b.shape) and a.dtype == b.dtype
+        assert all(np.array_equal(np.asarray(x), np.asarray(b), equal_nan=True) for x in a)
+    key = np.asarray(jax.random.key_data(carry[3]))
+    assert all(np.array_equal(k, key) for k in np.asarray(jax.random.key_data(out[3])))
+    jax.vmap(lambda g: carry[:3], out_axes=None)(gains)  # unbatched without it
+    with pytest.raises(ValueError):
+        jax.vmap(lambda g: batched_like(carry[:3], (g,)), out_axes=None)(gains)
+
+
+def test_a_swarm_batches_the_simulation_loop_body_once_per_vmap_level(nominal):
+    """vmap of the scan re-batches its body until the carry's batching is stable; with
+    the initial carry batched (``batched_like``) the swarm program (particles inside
+    batch members) batches it once per level plus its nested loops, not 11 times."""
+    import jax
+    import jax.numpy as jnp
+    from jax._src.interpreters import batching
+    from jax._src.lax.control_flow import loops
+
+    from gencontrol_jax.tuning.pso import _swarm_cost
+    from gencontrol_jax.tuning.space import ParameterSpace
+
+    case = gc.paper_case(t_end=0.02)
+    problem = gc.Problem.build(
+        *gc.uncertainty_batch(case.plant, case.scenario, {"inductance": 0.3}), case.objective
+    )
+    ctrl = gc.get_template("adaptive_smc").default(nominal)
+    space = ParameterSpace.of(ctrl)
+    calls = []
+    original = loops.batching.batch_jaxpr
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    loops.batching.batch_jaxpr = counted
+    try:
+        jax.make_jaxpr(lambda z: _swarm_cost(z, space, ctrl, problem))(jnp.zeros((4, space.dim)))
+    finally:
+        loops.batching.batch_jaxpr = original
+    assert batching.batch_jaxpr is original
+    assert 0 < len(calls) <= 4, len(calls)
