@@ -22,7 +22,7 @@ with XLA's own defaults in the candidate workers (each simulation loop's fused k
 run one by one, LLVM at -O3: ``GENCONTROL_LOOP_KERNELS=0 GENCONTROL_XLA_OPT_LEVEL=3``),
 then as :func:`gencontrol_jax.use_host_devices` sets them up (each loop one kernel, -O2).
 
-With ``--against REV`` it first runs the same measurement (plain or ``--cold-and-warm``)
+With ``--against REV`` (and ``--cold-and-warm``) it first runs the same measurement
 from git revision ``REV`` (a temporary worktree, this environment, in a child process),
 then from this tree, and prints each phase of both with the ratio: a speed change
 measured beside its baseline in one invocation, with both lineages compared.
@@ -30,7 +30,7 @@ measured beside its baseline in one invocation, with both lineages compared.
 Writes ``benchmarks/results/design_time.json``.
 
     python benchmarks/design_time.py [--report] [--cold-and-warm | --xla-defaults-baseline]
-        [--against REV] [--out runs/design_time]
+        [--cold-and-warm --against REV] [--out runs/design_time]
 """
 
 import argparse
@@ -150,8 +150,9 @@ def main() -> None:
     cfg = load_config()
     out = Path(args.out)
     if args.against:
-        if args.xla_defaults_baseline:
-            ap.error("--against takes a plain or a --cold-and-warm measurement")
+        if not args.cold_and_warm or args.xla_defaults_baseline:
+            # (plain runs would share the machine's cache: the second warmed by the first)
+            ap.error("--against takes a --cold-and-warm measurement (fresh caches each)")
         base = measure_revision(args.against, (out / "against").resolve(), args)
     if args.xla_defaults_baseline:
         flags = os.environ.get("XLA_FLAGS", "")
@@ -204,10 +205,8 @@ def measure_revision(rev: str, out: Path, args) -> dict:
         cmd = [sys.executable, str(tree / "benchmarks" / "design_time.py"), "--out", str(out)]
         cmd += ["--cold-and-warm"] if args.cold_and_warm else []
         cmd += ["--report"] if args.report else []
-        env = {
-            **os.environ,
-            "PYTHONPATH": os.pathsep.join([str(tree), os.environ.get("PYTHONPATH", "")]),
-        }
+        path = [str(tree), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
         print(f"measuring {rev} ({' '.join(cmd[1:])})", flush=True)
         subprocess.run(cmd, check=True, env=env, cwd=str(tree))
         return json.loads((tree / "benchmarks" / "results" / "design_time.json").read_text())

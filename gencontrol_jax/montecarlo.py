@@ -336,6 +336,7 @@ def verify_run(
     pool = WorkerPool(
         {"problems": store.problem(), "nominal": store.config["nominal"]},
         limits=Limits(wall_time=3600.0),
+        spares=False,
     )
     try:
         out = pool.run(

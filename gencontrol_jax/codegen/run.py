@@ -45,7 +45,9 @@ def export_run_c(
         raise ValueError(f"{run_dir}: no tuned design to export yet")
     best = min(tuned, key=rank)
     spec = {"source": best.candidate.source, "unit_point": list(best.unit_point)}
-    pool = WorkerPool({"problems": store.problem(), "nominal": store.config["nominal"]})
+    pool = WorkerPool(
+        {"problems": store.problem(), "nominal": store.config["nominal"]}, spares=False
+    )
     try:
         data = pool.run(
             {"task": "export_c", "controller": spec, "name": name, "precision": precision}

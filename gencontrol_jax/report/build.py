@@ -362,7 +362,7 @@ def build_report(run_dir: Path | str) -> dict:
     out.mkdir(exist_ok=True)
     images = {"convergence.png": _convergence(attempts)}
     # the candidates' code runs in a worker; this process only plots the numbers
-    pool = WorkerPool({"problems": problems, "nominal": nominal})
+    pool = WorkerPool({"problems": problems, "nominal": nominal}, spares=False)
     try:
         data = pool.run(
             {

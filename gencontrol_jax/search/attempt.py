@@ -75,11 +75,6 @@ def _first_step(ctrl, plant, scenario):
     return jnp.asarray(u), state, state2
 
 
-@jax.jit
-def _attempt_key(seed, aid):
-    return jax.random.fold_in(jax.random.key(seed), aid)
-
-
 def smoke(cls, nominal: dict, plant, scenario, *, periods: int, n_gain_sets: int) -> dict:
     """Construct, one control step, short simulations at a few gain sets."""
     stage = "construct"
@@ -236,7 +231,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
     )
     template = checked["controller"]
     try:
-        key = _attempt_key(job.seed, job.aid)
+        key = jax.random.fold_in(jax.random.key(job.seed), job.aid)  # any int seed
         res = tune(
             tune_problem,
             template,

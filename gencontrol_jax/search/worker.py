@@ -299,6 +299,8 @@ class Worker:
             self._write(setup)
         except WorkerFailure as e:
             self._setup_error = e
+        except BaseException as e:  # a setup that does not pickle, a closed pipe
+            self._setup_error = WorkerFailure(f"the worker's setup was not sent: {e!r}")
 
     def _send(self, obj) -> None:
         self._setup.join()
@@ -400,7 +402,14 @@ class Worker:
 
 
 class WorkerPool:
-    """Hands out fresh workers, one per candidate, keeping the next one warming up."""
+    """Hands out fresh workers, one per candidate, keeping the next one warming up
+    (``spares=False``: no spare, for a pool that runs a single task).
+
+    Drive a pool from a thread that outlives its workers (the main thread, a Ray task's
+    thread): each worker is started by the thread that calls :meth:`get`, and the
+    parent-death signal that ends a worker with its design process fires when that
+    thread exits.
+    """
 
     def __init__(
         self,
@@ -409,9 +418,11 @@ class WorkerPool:
         limits: Limits = Limits(),
         cache_dir="default",
         numeric: dict | None = None,
+        spares: bool = True,
     ):
         self.setup, self.limits, self.cache_dir = setup, limits, cache_dir
         self.numeric = numeric
+        self.spares = spares  # False for a pool that runs one task (no worker to warm)
         self.level = isolation()
         self._spare: Worker | None = None
         self._lock = threading.Lock()
@@ -436,9 +447,14 @@ class WorkerPool:
             if w is not None:
                 w.close()
             w = self._new()
-        spare = self._new()
-        with self._lock:
-            self._spare = spare
+        if self.spares:
+            try:
+                spare = self._new()
+            except BaseException:
+                w.close()
+                raise
+            with self._lock:
+                self._spare = spare
         return w
 
     def run(self, task: dict, on_event=None) -> dict:

@@ -307,12 +307,17 @@ class Evaluation:
 
 
 def _take(a, i: int):
-    """``a[i]``: a concrete array is indexed in numpy and put back on the device with
-    its dtype and weak type (a tracer is indexed as usual)."""
-    if isinstance(a, jax.core.Tracer) or not isinstance(a, jax.Array):
+    """``a[i]``: a concrete, strongly typed numeric array is indexed in numpy and put
+    back on the device (same dtype); a tracer, a weakly typed array or a PRNG key array
+    is indexed as usual."""
+    if (
+        isinstance(a, jax.core.Tracer)
+        or not isinstance(a, jax.Array)
+        or jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key)
+        or a.weak_type
+    ):
         return a[i]
-    out = jax.device_put(np.asarray(a)[i])
-    return out if not a.weak_type else jax.lax.convert_element_type(out, a.dtype)
+    return jax.device_put(np.asarray(a)[i])
 
 
 @eqx.filter_jit
