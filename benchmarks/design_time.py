@@ -185,10 +185,9 @@ def main() -> None:
     if args.against:
         mine = result
         result = {"this_tree": mine, "against": {"revision": args.against, **base}}
-        for key in ("cold", "warm") if args.cold_and_warm else (None,):
-            ours, theirs = (mine, base) if key is None else (mine[key], base[key])
-            print(f"\n{key or 'design'}: {args.against} against this tree")
-            result[f"ratio_{key or 'design'}"] = compare(theirs, ours, (args.against, "this"))
+        for key in ("cold", "warm"):
+            print(f"\n{key}: {args.against} against this tree")
+            result[f"ratio_{key}"] = compare(base[key], mine[key], (args.against, "this"))
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "design_time.json").write_text(json.dumps(result, indent=2))
 
@@ -203,7 +202,7 @@ def measure_revision(rev: str, out: Path, args) -> dict:
     )
     try:
         cmd = [sys.executable, str(tree / "benchmarks" / "design_time.py"), "--out", str(out)]
-        cmd += ["--cold-and-warm"] if args.cold_and_warm else []
+        cmd += ["--cold-and-warm"]
         cmd += ["--report"] if args.report else []
         path = [str(tree), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}

@@ -197,9 +197,9 @@ def rollout(
 
 def batched_like(carry, inputs):
     """``carry`` unchanged in value, but batched under ``vmap`` whenever any of
-    ``inputs`` is: ``where(p, a, a)`` with ``p`` a scalar test of one floating leaf of
-    each input (``p`` is false unless that leaf is NaN; either way the result is ``a``, and
-    XLA folds the select away). ``vmap`` of a ``lax.scan`` re-batches the loop body
+    ``inputs`` is: ``select(p, a, a)`` with ``p`` a scalar test of one floating leaf of
+    each input (``p`` is false unless that leaf is NaN; either way the result is ``a``,
+    bit for bit). ``vmap`` of a ``lax.scan`` re-batches the loop body
     until the carry's batching stops changing; an initial carry that does not depend on
     the vmapped inputs (the plant state under the particle axis, the metric
     accumulators, the past inputs) cost a second pass per vmap level. Starting batched,

@@ -418,9 +418,9 @@ def test_the_warm_spare_outlives_its_start_and_is_used(paper, nominal):
             w = pool.get()
             res = w.request({"task": "no such task"})
             assert "unknown task" in res["reason"]
-            t = time.monotonic()
             w.close()
-            assert time.monotonic() - t < 0.5 and w.proc.poll() is not None
+            # ended by SIGKILL to its group, not asked to exit and waited for
+            assert w.proc.poll() == -signal.SIGKILL
             spare = pool._spare
             spare._setup.join(timeout=60)  # the problems are in: it imports JAX now
             time.sleep(1.0)

@@ -57,7 +57,6 @@ class CandidateFailure(Exception):
 
 def controller_bytes(controller) -> str:
     """The controller's leaves (``eqx.tree_serialise_leaves``) as base64 text."""
-
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, controller)
     return base64.b64encode(buf.getvalue()).decode()
