@@ -179,6 +179,29 @@ def test_eight_devices_give_the_same_swarm_and_import_sets_no_devices(nominal_pr
     np.testing.assert_allclose(eight["point"], one.unit_point, rtol=1e-6)
 
 
+def test_a_swarm_scores_every_particle_on_every_member_as_alone(nominal):
+    """The swarm program runs members x particles as one flat lane axis: each (member,
+    particle) lane must be that particle's gains on that member's plant, as a lone
+    evaluation scores it (distinct members and particles, so a mixed-up lane order
+    fails)."""
+    case = gc.paper_case(t_end=0.03)
+    problem = Problem.build(
+        *gc.uncertainty_batch(case.plant, case.scenario, {"inductance": 0.3, "input_voltage": 0.2}),
+        case.objective,
+    )
+    ctrl = gc.get_template("smc_boundary_layer").default(nominal)
+    space = ParameterSpace.of(ctrl)
+    z = jax.random.uniform(jax.random.key(3), (5, space.dim))
+    swarm = jax.vmap(lambda u: space.decode(u, ctrl))(z)
+    j = np.asarray(problem.member_swarm_costs(swarm))
+    assert j.shape == (problem.batch_size, 5)
+    alone = np.stack(
+        [np.asarray(problem.costs(space.decode(z[p], ctrl))[0]) for p in range(5)], axis=1
+    )
+    np.testing.assert_allclose(j, alone, rtol=1e-5)
+    assert len(np.unique(np.round(j, 6))) == j.size  # every lane scored something distinct
+
+
 def test_swarm_cost_compiles_once_per_structure(nominal_problem, nominal):
     ctrl = gc.get_template("super_twisting").default(nominal)
     tune(nominal_problem, ctrl, key=jax.random.key(0), population=8, generations=4, chunk=2)

@@ -2,13 +2,15 @@
 
 The batch axis is always present (a single nominal case has batch size 1), so one
 code path scores a controller on the nominal case or on an uncertainty batch:
-``vmap`` over the batch inside, ``vmap`` over particles outside.
+``vmap`` over the batch for one controller, and for a swarm one ``vmap`` over every
+(member, particle) pair.
 """
 
 from dataclasses import dataclass
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..controllers import AbstractController
@@ -171,15 +173,30 @@ class Problem(eqx.Module):
 
         Returns shape ``(batch, particles)``.
         """
+        n_members = self.batch_size
+        n_particles = jax.tree.leaves(controllers)[0].shape[0]
 
-        def member(plant, scenario, index):
-            # one noise key per member, closed over by every particle: common random numbers
+        # One flat lane axis, member-major (lane = member * particles + particle): each
+        # lane carries its member's plant and scenario and its particle's gains, so
+        # XLA's loops run over members x particles at once (a [members, particles]
+        # nesting ran each member's particles as a separate short row).
+        def per_member(a):
+            return jnp.repeat(a, n_particles, axis=0)
+
+        def per_particle(a):
+            return jnp.tile(a, (n_members,) + (1,) * (jnp.ndim(a) - 1))
+
+        plants, scenarios, ids = jax.tree.map(
+            per_member, (self.plants, self.scenarios, jnp.asarray(self._ids()))
+        )
+
+        def lane(plant, scenario, index, ctrl):
+            # one noise key per member, shared by its particles: common random numbers
             impl = self._member_implementation(index)
-            return jax.vmap(lambda ctrl: self._scored(plant, ctrl, scenario, impl=impl)[0])(
-                controllers
-            )
+            return self._scored(plant, ctrl, scenario, impl=impl)[0]
 
-        return jax.vmap(member)(self.plants, self.scenarios, self._ids())
+        costs = jax.vmap(lane)(plants, scenarios, ids, jax.tree.map(per_particle, controllers))
+        return costs.reshape(n_members, n_particles)
 
     def cost(self, controller: AbstractController) -> jax.Array:
         """Aggregated J over the batch (the PSO fitness)."""

@@ -75,8 +75,8 @@ class TuneResult:
 
 def _swarm_cost(z_pop, space: ParameterSpace, template, problem: Problem):
     TRACE_COUNTS["swarm_cost"] += 1
-    # Batch members outside, particles inside: arrays are [batch, particle, ...],
-    # particle-contiguous, which XLA vectorises (the other nesting ran ~30 % slower).
+    # Members x particles as one flat lane axis (Problem.member_swarm_costs): XLA's loops
+    # vectorise over all of them at once.
     costs = problem.member_swarm_costs(jax.vmap(lambda z: space.decode(z, template))(z_pop))
     return problem.objective.combine(costs.T)
 
