@@ -44,12 +44,24 @@ def advance(plant: AbstractPlant, integrator: AbstractIntegrator, x, u, w, dt):
 
 def advance_checked(plant: AbstractPlant, integrator: AbstractIntegrator, x, u, w, dt):
     """:func:`advance`, also returning whether every integrator call succeeded."""
+    x, ok = _integrate_period(plant, integrator, x, u, w, dt)
+    return _finish_period(plant, x, u), ok
+
+
+def _integrate_period(plant, integrator, x, u, w, dt):
+    """The period's segments, all but the last one's projection and the latch
+    (:func:`_finish_period`): the integrator's own result, for the packed carry."""
     ok = jnp.asarray(True)
-    for h, v in plant.segments(u, dt):
+    for i, (h, v) in enumerate(plant.segments(u, dt)):
+        if i:
+            x = plant.project(x)
         x, ok_seg = plant.integrate_segment(integrator, x, v, h, w)
-        x = plant.project(x)
         ok = ok & ok_seg
-    return plant.latch(x, u), ok
+    return x, ok
+
+
+def _finish_period(plant, x, u):
+    return plant.latch(plant.project(x), u)
 
 
 def delay_split(plant: AbstractPlant, dt: float, computation_delay: bool) -> tuple[int, float]:
@@ -106,8 +118,15 @@ def rollout(
     def body(carry, step):
         # The state travels as separate components (see RK4): stacking them here and
         # splitting below is folded away by XLA, leaving particle-contiguous arrays.
-        x_parts, cstate, past, acc, sstate = carry
+        x_good, raw, u_step, cstate, past, acc, sstate = carry
         k, _, tau, _, _, _ = step
+        # the last period's step, finished and checked now (see _pack): a non-finite
+        # state, or a run that has diverged, keeps the state it had
+        stepped = _finish_period(plant, jnp.stack(_unpack(raw)), u_step)
+        stepped = [jnp.where(k == 0, a, stepped[i]) for i, a in enumerate(x_good)]
+        stepped_finite = _all_finite(stepped) | (k == 0)
+        acc = eqx.tree_at(lambda a: a.run, acc, acc.run.after_step(stepped_finite, True))
+        x_parts = [jnp.where(acc.run.diverged, a, b) for a, b in zip(x_good, stepped)]
         x = jnp.stack(x_parts)
         r, w = scenario.signals(k)
         meas = plant.measure(x, w)
@@ -130,16 +149,11 @@ def rollout(
         run = acc.run.update(k, absrel, finite, tau, u, u_cmd, current, (lo, hi), dt, config)
         if frac:
             x_mid, ok1 = advance_checked(plant, integrator, x, hist[m + 1], w, frac * dt)
-            x_next, ok2 = advance_checked(plant, integrator, x_mid, u, w, (1.0 - frac) * dt)
+            x_next, ok2 = _integrate_period(plant, integrator, x_mid, u, w, (1.0 - frac) * dt)
             solver_ok = ok1 & ok2
         else:
-            x_next, solver_ok = advance_checked(plant, integrator, x, u, w, dt)
-        # per component from here on: XLA then reads the two halves of the stacked
-        # state where the step wrote them instead of recomputing the step per use
-        next_parts = [x_next[i] for i in range(n_x)]
-        state_finite = functools.reduce(jnp.logical_and, [jnp.isfinite(c) for c in next_parts])
-        run = run.after_step(state_finite, solver_ok)
-        next_parts = [jnp.where(run.diverged, a, b) for a, b in zip(x_parts, next_parts)]
+            x_next, solver_ok = _integrate_period(plant, integrator, x, u, w, dt)
+        run = run.after_step(jnp.asarray(True), solver_ok)
         acc = eqx.tree_at(lambda a: a.run, acc, run)
         out = None
         if record:
@@ -151,11 +165,12 @@ def rollout(
                 "command": u_cmd,
                 "current": current,
                 "exogenous": w,
-                "next_state_finite": state_finite,  # before the divergence freeze
+                "state_finite": stepped_finite,  # this period's state, before the freeze
             }
             if impl is not None:  # what the controller saw
                 out["sensed"] = {n: jnp.asarray(v, f) for n, v in sensed.items()}
-        carry = (tuple(next_parts), cstate, hist[:n_keep], acc, sstate)
+        raw = _pack([x_next[i] for i in range(n_x)])
+        carry = (tuple(x_parts), raw, u, cstate, hist[:n_keep], acc, sstate)
         return carry, out
 
     m, frac = delay_split(plant, dt, delay)
@@ -166,6 +181,8 @@ def rollout(
     meas0 = plant.measure(x0, w0)
     carry = (
         tuple(x0[i] for i in range(n_x)),
+        _pack([x0[i] for i in range(n_x)]),
+        u_rest,
         controller.init_state(meas0, r0),
         tuple(u_rest for _ in range(n_keep)),
         MetricState.init(table, meas0["y"], r0, config),
@@ -181,18 +198,52 @@ def rollout(
         jnp.asarray(table.is_reference_change[table.seg]),
     )
     carry, traj = jax.lax.scan(body, carry, xs)
-    x_end = jnp.stack(carry[0])
-    metrics = carry[3].finalize(table, config, dt)
+    x_good, raw, u_step, cstate, past, acc, _ = carry
+    stepped = _finish_period(plant, jnp.stack(_unpack(raw)), u_step)
+    stepped_finite = _all_finite([stepped[i] for i in range(n_x)])
+    acc = eqx.tree_at(lambda a: a.run, acc, acc.run.after_step(stepped_finite, True))
+    x_end = jnp.stack([jnp.where(acc.run.diverged, a, stepped[i]) for i, a in enumerate(x_good)])
+    metrics = acc.finalize(table, config, dt)
     if record:
+        # period k's step is checked at the start of period k + 1 (the last one here)
+        finite = traj.pop("state_finite")
+        traj["next_state_finite"] = jnp.concatenate([finite[1:], stepped_finite[None]])
         traj["time"] = jnp.asarray(table.k * dt, f)
         traj["input_bounds"] = (lo, hi)
     return SimResult(
         metrics=metrics,
         final_state=x_end,
         trajectory=traj if record else None,
-        final_controller_state=carry[1],
-        final_input=carry[2][0],
+        final_controller_state=cstate,
+        final_input=past[0],
     )
+
+
+def _pack(parts):
+    """The state's components in pairs as complex numbers (an odd last one as it is).
+
+    The integrator's result leaves a period only through this carry: XLA then computes
+    both components of a pair in one loop, from one evaluation of the Runge-Kutta
+    stages (stacked, the state was written by one loop per component, each computing
+    the whole step). Packing and unpacking change no bit."""
+    out = [jax.lax.complex(parts[i], parts[i + 1]) for i in range(0, len(parts) - 1, 2)]
+    if len(parts) % 2:
+        out.append(parts[-1])
+    return tuple(out)
+
+
+def _unpack(packed) -> list:
+    parts = []
+    for p in packed:
+        if jnp.iscomplexobj(p):
+            parts += [jnp.real(p), jnp.imag(p)]
+        else:
+            parts.append(p)
+    return parts
+
+
+def _all_finite(parts):
+    return functools.reduce(jnp.logical_and, [jnp.isfinite(c) for c in parts])
 
 
 def batched_like(carry, inputs):

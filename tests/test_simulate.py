@@ -2,6 +2,7 @@
 
 import equinox as eqx
 import numpy as np
+import pytest
 
 import gencontrol_jax as gc
 
@@ -122,3 +123,63 @@ def test_a_swarm_batches_the_simulation_loop_body_once_per_vmap_level(nominal):
         loops.batching.batch_jaxpr = original
     assert batching.batch_jaxpr is original
     assert 0 < len(calls) <= 4, len(calls)
+
+
+def test_a_step_that_turns_the_state_non_finite_freezes_the_state_it_started_from():
+    """Period k's step is finished and checked at the start of period k + 1 (the packed
+    carry): the recorded flag of period k is that step's, the state freezes at the one
+    the failing step started from, and the final state is that frozen state."""
+    import jax.numpy as jnp
+    from _toy_plants import ConstantInput, ScriptedPlant
+
+    from gencontrol_jax.controllers import gain
+    from gencontrol_jax.integrators import RK4
+    from gencontrol_jax.simulation import advance
+
+    dt = 1e-3
+    t = np.linspace(0.0, 1.0, 11)
+    plant = ScriptedPlant(times=jnp.asarray(t), values=jnp.asarray(100.0 + 0 * t), nan_after=0.05)
+    sc = gc.Scenario.build(
+        t_end=0.1,
+        control_period=dt,
+        reference=100.0,
+        exogenous={"load": 0.0},
+        initial_state=[0.0, 0.0],
+    )
+    res = gc.simulate(plant, ConstantInput(u=gain(0.0)), sc, record=True)
+    ok = np.asarray(res.trajectory["next_state_finite"])
+    state = np.asarray(res.trajectory["state"])
+    bad = int(np.argmin(ok))
+    assert 0 < bad < len(ok) - 1
+    assert ok[:bad].all() and not ok[bad:].any()
+    w = {"load": jnp.asarray(0.0)}
+
+    def step(x):
+        return np.asarray(advance(plant, RK4(), jnp.asarray(x), jnp.asarray(0.0), w, dt))
+
+    # the flag belongs to the step out of that period's state, not to the state itself
+    assert np.isfinite(step(state[bad - 1])).all() and not np.isfinite(step(state[bad])).all()
+    np.testing.assert_array_equal(state[bad:], np.broadcast_to(state[bad], state[bad:].shape))
+    np.testing.assert_array_equal(state[bad], step(state[bad - 1]))
+    np.testing.assert_array_equal(np.asarray(res.final_state), state[bad])
+    assert np.isfinite(state).all() and bool(res.metrics.diverged)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_packing_the_state_in_complex_pairs_changes_no_bit(n, dtype):
+    import jax
+    import jax.numpy as jnp
+
+    from gencontrol_jax.simulation import _pack, _unpack
+
+    with jax.enable_x64(dtype == np.float64):
+        values = np.array([np.pi, -0.0, np.inf, -np.inf, np.nan, 1e-30, -7.25], dtype)
+        parts = [jnp.asarray(values * (i + 1)) for i in range(n)]
+        packed = _pack(parts)
+        assert len(packed) == (n + 1) // 2
+        back = jax.jit(lambda p: _unpack(p))(packed)
+        view = np.uint32 if dtype == np.float32 else np.uint64
+        for a, b in zip(parts, back):
+            assert b.dtype == a.dtype
+            np.testing.assert_array_equal(np.asarray(b).view(view), np.asarray(a).view(view))
