@@ -62,8 +62,12 @@ def breakdown(events: list[dict]) -> dict:
         if "proposal" in a and "check" in a:
             out["check"] += a["check"]["time"] - a["proposal"]["time"]
         if "tuned" in a and "check" in a:
-            # a near miss's second swarm is tuning too (older logs lack its time)
-            tune = a["tuned"]["tune_s"] + a.get("retuned", {}).get("tune_s", 0.0)
+            # a near miss's second swarm is tuning too; "tuned" carries the kept swarm's
+            # time, so with a retune both swarms come from "retuned" (older logs lack the
+            # first one's time there: the kept one's counted twice, as they were)
+            re = a.get("retuned", {})
+            first = re.get("first_tune_s", a["tuned"]["tune_s"])
+            tune = first + re.get("tune_s", 0.0)
             verify = a.get("verification", {}).get("seconds", 0.0)
             out["tune"] += tune
             out["verification"] += verify

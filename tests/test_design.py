@@ -90,6 +90,9 @@ def test_run_folder_records_everything_and_reloads(paper_run):
         r = retuned.get(e["id"])
         kept_second = r is not None and r["second"] < r["first"]
         assert len(e["best_history"]) == (40 if kept_second else 20)
+        if r is not None:  # both swarms' times are logged (the benchmark sums them)
+            assert r["first_tune_s"] > 0 and r["tune_s"] > 0
+            assert e["tune_s"] == (r["tune_s"] if kept_second else r["first_tune_s"])
     loaded = load_best(res.run_dir)
     assert type(loaded).__name__ == res.best.class_name
     for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(res.controller)):

@@ -268,7 +268,14 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
                 generations=2 * job.generations,
                 polish_steps=job.polish_steps,
             )
-            emit("retuned", id=job.aid, first=res.cost, second=res2.cost, tune_s=res2.wall_time)
+            emit(
+                "retuned",
+                id=job.aid,
+                first=res.cost,
+                second=res2.cost,
+                tune_s=res2.wall_time,
+                first_tune_s=res.wall_time,
+            )
             extra_evals = res2.evaluations  # both swarms count, whichever is kept
             if res2.cost < res.cost:
                 extra_evals = res.evaluations
