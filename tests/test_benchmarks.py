@@ -109,3 +109,28 @@ def test_tf_zoo_tasks_on_ray_equal_the_local_ones(tmp_path, capsys):
     assert on_ray["tasks_per_min"] > 0 and local["tasks_per_min"] > 0
     assert json.loads(out.read_text())["workers"]["runs"][1]["equal_to_local"]
     assert "Tasks per minute" in capsys.readouterr().out
+
+
+def test_design_time_counts_both_swarms_of_a_retuned_attempt():
+    """A near miss's two swarms are tuning (the kept one's time is on "tuned", both on
+    "retuned"); the rest of the attempt is evaluation."""
+    import design_time
+
+    def ev(t, type_, **kw):
+        return {"time": t, "type": type_, **kw}
+
+    events = [
+        ev(0.0, "run_started"),
+        ev(0.0, "proposal", id=0),
+        ev(1.0, "check", id=0),
+        # first swarm 3 s, second 5 s and kept: "tuned" carries the kept swarm's 5 s
+        ev(8.5, "retuned", id=0, tune_s=5.0, first_tune_s=3.0),
+        ev(10.0, "tuned", id=0, tune_s=5.0),
+        ev(10.0, "round_done"),
+    ]
+    out = design_time.breakdown(events)
+    assert out["check"] == 1.0 and out["tune"] == 8.0
+    assert out["evaluation"] == pytest.approx(1.0)
+    # a log from before first_tune_s: the kept swarm counted twice, as then
+    del events[3]["first_tune_s"]
+    assert design_time.breakdown(events)["tune"] == 10.0

@@ -86,6 +86,7 @@ def test_run_folder_records_everything_and_reloads(paper_run):
     # a near miss is retuned with a second, seeded swarm of twice the generations,
     # kept only if better: its curve is then 40 generations long
     retuned = {e["id"]: e for e in evs if e["type"] == "retuned"}
+    assert retuned  # the paper run's SuperTwisting is a near miss
     for e in tuned:
         r = retuned.get(e["id"])
         kept_second = r is not None and r["second"] < r["first"]

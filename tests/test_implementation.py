@@ -139,6 +139,9 @@ def test_noise_is_common_to_a_swarm_and_differs_between_members(short, short_nom
     assert j[0, 0] != j[1, 0]  # a different draw per member
     alone = np.asarray(problem.costs(tmpl)[0])  # the particle scored alone: same noise
     np.testing.assert_allclose(j[:, 0], alone, rtol=1e-5)
+    # every particle of a member gets that member's key (a swarm runs members x particles
+    # as one lane axis; a lane order that gave particle 1 the other member's key fails)
+    np.testing.assert_allclose(j[:, 1], np.asarray(problem.costs(other)[0]), rtol=1e-5)
     # the nominal problem is the batch's member 0 (same noise), as the design loop assumes
     nominal = gc.Problem.build(plant, scenario, implementation=impl)
     assert problem.leads(nominal)

@@ -183,3 +183,53 @@ def test_packing_the_state_in_complex_pairs_changes_no_bit(n, dtype):
         for a, b in zip(parts, back):
             assert b.dtype == a.dtype
             np.testing.assert_array_equal(np.asarray(b).view(view), np.asarray(a).view(view))
+
+
+def test_only_the_last_step_failing_is_caught_after_the_loop():
+    """The last period's step is checked after the scan (no later period checks it)."""
+    import jax.numpy as jnp
+    from _toy_plants import ConstantInput, ScriptedPlant
+
+    from gencontrol_jax.controllers import gain
+
+    dt = 1e-3
+    t = np.linspace(0.0, 1.0, 11)
+    # stages of the last step (from t = 0.099) reach 0.0995: only that step turns NaN
+    plant = ScriptedPlant(
+        times=jnp.asarray(t), values=jnp.asarray(100.0 + 0 * t), nan_after=0.09925
+    )
+    sc = gc.Scenario.build(
+        t_end=0.1,
+        control_period=dt,
+        reference=100.0,
+        exogenous={"load": 0.0},
+        initial_state=[0.0, 0.0],
+    )
+    res = gc.simulate(plant, ConstantInput(u=gain(0.0)), sc, record=True)
+    ok = np.asarray(res.trajectory["next_state_finite"])
+    assert ok[:-1].all() and not ok[-1]
+    assert bool(res.metrics.diverged)
+    np.testing.assert_array_equal(np.asarray(res.final_state), res.trajectory["state"][-1])
+
+
+def test_the_first_period_sees_the_initial_state_as_given():
+    """The step of period k is finished (projection, latch of the held input) at the start
+    of period k + 1; period 0 has no step behind it and sees the initial state unchanged,
+    also where the latch would rewrite it (a proper transfer function keeps its held input
+    in the state)."""
+    import jax.numpy as jnp
+    from _toy_plants import ConstantInput
+
+    from gencontrol_jax.controllers import gain
+    from gencontrol_jax.plants import TransferFunctionPlant
+    from gencontrol_jax.scenario import step_scenario
+
+    plant = TransferFunctionPlant(num=[1.0, 2.0], den=[1.0, 1.0])
+    assert plant.feedthrough
+    sc = step_scenario(plant, t_end=0.05, control_period=0.01)
+    x0 = jnp.asarray([0.3, 0.7], jnp.result_type(float))
+    sc = eqx.tree_at(lambda s: s.initial_state, sc, x0, is_leaf=lambda v: v is None)
+    res = gc.simulate(plant, ConstantInput(u=gain(0.25)), sc, record=True)
+    state = np.asarray(res.trajectory["state"])
+    np.testing.assert_array_equal(state[0], np.asarray(x0))  # not latched to the rest input
+    assert state[1][-1] == np.float32(0.25)  # period 0's held input, latched after its step

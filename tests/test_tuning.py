@@ -199,7 +199,6 @@ def test_a_swarm_scores_every_particle_on_every_member_as_alone(nominal):
         [np.asarray(problem.costs(space.decode(z[p], ctrl))[0]) for p in range(5)], axis=1
     )
     np.testing.assert_allclose(j, alone, rtol=1e-5)
-    assert len(np.unique(np.round(j, 6))) == j.size  # every lane scored something distinct
 
 
 def test_swarm_cost_compiles_once_per_structure(nominal_problem, nominal):
