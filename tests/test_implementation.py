@@ -58,16 +58,20 @@ def test_ideal_loop_gives_the_previous_numbers(short, short_nominal, name, delay
     ctrl = gc.get_template(name).default(short_nominal)
     ev = gc.evaluate(gc.Problem.build(plant, scenario, delay=delay), ctrl)
     j, overshoot, ess = GOLDEN[(name, delay)]
-    assert ev.cost == pytest.approx(j, rel=1e-6)
-    assert ev.summary()["overshoot"] == pytest.approx(overshoot, rel=1e-6, abs=1e-9)
-    assert ev.summary()["steady_state_error"] == pytest.approx(ess, rel=1e-6, abs=1e-9)
+    # to 1e-4 in J (the speed issue's bound for a change that is not meant to change
+    # results): the ITAE of a settled loop sums errors of a few float32 ulps, so a
+    # reorganised simulator program (626d587: both state components from one loop)
+    # moved cascaded_pi's J by 2.5e-5 with the output within 6e-7 everywhere
+    assert ev.cost == pytest.approx(j, rel=1e-4)
+    assert ev.summary()["overshoot"] == pytest.approx(overshoot, rel=1e-4, abs=1e-9)
+    assert ev.summary()["steady_state_error"] == pytest.approx(ess, rel=1e-4, abs=1e-9)
     assert ev.implementation == ""
     # an implementation with no effect at all takes the effects path and changes nothing
     ev0 = gc.evaluate(
         gc.Problem.build(plant, scenario, delay=delay, implementation=Implementation.build(plant)),
         ctrl,
     )
-    assert ev0.cost == pytest.approx(j, rel=1e-6)
+    assert ev0.cost == pytest.approx(ev.cost, rel=1e-6)
 
 
 # --- ADC -----------------------------------------------------------------------------
