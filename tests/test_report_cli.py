@@ -176,3 +176,55 @@ def test_report_html_shows_the_plots_in_a_headless_browser(small_run, tmp_path):
     # the embedded matplotlib figures are there: plenty of C0-blue plot pixels
     blue = (img[..., 2] > img[..., 0] + 0.25) & (img[..., 2] > 0.5)
     assert blue.mean() > 0.002, f"only {blue.mean():.4%} blue pixels: plots not rendered"
+
+
+def test_the_report_takes_the_final_nominal_run_from_its_batch_run(monkeypatch):
+    """The report's worker records the final controller once, on the batch: its nominal
+    waveforms are the batch's member 0 (the nominal case, as the design loop scores
+    it), not a second recorded simulation of the nominal problem."""
+    import io
+
+    import numpy as np
+
+    import gencontrol_jax.tuning as tuning
+    from gencontrol_jax.search import tasks
+
+    case = gc.paper_case(t_end=0.03)
+    nominal_problem = gc.Problem.build(*case)
+    batch_problem = gc.Problem.build(
+        *gc.uncertainty_batch(case.plant, case.scenario, {"inductance": 0.3}), case.objective
+    )
+    assert batch_problem.leads(nominal_problem)
+    calls = []
+    real = tuning.evaluate
+
+    def counted(problem, controller, **kwargs):
+        calls.append((problem.batch_size, kwargs.get("record", False)))
+        return real(problem, controller, **kwargs)
+
+    monkeypatch.setattr(tuning, "evaluate", counted)
+    setup = {
+        "problems": {"nominal": nominal_problem, "batch": batch_problem},
+        "nominal": case.nominal_values(),
+    }
+    task = {
+        "controllers": [
+            ("initial", {"template": "smc"}),
+            ("final", {"template": "smc_boundary_layer"}),
+        ]
+    }
+    out = tasks.task_report(task, setup, lambda *a, **k: None)
+    recorded = [c for c in calls if c[1]]
+    assert recorded == [(1, True), (batch_problem.batch_size, True)]
+
+    def arr(b64):
+        return np.load(io.BytesIO(base64.b64decode(b64)), allow_pickle=False)
+
+    final = arr(out["waveforms"]["final"]["output"])
+    np.testing.assert_array_equal(final, arr(out["envelope"]["output"])[0])
+    alone = real(
+        nominal_problem,
+        tasks._controller({"template": "smc_boundary_layer"}, setup["nominal"]),
+        record=True,
+    )
+    np.testing.assert_allclose(final, np.asarray(alone.trajectory["output"][0]), rtol=1e-5)

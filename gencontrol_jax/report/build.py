@@ -360,19 +360,24 @@ def build_report(run_dir: Path | str) -> dict:
     verification = (finished or {}).get("verification", {})
     out = Path(run_dir) / "report"
     out.mkdir(exist_ok=True)
-    images = {"convergence.png": _convergence(attempts)}
-    # the candidates' code runs in a worker; this process only plots the numbers
+    # the candidates' code runs in a worker; this process only plots the numbers (the
+    # worker starts first: it imports JAX while the convergence plot is drawn here)
     pool = WorkerPool({"problems": problems, "nominal": nominal}, spares=False)
     try:
-        data = pool.run(
-            {
-                "task": "report",
-                "controllers": [
-                    (f"initial: {first.class_name}", _spec(first)),
-                    (f"final: {best.class_name}", _spec(best)),
-                ],
-            }
-        )
+        worker = pool.get()
+        try:
+            images = {"convergence.png": _convergence(attempts)}
+            data = worker.request(
+                {
+                    "task": "report",
+                    "controllers": [
+                        (f"initial: {first.class_name}", _spec(first)),
+                        (f"final: {best.class_name}", _spec(best)),
+                    ],
+                }
+            )
+        finally:
+            worker.close()
     finally:
         pool.close()
     if not data.get("ok"):

@@ -127,18 +127,30 @@ def task_report(task, setup, emit):
     if implemented:  # the ideal loop beside the implemented one
         out["ideal_waveforms"] = {}
     keys = ("time", "output", "current", "input", "reference")
+    batch = problems["batch"]
+    # the last controller's batch run gives the envelope and, when the batch starts with
+    # the nominal case, its nominal waveforms too (member 0, the nominal case as the
+    # design loop scores it): one recorded simulation and one compile fewer
+    nominal_first = batch is not None and batch.leads(problems["nominal"])
     final = None
-    for label, spec in task["controllers"]:
+    controllers = task["controllers"]
+    for i, (label, spec) in enumerate(controllers):
         ctrl = _controller(spec, nominal)
-        traj = evaluate(problems["nominal"], ctrl, record=True).trajectory
+        if i == len(controllers) - 1 and batch is not None:
+            ev_batch = evaluate(batch, ctrl, record=True)
+            traj = ev_batch.trajectory
+            out["envelope"] = {"time": _npy(traj["time"][0]), "output": _npy(traj["output"])}
+            if nominal_first:
+                traj = ev_batch.member(0).trajectory
+            else:
+                traj = evaluate(problems["nominal"], ctrl, record=True).trajectory
+        else:
+            traj = evaluate(problems["nominal"], ctrl, record=True).trajectory
         out["waveforms"][label] = {k: _npy(traj[k][0]) for k in keys}
         if implemented:
             traj = evaluate(problems["nominal"].ideal, ctrl, record=True).trajectory
             out["ideal_waveforms"][label] = {k: _npy(traj[k][0]) for k in keys}
         final = ctrl
-    if problems["batch"] is not None and final is not None:
-        traj = evaluate(problems["batch"], final, record=True).trajectory
-        out["envelope"] = {"time": _npy(traj["time"][0]), "output": _npy(traj["output"])}
     if implemented and final is not None:
         out["loops"] = _loops(problems, final)
     if final is not None:
