@@ -203,6 +203,7 @@ def test_the_report_takes_the_final_nominal_run_from_its_batch_run(monkeypatch):
         return real(problem, controller, **kwargs)
 
     monkeypatch.setattr(tuning, "evaluate", counted)
+    monkeypatch.setattr(tuning.problem, "evaluate", counted)  # evaluate_nominal_and_batch's
     setup = {
         "problems": {"nominal": nominal_problem, "batch": batch_problem},
         "nominal": case.nominal_values(),

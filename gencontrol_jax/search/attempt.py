@@ -19,7 +19,7 @@ import numpy as np
 from ..controllers import AbstractController, check_gains
 from ..scenario import truncated
 from ..simulation import initial_state, rollout
-from ..tuning import evaluate, tune
+from ..tuning import evaluate_nominal_and_batch, tune
 from ..tuning.space import ParameterSpace
 from ..verdict import Check, CheckKind, Failure, verify
 from .diagnosis import diagnose
@@ -243,18 +243,9 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
                 "generation", id=job.aid, generation=g, best=j, of=job.generations
             ),
         )
-        nominal_first = batch_problem is not None and batch_problem.leads(nominal_problem)
-
-        def evaluations(controller):
-            """Nominal and batch evaluations; the nominal one is the batch's member 0 when
-            the batch starts with the nominal case (one simulation, one compile)."""
-            if batch_problem is None:
-                return evaluate(nominal_problem, controller), None
-            ev_b = evaluate(batch_problem, controller)
-            ev_n = ev_b.member(0) if nominal_first else evaluate(nominal_problem, controller)
-            return ev_n, ev_b
-
-        ev_nom, ev_batch = evaluations(res.controller)
+        ev_nom, ev_batch = evaluate_nominal_and_batch(
+            nominal_problem, batch_problem, res.controller
+        )
         extra_evals = 0
         if job.retune_near_miss and _near_miss(ev_batch or ev_nom):
             # the structure nearly meets the spec: a second, longer swarm seeded with the
@@ -280,7 +271,9 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
             if res2.cost < res.cost:
                 extra_evals = res.evaluations
                 res = res2
-                ev_nom, ev_batch = evaluations(res.controller)
+                ev_nom, ev_batch = evaluate_nominal_and_batch(
+                    nominal_problem, batch_problem, res.controller
+                )
         space = ParameterSpace.of(template)
         diag = diagnose(
             ev_nom,

@@ -92,7 +92,7 @@ def task_baseline(task, setup, emit):
     import jax
 
     from ..controllers import get_template
-    from ..tuning import evaluate, tune
+    from ..tuning import evaluate_nominal_and_batch, tune
 
     problems, nominal = setup["problems"], setup["nominal"]
     tune_problem = problems["batch"] or problems["nominal"]
@@ -104,8 +104,10 @@ def task_baseline(task, setup, emit):
         population=task["population"],
         generations=task["generations"],
     )
-    ev_nom = evaluate(problems["nominal"], res.controller)
-    ev_b = evaluate(problems["batch"], res.controller) if problems["batch"] else None
+    # as the design loop scores its candidates (the nominal case as the batch's member 0)
+    ev_nom, ev_b = evaluate_nominal_and_batch(
+        problems["nominal"], problems["batch"], res.controller
+    )
     return {
         "ok": True,
         "template": task["template"],
@@ -119,7 +121,7 @@ def task_baseline(task, setup, emit):
 
 def task_report(task, setup, emit):
     """Recorded runs and the linear analysis of the report's controllers."""
-    from ..tuning import evaluate
+    from ..tuning import evaluate, evaluate_nominal_and_batch
 
     problems, nominal = setup["problems"], setup["nominal"]
     out = {"ok": True, "waveforms": {}, "envelope": None, "linear": None}
@@ -127,25 +129,20 @@ def task_report(task, setup, emit):
     if implemented:  # the ideal loop beside the implemented one
         out["ideal_waveforms"] = {}
     keys = ("time", "output", "current", "input", "reference")
-    batch = problems["batch"]
-    # the last controller's batch run gives the envelope and, when the batch starts with
-    # the nominal case, its nominal waveforms too (member 0, the nominal case as the
-    # design loop scores it): one recorded simulation and one compile fewer
-    nominal_first = batch is not None and batch.leads(problems["nominal"])
     final = None
     controllers = task["controllers"]
     for i, (label, spec) in enumerate(controllers):
         ctrl = _controller(spec, nominal)
-        if i == len(controllers) - 1 and batch is not None:
-            ev_batch = evaluate(batch, ctrl, record=True)
-            traj = ev_batch.trajectory
-            out["envelope"] = {"time": _npy(traj["time"][0]), "output": _npy(traj["output"])}
-            if nominal_first:
-                traj = ev_batch.member(0).trajectory
-            else:
-                traj = evaluate(problems["nominal"], ctrl, record=True).trajectory
-        else:
+        if i < len(controllers) - 1:
             traj = evaluate(problems["nominal"], ctrl, record=True).trajectory
+        else:  # the final one: its batch run gives the envelope (and its nominal run)
+            ev_nom, ev_batch = evaluate_nominal_and_batch(
+                problems["nominal"], problems["batch"], ctrl, record=True
+            )
+            traj = ev_nom.trajectory
+            if ev_batch is not None:
+                t_b = ev_batch.trajectory
+                out["envelope"] = {"time": _npy(t_b["time"][0]), "output": _npy(t_b["output"])}
         out["waveforms"][label] = {k: _npy(traj[k][0]) for k in keys}
         if implemented:
             traj = evaluate(problems["nominal"].ideal, ctrl, record=True).trajectory

@@ -3,6 +3,7 @@
 from .problem import Evaluation as Evaluation
 from .problem import Problem as Problem
 from .problem import evaluate as evaluate
+from .problem import evaluate_nominal_and_batch as evaluate_nominal_and_batch
 from .pso import PolishResult as PolishResult
 from .pso import PSOSettings as PSOSettings
 from .pso import TuneResult as TuneResult

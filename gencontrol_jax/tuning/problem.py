@@ -378,4 +378,18 @@ def evaluate(problem: Problem, controller: AbstractController, *, record: bool =
     )
 
 
-__all__ = ["Evaluation", "Problem", "evaluate"]
+def evaluate_nominal_and_batch(
+    nominal: Problem, batch: Problem | None, controller: AbstractController, *, record=False
+) -> tuple[Evaluation, Evaluation | None]:
+    """``(nominal evaluation, batch evaluation or None)``. When the batch starts with the
+    nominal case (:meth:`Problem.leads`), the nominal evaluation is the batch's member 0:
+    one simulation and one compile, and the nominal figures are those the batch has."""
+    if batch is None:
+        return evaluate(nominal, controller, record=record), None
+    ev_batch = evaluate(batch, controller, record=record)
+    if batch.leads(nominal):
+        return ev_batch.member(0), ev_batch
+    return evaluate(nominal, controller, record=record), ev_batch
+
+
+__all__ = ["Evaluation", "Problem", "evaluate", "evaluate_nominal_and_batch"]
