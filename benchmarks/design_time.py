@@ -65,9 +65,9 @@ def breakdown(events: list[dict]) -> dict:
             # a near miss's second swarm is tuning too; "tuned" carries the kept swarm's
             # time, so with a retune both swarms come from "retuned" (older logs lack the
             # first one's time there: the kept one's counted twice, as they were)
-            re = a.get("retuned", {})
-            first = re.get("first_tune_s", a["tuned"]["tune_s"])
-            tune = first + re.get("tune_s", 0.0)
+            retune = a.get("retuned", {})
+            first = retune.get("first_tune_s", a["tuned"]["tune_s"])
+            tune = first + retune.get("tune_s", 0.0)
             verify = a.get("verification", {}).get("seconds", 0.0)
             out["tune"] += tune
             out["verification"] += verify

@@ -120,13 +120,8 @@ def rollout(
         # splitting below is folded away by XLA, leaving particle-contiguous arrays.
         x_good, raw, u_step, cstate, past, acc, sstate = carry
         k, _, tau, _, _, _ = step
-        # the last period's step, finished and checked now (see _pack): a non-finite
-        # state, or a run that has diverged, keeps the state it had
-        stepped = _finish_period(plant, jnp.stack(_unpack(raw)), u_step)
-        stepped = [jnp.where(k == 0, a, stepped[i]) for i, a in enumerate(x_good)]
-        stepped_finite = _all_finite(stepped) | (k == 0)
-        acc = eqx.tree_at(lambda a: a.run, acc, acc.run.after_step(stepped_finite, True))
-        x_parts = [jnp.where(acc.run.diverged, a, b) for a, b in zip(x_good, stepped)]
+        # the last period's step, finished and checked now (period 0 has none behind it)
+        x_parts, stepped_finite, acc = _settle(plant, x_good, raw, u_step, acc, k == 0)
         x = jnp.stack(x_parts)
         r, w = scenario.signals(k)
         meas = plant.measure(x, w)
@@ -199,10 +194,8 @@ def rollout(
     )
     carry, traj = jax.lax.scan(body, carry, xs)
     x_good, raw, u_step, cstate, past, acc, _ = carry
-    stepped = _finish_period(plant, jnp.stack(_unpack(raw)), u_step)
-    stepped_finite = _all_finite([stepped[i] for i in range(n_x)])
-    acc = eqx.tree_at(lambda a: a.run, acc, acc.run.after_step(stepped_finite, True))
-    x_end = jnp.stack([jnp.where(acc.run.diverged, a, stepped[i]) for i, a in enumerate(x_good)])
+    x_end, stepped_finite, acc = _settle(plant, x_good, raw, u_step, acc, False)
+    x_end = jnp.stack(x_end)
     metrics = acc.finalize(table, config, dt)
     if record:
         # period k's step is checked at the start of period k + 1 (the last one here)
@@ -242,8 +235,18 @@ def _unpack(packed) -> list:
     return parts
 
 
-def _all_finite(parts):
-    return functools.reduce(jnp.logical_and, [jnp.isfinite(c) for c in parts])
+def _settle(plant, x_good, raw, u_step, acc: MetricState, start):
+    """A period's step as the next period sees it: ``raw`` (packed, see :func:`_pack`)
+    projected and latched with the input ``u_step`` it was held at; a non-finite result,
+    or a run that has diverged, keeps ``x_good``, the state the step started from.
+    ``start`` (period 0: no step behind it) keeps ``x_good`` unchecked. Returns the
+    state's components, whether the step's result was finite, and the accumulators with
+    that folded in."""
+    stepped = _finish_period(plant, jnp.stack(_unpack(raw)), u_step)
+    stepped = [jnp.where(start, a, stepped[i]) for i, a in enumerate(x_good)]
+    finite = functools.reduce(jnp.logical_and, [jnp.isfinite(c) for c in stepped]) | start
+    acc = eqx.tree_at(lambda a: a.run, acc, acc.run.after_step(finite, True))
+    return [jnp.where(acc.run.diverged, a, b) for a, b in zip(x_good, stepped)], finite, acc
 
 
 def batched_like(carry, inputs):

@@ -125,28 +125,42 @@ def test_a_swarm_batches_the_simulation_loop_body_once_per_vmap_level(nominal):
     assert 0 < len(calls) <= 4, len(calls)
 
 
+SCRIPTED_DT = 1e-3
+
+
+def _scripted_run(nan_after: float):
+    """0.1 s of the scripted plant (its time state advances one period per step, its
+    second state turns NaN once a Runge-Kutta stage reaches ``nan_after``), recorded."""
+    import jax.numpy as jnp
+    from _toy_plants import ConstantInput, ScriptedPlant
+
+    from gencontrol_jax.controllers import gain
+
+    t = np.linspace(0.0, 1.0, 11)
+    plant = ScriptedPlant(
+        times=jnp.asarray(t), values=jnp.asarray(100.0 + 0 * t), nan_after=nan_after
+    )
+    sc = gc.Scenario.build(
+        t_end=0.1,
+        control_period=SCRIPTED_DT,
+        reference=100.0,
+        exogenous={"load": 0.0},
+        initial_state=[0.0, 0.0],
+    )
+    return plant, gc.simulate(plant, ConstantInput(u=gain(0.0)), sc, record=True)
+
+
 def test_a_step_that_turns_the_state_non_finite_freezes_the_state_it_started_from():
     """Period k's step is finished and checked at the start of period k + 1 (the packed
     carry): the recorded flag of period k is that step's, the state freezes at the one
     the failing step started from, and the final state is that frozen state."""
     import jax.numpy as jnp
-    from _toy_plants import ConstantInput, ScriptedPlant
 
-    from gencontrol_jax.controllers import gain
     from gencontrol_jax.integrators import RK4
     from gencontrol_jax.simulation import advance
 
-    dt = 1e-3
-    t = np.linspace(0.0, 1.0, 11)
-    plant = ScriptedPlant(times=jnp.asarray(t), values=jnp.asarray(100.0 + 0 * t), nan_after=0.05)
-    sc = gc.Scenario.build(
-        t_end=0.1,
-        control_period=dt,
-        reference=100.0,
-        exogenous={"load": 0.0},
-        initial_state=[0.0, 0.0],
-    )
-    res = gc.simulate(plant, ConstantInput(u=gain(0.0)), sc, record=True)
+    plant, res = _scripted_run(nan_after=0.05)
+    dt = SCRIPTED_DT
     ok = np.asarray(res.trajectory["next_state_finite"])
     state = np.asarray(res.trajectory["state"])
     bad = int(np.argmin(ok))
@@ -187,25 +201,8 @@ def test_packing_the_state_in_complex_pairs_changes_no_bit(n, dtype):
 
 def test_only_the_last_step_failing_is_caught_after_the_loop():
     """The last period's step is checked after the scan (no later period checks it)."""
-    import jax.numpy as jnp
-    from _toy_plants import ConstantInput, ScriptedPlant
-
-    from gencontrol_jax.controllers import gain
-
-    dt = 1e-3
-    t = np.linspace(0.0, 1.0, 11)
     # stages of the last step (from t = 0.099) reach 0.0995: only that step turns NaN
-    plant = ScriptedPlant(
-        times=jnp.asarray(t), values=jnp.asarray(100.0 + 0 * t), nan_after=0.09925
-    )
-    sc = gc.Scenario.build(
-        t_end=0.1,
-        control_period=dt,
-        reference=100.0,
-        exogenous={"load": 0.0},
-        initial_state=[0.0, 0.0],
-    )
-    res = gc.simulate(plant, ConstantInput(u=gain(0.0)), sc, record=True)
+    _, res = _scripted_run(nan_after=0.09925)
     ok = np.asarray(res.trajectory["next_state_finite"])
     assert ok[:-1].all() and not ok[-1]
     assert bool(res.metrics.diverged)
