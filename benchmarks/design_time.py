@@ -81,6 +81,17 @@ def breakdown(events: list[dict]) -> dict:
     return out
 
 
+def programs(events: list[dict]) -> dict:
+    """How the attempts got their programs (the ``tuned`` events' counts): loaded from
+    the program cache, compiled (traced), or uncached (eqx.filter_jit)."""
+    out = {"loaded": 0, "compiled": 0, "uncached": 0}
+    for e in events:
+        if e["type"] == "tuned":
+            for k, v in e.get("programs", {}).items():
+                out[k] = out.get(k, 0) + v
+    return out
+
+
 def run_once(cfg, out: Path, report: bool) -> dict:
     if out.exists():
         shutil.rmtree(out)
@@ -107,6 +118,7 @@ def run_once(cfg, out: Path, report: bool) -> dict:
     events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
     row = breakdown(events)
     row.update(wall_design=t_design, report=t_report, wall=t_design + t_report)
+    row["programs"] = programs(events)
     row["lineage"] = [(a.class_name, round(a.cost, 6)) for a in res.lineage]
     row["verdict"] = res.best.diagnosis.verdict.text() if res.best else None
     return row
@@ -119,6 +131,8 @@ def compare(a: dict, b: dict, labels: tuple[str, str]) -> dict:
         if isinstance(v, float):
             ratio = b[k] / v if v > 0 else float("nan")
             print(f"{k:14s} {v:10.1f} {b[k]:10.1f} {ratio:7.2f}")
+    if "programs" in a and "programs" in b:
+        print(f"{'programs':14s} {a['programs']}  {labels[1]}: {b['programs']}")
     same = [list(x) for x in a["lineage"]] == [list(x) for x in b["lineage"]]  # JSON or tuples
     print(f"lineage        {a['lineage']} ({labels[1]}: {'identical' if same else 'DIFFERS'})")
     print(f"verdict        {a['verdict']}")

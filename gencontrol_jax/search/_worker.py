@@ -110,6 +110,13 @@ def main() -> None:
         jax.config.update("jax_compilation_cache_dir", cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+        from .. import _program_cache
+
+        _program_cache.enable(os.path.join(cache, "programs"))
+    # evosax builds its algorithms when imported (~1 s): done while the worker waits for
+    # its task (a spare warming up), not in its first swarm
+    import evosax.algorithms  # noqa: F401
+
     from . import tasks
 
     while True:

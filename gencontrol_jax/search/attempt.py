@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _program_cache as program_cache
 from ..controllers import AbstractController, check_gains
 from ..scenario import truncated
 from ..simulation import initial_state, rollout
@@ -62,7 +63,7 @@ def controller_bytes(controller) -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
-@eqx.filter_jit
+@program_cache.jit
 def _first_step(ctrl, plant, scenario):
     """The controller's state and first command at the scenario's start (one program:
     run eagerly, each operation of the law would be compiled on its own)."""
@@ -187,6 +188,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
     static = check_source(job.source)
     if not static.ok:
         return {"ok": False, "stage": static.stage, "reason": static.reason, "class_name": ""}
+    programs_before = dict(program_cache.stats)
     nominal_problem, batch_problem = problems["nominal"], problems["batch"]
     tune_problem = batch_problem or nominal_problem
     plant, scenario = nominal_problem.member(0)
@@ -326,6 +328,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
         gains=res.gains,
         best_history=res.best_history.tolist(),
         tune_s=res.wall_time,
+        programs=program_cache.counts_since(programs_before),
     )
     return {
         "ok": True,

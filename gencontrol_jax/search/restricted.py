@@ -283,6 +283,9 @@ def load_controller_class(source: str):
         raise SandboxError(static.reason)
     classes: list = []
     namespace = candidate_globals(classes)
+    from .. import _program_cache
+
+    _program_cache.register_candidate(namespace, source)
     exec(_compile(source), namespace)
     found = [
         v

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _program_cache as program_cache
 from ..controllers import AbstractController
 from ..implementation import Implementation
 from ..integrators import RK4, AbstractIntegrator
@@ -337,7 +338,7 @@ def _take(a, i: int):
     return jax.device_put(np.asarray(a)[i])
 
 
-@eqx.filter_jit
+@program_cache.jit
 def _evaluate(problem: Problem, controller, record: bool):
     j, m, fig, traj = problem.costs(controller, record)
     terms = jax.vmap(problem.objective.terms)(m, fig)

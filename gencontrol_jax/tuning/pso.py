@@ -21,6 +21,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from .. import _program_cache as program_cache
 from ..controllers import AbstractController
 from .problem import Problem
 from .space import ParameterSpace
@@ -124,7 +125,7 @@ def _params(strategy, settings: PSOSettings):
     )
 
 
-@eqx.filter_jit
+@program_cache.jit
 def _placeholder(key, z_first, strategy, params, shape: tuple[int, int]):
     """The initial population, a state of the right structure (no fitness yet) and each
     chunk's scanned inputs (step keys, first-step flags): one program for everything
@@ -148,7 +149,7 @@ def _placeholder(key, z_first, strategy, params, shape: tuple[int, int]):
     return pop, k_init, state, chunks
 
 
-@eqx.filter_jit
+@program_cache.jit
 def _run_chunk(state, steps, pop0, k_init, strategy, params, fitness_fn, args, replicated):
     """``len(steps)`` PSO steps in one ``lax.scan``. Step 0 of the run scores the
     initial population and initialises the swarm with it, every later one is a
@@ -361,7 +362,7 @@ def tune(
     )
 
 
-@eqx.filter_jit
+@program_cache.jit
 def _encode(space: ParameterSpace, controllers: tuple) -> jax.Array:
     """The unit-cube points of ``controllers``, stacked (one program)."""
     return jnp.stack([space.encode(c) for c in controllers])

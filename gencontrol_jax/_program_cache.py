@@ -1,0 +1,518 @@
+"""Compiled programs kept across processes, found without tracing them again.
+
+JAX's persistent compilation cache (which the workers enable) saves XLA's compile, but
+its key is the lowered program: every new process still traces and lowers each program
+before it can look it up, and for a design attempt that is most of the wait (a warm
+attempt traced and lowered for ~7 s to run ~1.5 s of simulation). This cache keys a
+compiled program on what determines it *before* tracing:
+
+- the function and every static (non-array) argument, fingerprinted by value: classes
+  and functions of the library and its pinned dependencies by name (their code is in the
+  library fingerprint below), a candidate's class by its source, closures, partials,
+  dataclasses and plain objects by their contents;
+- every array argument's shape, dtype, weak type and sharding (values are inputs);
+- the library fingerprint: the bytes of every ``gencontrol_jax`` source file, the
+  versions of jax, jaxlib, equinox, diffrax, evosax, optax, lineax, optimistix and numpy,
+  Python's version, JAX's configuration, the ``GENCONTROL_*``, ``JAX_*`` and
+  ``XLA_FLAGS`` environment, the devices and the CPU's model and feature flags.
+
+Anything it cannot fingerprint (a class or function defined outside the library and its
+dependencies, as a user's own plant in a notebook; an object without a stable value) is
+not cached: the call goes to ``eqx.filter_jit`` as before. A hit loads the executable
+(:mod:`jax.experimental.serialize_executable`) and calls it with the arrays; a miss
+traces, compiles (through the persistent cache), runs and stores it.
+
+It is off unless :func:`enable` names a folder; the candidate workers enable it beside
+their compilation cache (``GENCONTROL_COMPILATION_CACHE``, ``off`` disables both). Only
+trusted library code writes and reads it (the workers' own code, not a candidate's).
+"""
+
+import dataclasses
+import enum
+import functools
+import hashlib
+import importlib.metadata
+import os
+import pickle
+import platform
+import sys
+import types
+import weakref
+from collections.abc import Callable
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import numpy as np
+
+_DIR: Path | None = None
+# roots of the modules whose classes and functions are keyed by name: their code is in
+# the library fingerprint (gencontrol_jax's bytes, the others' versions, the stdlib's
+# Python version)
+_PACKAGES = (
+    "gencontrol_jax",
+    "jax",
+    "jaxlib",
+    "equinox",
+    "diffrax",
+    "evosax",
+    "optax",
+    "lineax",
+    "optimistix",
+    "numpy",
+)
+_STDLIB = ("builtins", "functools", "operator", "math", "typing", "abc", "dataclasses", "enum")
+_CANDIDATE_MODULE = "gencontrol_candidate"
+# candidate code: its namespace (by id, kept alive here) -> its source
+_CANDIDATES: dict[int, tuple[dict, str]] = {}
+#: programs this process got: "loaded" (a stored program, no trace), "compiled" (traced,
+#: compiled and stored), "uncached" (an argument without a fingerprint: eqx.filter_jit),
+#: "unstored" (compiled, but not storable), "broken" (a stored program that failed to
+#: run, compiled again); "why" is the last uncached call's reason
+stats: dict = {"loaded": 0, "compiled": 0, "uncached": 0, "unstored": 0, "broken": 0, "why": ""}
+
+
+def counts_since(before: dict) -> dict:
+    """How many programs were loaded, compiled or left uncached since ``before`` (a copy
+    of :data:`stats`)."""
+    return {k: stats[k] - before.get(k, 0) for k in ("loaded", "compiled", "uncached")}
+
+
+class Unkeyable(Exception):
+    """An argument has no fingerprint that determines the program; not cached."""
+
+
+def enable(directory: str | os.PathLike | None) -> None:
+    """Keep compiled programs in ``directory`` (``None``: off)."""
+    global _DIR
+    _DIR = Path(directory) if directory is not None else None
+    if _DIR is not None:
+        _DIR.mkdir(parents=True, exist_ok=True)
+
+
+def enabled() -> bool:
+    return _DIR is not None
+
+
+def register_candidate(namespace: dict, source: str) -> None:
+    """Candidate code executed in ``namespace`` from ``source``: its classes and
+    functions are keyed by that source."""
+    _CANDIDATES[id(namespace)] = (namespace, source)
+
+
+# --- fingerprints -------------------------------------------------------------------
+
+
+@functools.cache
+def library_fingerprint() -> str:
+    h = hashlib.sha256()
+    root = Path(__file__).parent
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    for name in ("jax", "jaxlib", *_PACKAGES[2:], "ml_dtypes"):
+        try:
+            h.update(f"{name}={importlib.metadata.version(name)};".encode())
+        except importlib.metadata.PackageNotFoundError:
+            h.update(f"{name}=none;".encode())
+    h.update(sys.version.encode())
+    h.update(platform.machine().encode())
+    h.update(_cpu().encode())
+    return h.hexdigest()
+
+
+def _cpu() -> str:
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor()
+    keep = [ln for ln in lines if ln.startswith(("model name", "flags", "Features"))]
+    return "\n".join(sorted(set(keep)))
+
+
+def _environment() -> bytes:
+    env = sorted(
+        (k, v)
+        for k, v in os.environ.items()
+        if (k.startswith(("GENCONTROL_", "JAX_")) or k == "XLA_FLAGS")
+        and k != "GENCONTROL_COMPILATION_CACHE"
+    )
+    config = sorted(
+        (k, repr(v))
+        for k, v in jax.config.values.items()
+        if "cache" not in k and isinstance(v, (bool, int, float, str, type(None)))
+    )
+    devices = [(d.id, d.platform, d.device_kind) for d in jax.devices()]
+    return repr((env, config, devices)).encode()
+
+
+def _importable(obj) -> bool:
+    """Is ``obj`` reachable as ``module.qualname`` (so its name determines it)?"""
+    module = sys.modules.get(getattr(obj, "__module__", None) or "")
+    qualname = getattr(obj, "__qualname__", "")
+    if module is None or "<" in qualname:
+        return False
+    target = module
+    for part in qualname.split("."):
+        target = getattr(target, part, None)
+    return target is obj
+
+
+def _trusted(module: str | None) -> bool:
+    root = (module or "").split(".")[0]
+    return root in _PACKAGES or root in _STDLIB
+
+
+def _candidate_source(globals_: dict) -> str:
+    entry = _CANDIDATES.get(id(globals_))
+    if entry is None or entry[0] is not globals_:
+        raise Unkeyable("candidate code without a registered source")
+    return entry[1]
+
+
+class _Fingerprint:
+    def __init__(self):
+        self.h = hashlib.sha256()
+        self.active: set[int] = set()
+
+    def put(self, *parts) -> None:
+        for p in parts:
+            self.h.update(repr(p).encode())
+            self.h.update(b"\x00")
+
+    def type_(self, cls: type) -> None:
+        module = getattr(cls, "__module__", None)
+        if module == _CANDIDATE_MODULE:
+            functions = [v for v in vars(cls).values() if isinstance(v, types.FunctionType)]
+            methods = [f.__func__ for f in vars(cls).values() if isinstance(f, (classmethod,))]
+            code = functions + methods
+            if not code:
+                raise Unkeyable(f"candidate class {cls.__qualname__} without methods")
+            self.put("candidate-class", cls.__qualname__, _candidate_source(code[0].__globals__))
+            return
+        if (_trusted(module) and _importable(cls)) or module == "builtins":
+            self.put("type", module, cls.__qualname__)
+            return
+        raise Unkeyable(f"class {module}.{getattr(cls, '__qualname__', cls)}")
+
+    def function(self, fn) -> None:
+        module = getattr(fn, "__module__", None)
+        if module == _CANDIDATE_MODULE:
+            self.put("candidate-fn", fn.__qualname__, _candidate_source(fn.__globals__))
+        elif _trusted(module) and _importable(fn):
+            self.put("fn", module, fn.__qualname__)
+            return
+        elif _trusted(module):
+            self.put("local-fn", module, fn.__qualname__, fn.__code__.co_firstlineno)
+        else:
+            raise Unkeyable(f"function {module}.{getattr(fn, '__qualname__', fn)}")
+        self.value(fn.__defaults__)
+        self.value(fn.__kwdefaults__)
+        for cell in fn.__closure__ or ():
+            try:
+                contents = cell.cell_contents
+            except ValueError:  # an empty cell
+                contents = None
+            self.value(contents)
+
+    def treedef(self, td) -> None:
+        data = td.node_data()
+        if data is None:
+            self.put("leaf")
+            return
+        cls, aux = data
+        self.type_(cls)
+        self.value(aux)
+        children = td.children()
+        self.put(len(children))
+        for child in children:
+            self.treedef(child)
+
+    def value(self, obj) -> None:
+        if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)):
+            self.put(type(obj).__name__, obj)
+            return
+        key = id(obj)
+        if key in self.active:
+            raise Unkeyable("a reference cycle")
+        self.active.add(key)
+        try:
+            self._value(obj)
+        finally:
+            self.active.discard(key)
+
+    def _value(self, obj) -> None:
+        if isinstance(obj, (tuple, list)):
+            self.put(type(obj).__name__, len(obj))
+            for x in obj:
+                self.value(x)
+        elif isinstance(obj, dict):
+            self.put("dict", len(obj))
+            for k in sorted(obj, key=repr):
+                self.value(k)
+                self.value(obj[k])
+        elif isinstance(obj, (set, frozenset)):
+            self.put(type(obj).__name__, sorted(repr(x) for x in obj))
+        elif isinstance(obj, type):
+            self.type_(obj)
+        elif isinstance(obj, enum.Enum):
+            self.type_(type(obj))
+            self.put(obj.name)
+        elif isinstance(obj, jax.core.Tracer):
+            raise Unkeyable("a tracer")
+        elif isinstance(obj, jax.Array):
+            if jax.dtypes.issubdtype(obj.dtype, jax.dtypes.prng_key):
+                self.put("key", str(obj.dtype))
+                obj = jax.random.key_data(obj)
+            self.put("jax-array", obj.shape, str(obj.dtype), obj.weak_type)
+            self.h.update(np.asarray(obj).tobytes())
+        elif isinstance(obj, np.ndarray):
+            if obj.dtype == object:
+                raise Unkeyable("an object array")
+            self.put("ndarray", obj.shape, str(obj.dtype))
+            self.h.update(np.ascontiguousarray(obj).tobytes())
+        elif isinstance(obj, (np.generic, np.dtype)):
+            self.put(type(obj).__name__, str(obj), repr(obj))
+        elif isinstance(obj, jax.sharding.Mesh):
+            self.put("mesh", obj.axis_names, obj.devices.shape, [d.id for d in obj.devices.flat])
+        elif isinstance(obj, jax.sharding.NamedSharding):
+            self.put("named-sharding", repr(obj.spec), obj.memory_kind)
+            self.value(obj.mesh)
+        elif isinstance(obj, jax.sharding.PartitionSpec):
+            self.put("spec", repr(obj))
+        elif isinstance(obj, jax.sharding.SingleDeviceSharding):
+            self.put("single-device", [d.id for d in obj.device_set], obj.memory_kind)
+        elif isinstance(obj, types.FunctionType):
+            self.function(obj)
+        elif isinstance(obj, types.BuiltinFunctionType):
+            if not (_trusted(obj.__module__) and _importable(obj)):
+                raise Unkeyable(f"builtin {obj!r}")
+            self.put("builtin", obj.__module__, obj.__qualname__)
+        elif isinstance(obj, types.MethodType):
+            self.put("method")
+            self.value(obj.__func__)
+            self.value(obj.__self__)
+        elif isinstance(obj, functools.partial):
+            self.put("partial")
+            self.value(obj.func)
+            self.value(obj.args)
+            self.value(obj.keywords)
+        elif hasattr(obj, "__wrapped__") and callable(obj):  # jax.jit's PjitFunction
+            self.type_(type(obj))
+            self.value(obj.__wrapped__)
+        else:
+            self._object(obj)
+
+    def _object(self, obj) -> None:
+        cls = type(obj)
+        self.type_(cls)
+        leaves, td = jax.tree.flatten(obj, is_leaf=lambda x: x is not obj)
+        if td.node_data() is not None and td.node_data()[0] is cls:
+            # a pytree node (an equinox module held statically): its structure and leaves
+            self.treedef(td)
+            for leaf in leaves:
+                self.value(leaf)
+        elif dataclasses.is_dataclass(obj):
+            for f in dataclasses.fields(obj):
+                self.put(f.name)
+                self.value(getattr(obj, f.name, None))
+        elif hasattr(obj, "__dict__") or hasattr(cls, "__slots__"):
+            state = dict(getattr(obj, "__dict__", {}))
+            for slot in getattr(cls, "__slots__", ()):
+                if hasattr(obj, slot):
+                    state[slot] = getattr(obj, slot)
+            self.value(state)
+        else:
+            text = repr(obj)
+            if " at 0x" in text:
+                raise Unkeyable(f"{cls.__qualname__} has no stable value")
+            self.put("repr", text)
+
+
+def _key(fn: Callable, static, dyn_leaves, dyn_tree) -> str:
+    fp = _Fingerprint()
+    fp.put("gencontrol-program-v1", library_fingerprint())
+    fp.h.update(_environment())
+    fp.function(fn)
+    static_leaves, static_tree = jax.tree.flatten(static)
+    fp.treedef(static_tree)
+    for leaf in static_leaves:
+        fp.value(leaf)
+    fp.treedef(dyn_tree)
+    for a in dyn_leaves:
+        sharding = getattr(a, "sharding", None)
+        fp.put(np.shape(a), str(a.dtype), bool(getattr(a, "weak_type", False)))
+        if isinstance(a, jax.Array) and jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key):
+            fp.put("key-impl", str(jax.random.key_impl(a)))
+        fp.value(sharding if isinstance(a, jax.Array) else None)
+        fp.put(getattr(a, "_committed", None) if isinstance(a, jax.Array) else "np")
+    return fp.h.hexdigest()
+
+
+# --- the cached jit -----------------------------------------------------------------
+
+
+class _Slot:
+    """Where an output array goes in a stored program's output structure."""
+
+
+def _is_slot(x) -> bool:
+    return isinstance(x, _Slot)
+
+
+@dataclasses.dataclass
+class _Entry:
+    call: Callable  # flat arrays -> flat outputs
+    out_tree: object
+    out_static: object
+
+
+_INSTANCES: "weakref.WeakSet[_CachedJit]" = weakref.WeakSet()
+
+
+def forget() -> None:
+    """Drop the programs this process holds: the next call of each loads it from the
+    folder, as a new process would."""
+    for f in _INSTANCES:
+        f._loaded.clear()
+
+
+class _CachedJit:
+    def __init__(self, fn: Callable):
+        functools.update_wrapper(self, fn)
+        self._fn = fn
+        self._jit = eqx.filter_jit(fn)
+        self._loaded: dict[str, _Entry] = {}
+        _INSTANCES.add(self)
+
+    def __call__(self, *args, **kwargs):
+        if _DIR is None or kwargs:
+            return self._jit(*args, **kwargs)
+        dyn, static = eqx.partition(args, eqx.is_array)
+        leaves, dyn_tree = jax.tree.flatten(dyn)
+        try:
+            key = _key(self._fn, static, leaves, dyn_tree)
+        except (Unkeyable, Exception, RecursionError) as e:
+            # (any failure to key a call is a reason not to cache it, never a failed call:
+            # eqx.filter_jit then runs it, and raises if the arguments are at fault)
+            stats["uncached"] += 1
+            stats["why"] = f"{self._fn.__name__}: {e if isinstance(e, Unkeyable) else repr(e)}"
+            return self._jit(*args)
+        entry = self._loaded.get(key)
+        if entry is None:
+            entry = self._load(key, leaves)
+            if entry is not None:
+                try:  # a stored program that cannot run is compiled again
+                    out = jax.block_until_ready(entry.call(*leaves))
+                except jax.errors.JaxRuntimeError:
+                    stats["broken"] += 1
+                    (_DIR / f"{key}.program").unlink(missing_ok=True)
+                    entry = None
+                else:
+                    stats["loaded"] += 1
+                    self._loaded[key] = entry
+                    return self._unflatten(entry, out)
+            stats["compiled"] += 1
+            entry = self._loaded[key] = self._build(key, static, leaves, dyn_tree)
+        return self._unflatten(entry, entry.call(*leaves))
+
+    @staticmethod
+    def _unflatten(entry: "_Entry", leaves):
+        return eqx.combine(jax.tree.unflatten(entry.out_tree, leaves), entry.out_static)
+
+    def _load(self, key: str, leaves) -> _Entry | None:
+        path = _DIR / f"{key}.program"
+        try:
+            blob = pickle.loads(path.read_bytes())
+            from jax.experimental.serialize_executable import deserialize_and_load
+
+            by_id = {d.id: d for d in jax.devices()}
+            devices = [by_id[i] for i in blob["devices"]]
+            in_tree = jax.tree.structure((tuple(range(len(leaves))), {}))
+            compiled = deserialize_and_load(
+                blob["executable"],
+                in_tree,
+                jax.tree.structure(list(range(blob["n_out"]))),
+                execution_devices=devices,
+            )
+        except (OSError, EOFError, KeyError, ValueError, TypeError, pickle.UnpicklingError):
+            return None
+        except Exception:  # an executable this jaxlib cannot load: compile it again
+            return None
+        out_tree = jax.tree.structure(blob["out_skeleton"], is_leaf=_is_slot)
+        if out_tree.num_leaves != blob["n_out"]:
+            return None
+        return _Entry(compiled, out_tree, blob["out_static"])
+
+    def _build(self, key: str, static, leaves, dyn_tree) -> _Entry:
+        box = {}
+
+        def flat(*arrays):
+            out = self._fn(*eqx.combine(jax.tree.unflatten(dyn_tree, arrays), static))
+            out_dyn, out_static = eqx.partition(out, eqx.is_array)
+            out_leaves, out_tree = jax.tree.flatten(out_dyn)
+            box["out"] = (out_tree, out_static)
+            return out_leaves
+
+        flat.__name__ = flat.__qualname__ = self._fn.__name__  # the program's name, as before
+        lowered = jax.jit(flat).lower(*leaves)
+        # compiled here, not loaded from the persistent cache: an XLA:CPU executable
+        # loaded from there serialises without some of its functions
+        from jax._src.config import enable_compilation_cache
+
+        with enable_compilation_cache(False):
+            compiled = lowered.compile()
+        out_tree, out_static = box["out"]
+        self._store(key, compiled, out_tree, out_static)
+        return _Entry(compiled, out_tree, out_static)
+
+    def _store(self, key: str, compiled, out_tree, out_static) -> None:
+        from jax.experimental.serialize_executable import serialize
+
+        unloaded = getattr(compiled._executable, "_unloaded_executable", None)
+        if unloaded is None or unloaded.host_callbacks or unloaded.ordered_effects:
+            stats["unstored"] += 1
+            return
+        try:
+            executable, _, _ = serialize(compiled)
+            blob = pickle.dumps(
+                {
+                    "executable": executable,
+                    "devices": [d.id for d in unloaded.device_list],
+                    "n_out": out_tree.num_leaves,
+                    # the structure as an object with slots for the arrays (a treedef's
+                    # own pickle loses equinox's sentinels)
+                    "out_skeleton": jax.tree.unflatten(out_tree, [_Slot()] * out_tree.num_leaves),
+                    "out_static": out_static,
+                }
+            )
+        except (NotImplementedError, ValueError, TypeError, AttributeError, pickle.PicklingError):
+            stats["unstored"] += 1
+            return
+        path = _DIR / f"{key}.program"
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        try:
+            tmp.write_bytes(blob)
+            os.replace(tmp, path)
+        except OSError:
+            stats["unstored"] += 1
+            tmp.unlink(missing_ok=True)
+
+
+def jit(fn: Callable) -> Callable:
+    """``eqx.filter_jit(fn)``, with its compiled programs kept in the folder
+    :func:`enable` names (arguments as ``filter_jit``'s: arrays traced, the rest static;
+    positional only)."""
+    return _CachedJit(fn)
+
+
+__all__ = [
+    "Unkeyable",
+    "counts_since",
+    "enable",
+    "enabled",
+    "forget",
+    "jit",
+    "library_fingerprint",
+    "register_candidate",
+]

@@ -1,0 +1,173 @@
+"""The program cache (gencontrol_jax._program_cache): a stored program gives what a
+trace gives, is found without tracing, and only by what determines it."""
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import numpy as np
+import pytest
+
+import gencontrol_jax as gc
+from gencontrol_jax import _program_cache as pc
+from gencontrol_jax.scenario import stack, truncated
+from gencontrol_jax.search.restricted import load_controller_class
+from gencontrol_jax.tuning import Problem, evaluate, tune
+
+SMC = gc.template_source("smc")
+# the same class name and fields, another law: only the source tells them apart
+SMC_DOUBLE = SMC.replace("- self.K * jnp.sign(s)", "- 2.0 * self.K * jnp.sign(s)")
+
+
+@pytest.fixture(scope="module")
+def problem(paper):
+    plant, scenario, objective = paper
+    return Problem.build(plant, truncated(scenario, 1500), objective)
+
+
+@pytest.fixture
+def cache(tmp_path):
+    pc.enable(tmp_path / "programs")
+    pc.forget()
+    yield tmp_path / "programs"
+    pc.enable(None)
+    pc.forget()
+
+
+def _traces(fn_name: str):
+    """A list that gets one entry per trace of ``fn_name`` while registered."""
+    seen = []
+
+    def listener(name, duration, **kw):
+        if name.endswith("jaxpr_trace_duration") and kw.get("fun_name") == fn_name:
+            seen.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    return seen, listener
+
+
+def _unregister(listener):
+    from jax._src import monitoring
+
+    monitoring.unregister_event_duration_listener(listener)
+
+
+def _same(a, b):
+    assert a.cost == b.cost
+    for x, y in zip(jax.tree.leaves(a.metrics), jax.tree.leaves(b.metrics)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_a_stored_program_is_loaded_without_a_trace_and_gives_the_same_numbers(
+    problem, nominal, cache
+):
+    ctrl = load_controller_class(SMC).default(nominal)
+    pc.enable(None)
+    plain = evaluate(problem, ctrl)  # eqx.filter_jit, as without the cache
+    pc.enable(cache)
+    before = dict(pc.stats)
+    built = evaluate(problem, ctrl)
+    assert pc.counts_since(before) == {"loaded": 0, "compiled": 1, "uncached": 0}
+    assert len(list(cache.glob("*.program"))) == 1
+    pc.forget()  # as a new worker: nothing in memory, the folder as it is
+    seen, listener = _traces("_evaluate")
+    try:
+        loaded = evaluate(problem, ctrl)
+    finally:
+        _unregister(listener)
+    assert seen == []
+    assert pc.counts_since(before) == {"loaded": 1, "compiled": 1, "uncached": 0}
+    _same(plain, built)
+    _same(plain, loaded)
+    # other gains are inputs of the same program
+    other = evaluate(problem, eqx.tree_at(lambda c: c.K, ctrl, ctrl.K * 4.0))
+    assert pc.counts_since(before)["compiled"] == 1 and other.cost != plain.cost
+
+
+def test_a_candidate_is_keyed_by_its_source(problem, nominal, cache):
+    """Two candidates with one class name and the same fields but different laws: each
+    gets its own program (a key by name alone would give the second the first's J)."""
+    a = load_controller_class(SMC).default(nominal)
+    b = load_controller_class(SMC_DOUBLE).default(nominal)
+    assert type(a).__name__ == type(b).__name__
+    ev_a, ev_b = evaluate(problem, a), evaluate(problem, b)
+    pc.forget()
+    again_b = evaluate(problem, b)
+    pc.enable(None)
+    plain_b = evaluate(problem, b)
+    assert ev_a.cost != ev_b.cost
+    _same(ev_b, plain_b)
+    _same(again_b, plain_b)
+    assert len(list(cache.glob("*.program"))) == 2
+
+
+def test_what_determines_a_program_is_in_its_key(problem, nominal, cache, monkeypatch):
+    ctrl = gc.get_template("smc").default(nominal)
+    evaluate(problem, ctrl)
+    n = 1
+    # a shape, a static field, the library's code, the environment: new programs
+    plant, scenario = problem.member(0)
+    batch = Problem.build(stack([plant, plant]), stack([scenario, scenario]), problem.objective)
+    evaluate(batch, ctrl)
+    n += 1
+    evaluate(problem, dataclasses.replace(ctrl, i_max=5.0))
+    n += 1
+    monkeypatch.setattr(pc, "library_fingerprint", lambda: "another version")
+    evaluate(problem, ctrl)
+    n += 1
+    monkeypatch.setenv("GENCONTROL_LOOP_KERNELS", "0")
+    evaluate(problem, ctrl)
+    n += 1
+    assert len(list(cache.glob("*.program"))) == n
+
+
+def test_an_argument_without_a_fingerprint_is_not_cached(problem, nominal, cache):
+    """A controller class from outside the library (this test module: its code is in no
+    fingerprint) goes to eqx.filter_jit, with the right numbers."""
+
+    class Scaled(type(gc.get_template("smc").default(nominal))):
+        def __call__(self, meas, ref, state, dt):
+            u, state = super().__call__(meas, ref, state, dt)
+            return 0.9 * u, state
+
+    base = gc.get_template("smc").default(nominal)
+    ctrl = Scaled(kv=base.kv, K=base.K, r_nom=base.r_nom, i_max=base.i_max)
+    before = dict(pc.stats)
+    got = evaluate(problem, ctrl)
+    assert pc.counts_since(before) == {"loaded": 0, "compiled": 0, "uncached": 1}
+    assert "test_program_cache" in pc.stats["why"]
+    assert list(cache.glob("*.program")) == []
+    pc.enable(None)
+    _same(got, evaluate(problem, ctrl))
+
+
+def test_a_damaged_program_file_is_compiled_again(problem, nominal, cache):
+    ctrl = gc.get_template("smc").default(nominal)
+    first = evaluate(problem, ctrl)
+    (path,) = cache.glob("*.program")
+    path.write_bytes(b"not a program")
+    pc.forget()
+    before = dict(pc.stats)
+    _same(first, evaluate(problem, ctrl))
+    assert pc.counts_since(before)["compiled"] == 1
+    assert path.read_bytes() != b"not a program"
+
+
+def test_a_swarm_from_stored_programs_is_the_traced_swarm(problem, nominal, cache):
+    """PSO (its placeholder and chunk programs, the strategy a static argument holding
+    arrays) from stored programs: the same best gains and history."""
+    ctrl = gc.get_template("smc").default(nominal)
+    kw = dict(key=jax.random.key(3), population=8, generations=4, chunk=2)
+    pc.enable(None)
+    plain = tune(problem, ctrl, **kw)
+    pc.enable(cache)
+    built = tune(problem, ctrl, **kw)
+    pc.forget()
+    before = dict(pc.stats)
+    loaded = tune(problem, ctrl, **kw)
+    counts = pc.counts_since(before)
+    assert counts["compiled"] == 0 and counts["loaded"] >= 2 and counts["uncached"] == 0
+    for r in (built, loaded):
+        assert r.cost == plain.cost
+        np.testing.assert_array_equal(r.unit_point, plain.unit_point)
+        np.testing.assert_array_equal(r.best_history, plain.best_history)
