@@ -27,6 +27,7 @@ their compilation cache (``GENCONTROL_COMPILATION_CACHE``, ``off`` disables both
 trusted library code writes and reads it (the workers' own code, not a candidate's).
 """
 
+import contextlib
 import dataclasses
 import enum
 import functools
@@ -370,6 +371,24 @@ class _Entry:
 _INSTANCES: "weakref.WeakSet[_CachedJit]" = weakref.WeakSet()
 
 
+@contextlib.contextmanager
+def _persistent_cache_off():
+    """Compile, not load from JAX's persistent cache: an XLA:CPU executable loaded from
+    there serialises without some of its kernels ("Function ... not found" when the
+    stored copy runs). JAX decides once per process whether it uses that cache, so the
+    decision is reset on the way in and out."""
+    from jax._src import compilation_cache
+
+    was = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    compilation_cache.reset_cache()
+    try:
+        yield
+    finally:
+        jax.config.update("jax_enable_compilation_cache", was)
+        compilation_cache.reset_cache()
+
+
 def forget() -> None:
     """Drop the programs this process holds: the next call of each loads it from the
     folder, as a new process would."""
@@ -456,11 +475,7 @@ class _CachedJit:
 
         flat.__name__ = flat.__qualname__ = self._fn.__name__  # the program's name, as before
         lowered = jax.jit(flat).lower(*leaves)
-        # compiled here, not loaded from the persistent cache: an XLA:CPU executable
-        # loaded from there serialises without some of its functions
-        from jax._src.config import enable_compilation_cache
-
-        with enable_compilation_cache(False):
+        with _persistent_cache_off():
             compiled = lowered.compile()
         out_tree, out_static = box["out"]
         self._store(key, compiled, out_tree, out_static)

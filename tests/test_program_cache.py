@@ -171,3 +171,53 @@ def test_a_swarm_from_stored_programs_is_the_traced_swarm(problem, nominal, cach
         assert r.cost == plain.cost
         np.testing.assert_array_equal(r.unit_point, plain.unit_point)
         np.testing.assert_array_equal(r.best_history, plain.best_history)
+
+
+@pytest.fixture
+def persistent_cache(tmp_path):
+    """JAX's persistent compilation cache in a folder of its own (as the workers have)."""
+    from jax._src import compilation_cache
+
+    saved = {
+        k: jax.config.values[k]
+        for k in (
+            "jax_compilation_cache_dir",
+            "jax_persistent_cache_min_compile_time_secs",
+            "jax_persistent_cache_min_entry_size_bytes",
+        )
+    }
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "xla"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    compilation_cache.reset_cache()
+    yield tmp_path / "xla"
+    for k, v in saved.items():
+        jax.config.update(k, v)
+    compilation_cache.reset_cache()
+
+
+def test_a_program_in_the_compilation_cache_is_compiled_before_it_is_stored(
+    nominal, persistent_cache, cache
+):
+    """A program JAX's persistent cache already holds (here: stored once, then its file
+    removed, as after a library update that left the program itself unchanged): the
+    executable XLA:CPU loads from there serialises without some of its kernels, so the
+    program cache compiles its own copy; the stored program then runs in a fresh
+    process's place ("Function ... not found" otherwise)."""
+    from gencontrol_jax.tuning import pso
+    from gencontrol_jax.tuning.space import ParameterSpace
+
+    ctrl = gc.get_template("smc").default(nominal)
+    space = ParameterSpace.of(ctrl)
+    args = (space, (ctrl, ctrl))
+    first = pso._encode(*args)  # compiled: into the persistent cache too
+    for f in cache.glob("*.program"):
+        f.unlink()
+    pc.forget()
+    pso._encode(*args)  # compiled again: the persistent cache has it
+    pc.forget()
+    before = dict(pc.stats)
+    loaded = pso._encode(*args)
+    assert pc.stats["broken"] == before["broken"]
+    assert pc.counts_since(before) == {"loaded": 1, "compiled": 0, "uncached": 0}
+    np.testing.assert_array_equal(first, loaded)
