@@ -33,9 +33,11 @@ import enum
 import functools
 import hashlib
 import importlib.metadata
+import marshal
 import os
 import pickle
 import platform
+import struct
 import sys
 import types
 import weakref
@@ -104,13 +106,33 @@ def register_candidate(namespace: dict, source: str) -> None:
 # --- fingerprints -------------------------------------------------------------------
 
 
+def _sources() -> list[Path]:
+    root = Path(__file__).parent
+    return sorted(root.rglob("*.py"))
+
+
+def _stat(paths: list[Path]) -> tuple:
+    out = []
+    for p in paths:
+        try:
+            st = p.stat()
+            out.append((str(p), st.st_mtime_ns, st.st_size))
+        except OSError:
+            out.append((str(p), None, None))
+    return tuple(out)
+
+
+def _sources_unchanged() -> bool:
+    """Are the library's files those this process imported (same names, sizes, times)?
+    A program traced from code edited since would be stored under the new code's key."""
+    return _stat(_sources()) == _IMPORTED_SOURCES
+
+
 @functools.cache
 def library_fingerprint() -> str:
-    h = hashlib.sha256()
-    root = Path(__file__).parent
-    for path in sorted(root.rglob("*.py")):
-        h.update(str(path.relative_to(root)).encode())
-        h.update(path.read_bytes())
+    """The library's code as this process imported it (its files' bytes when this module
+    was imported), the dependencies' versions, Python's version and the CPU."""
+    h = hashlib.sha256(_IMPORTED_SOURCE_DIGEST.encode())
     for name in ("jax", "jaxlib", *_PACKAGES[2:], "ml_dtypes"):
         try:
             h.update(f"{name}={importlib.metadata.version(name)};".encode())
@@ -131,12 +153,20 @@ def _cpu() -> str:
     return "\n".join(sorted(set(keep)))
 
 
+# environment variables of the library that change no program
+_NOT_PROGRAM = {
+    "GENCONTROL_COMPILATION_CACHE",
+    "GENCONTROL_WORKER_LIMITS",
+    "GENCONTROL_ISOLATION",
+    "GENCONTROL_PROMPTS",
+}
+
+
 def _environment() -> bytes:
     env = sorted(
         (k, v)
         for k, v in os.environ.items()
-        if (k.startswith(("GENCONTROL_", "JAX_")) or k == "XLA_FLAGS")
-        and k != "GENCONTROL_COMPILATION_CACHE"
+        if (k.startswith(("GENCONTROL_", "JAX_")) or k == "XLA_FLAGS") and k not in _NOT_PROGRAM
     )
     config = sorted(
         (k, repr(v))
@@ -144,7 +174,8 @@ def _environment() -> bytes:
         if "cache" not in k and isinstance(v, (bool, int, float, str, type(None)))
     )
     devices = [(d.id, d.platform, d.device_kind) for d in jax.devices()]
-    return repr((env, config, devices)).encode()
+    mesh = repr(jax.sharding.get_abstract_mesh())  # an ambient mesh (jax.set_mesh)
+    return repr((env, config, devices, mesh)).encode()
 
 
 def _importable(obj) -> bool:
@@ -204,7 +235,9 @@ class _Fingerprint:
             self.put("fn", module, fn.__qualname__)
             return
         elif _trusted(module):
-            self.put("local-fn", module, fn.__qualname__, fn.__code__.co_firstlineno)
+            # two lambdas of one line share a name and a line: their code tells them apart
+            self.put("local-fn", module, fn.__qualname__)
+            self.h.update(hashlib.sha256(marshal.dumps(fn.__code__)).digest())
         else:
             raise Unkeyable(f"function {module}.{getattr(fn, '__qualname__', fn)}")
         self.value(fn.__defaults__)
@@ -230,8 +263,15 @@ class _Fingerprint:
             self.treedef(child)
 
     def value(self, obj) -> None:
-        if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)):
-            self.put(type(obj).__name__, obj)
+        kind = type(obj)
+        if kind is float:  # by its bits: -0.0, and a NaN's sign, are values of their own
+            self.put("float", struct.pack("<d", obj).hex())
+            return
+        if kind is complex:
+            self.put("complex", struct.pack("<dd", obj.real, obj.imag).hex())
+            return
+        if obj is None or kind in (bool, int, str, bytes):
+            self.put(kind.__name__, obj)
             return
         key = id(obj)
         if key in self.active:
@@ -243,22 +283,37 @@ class _Fingerprint:
             self.active.discard(key)
 
     def _value(self, obj) -> None:
-        if isinstance(obj, (tuple, list)):
+        if isinstance(obj, enum.Enum):
+            self.type_(type(obj))
+            self.put(obj.name)
+        elif isinstance(obj, (int, float, complex, str, bytes)):  # a subclass (not an enum)
+            self.type_(type(obj))
+            self.put(repr(obj))
+        elif isinstance(obj, (tuple, list)):
+            if type(obj) not in (tuple, list):  # a named tuple
+                self.type_(type(obj))
             self.put(type(obj).__name__, len(obj))
             for x in obj:
                 self.value(x)
         elif isinstance(obj, dict):
             self.put("dict", len(obj))
-            for k in sorted(obj, key=repr):
+            for k in obj:  # in order: code that iterates over it sees that order
                 self.value(k)
                 self.value(obj[k])
         elif isinstance(obj, (set, frozenset)):
-            self.put(type(obj).__name__, sorted(repr(x) for x in obj))
+            # each element by value, in the order of their fingerprints (a set's own order
+            # and its elements' reprs may differ between processes)
+            digests = []
+            for x in obj:
+                sub = _Fingerprint()
+                sub.active = self.active
+                sub.value(x)
+                digests.append(sub.h.hexdigest())
+            self.put(type(obj).__name__, sorted(digests))
         elif isinstance(obj, type):
             self.type_(obj)
-        elif isinstance(obj, enum.Enum):
-            self.type_(type(obj))
-            self.put(obj.name)
+        elif isinstance(obj, jax.tree_util.PyTreeDef):
+            self.treedef(obj)
         elif isinstance(obj, jax.core.Tracer):
             raise Unkeyable("a tracer")
         elif isinstance(obj, jax.Array):
@@ -276,6 +331,7 @@ class _Fingerprint:
             self.put(type(obj).__name__, str(obj), repr(obj))
         elif isinstance(obj, jax.sharding.Mesh):
             self.put("mesh", obj.axis_names, obj.devices.shape, [d.id for d in obj.devices.flat])
+            self.put(repr(getattr(obj, "axis_types", None)))
         elif isinstance(obj, jax.sharding.NamedSharding):
             self.put("named-sharding", repr(obj.spec), obj.memory_kind)
             self.value(obj.mesh)
@@ -298,9 +354,12 @@ class _Fingerprint:
             self.value(obj.func)
             self.value(obj.args)
             self.value(obj.keywords)
-        elif hasattr(obj, "__wrapped__") and callable(obj):  # jax.jit's PjitFunction
-            self.type_(type(obj))
-            self.value(obj.__wrapped__)
+        elif hasattr(obj, "__wrapped__") and callable(obj):  # jax.jit's, custom_jvp's
+            # by name only where the name is the object (jnp.sin): a wrapper's own
+            # settings (shardings, a custom derivative) are not in its __wrapped__
+            if not (_trusted(getattr(obj, "__module__", None)) and _importable(obj)):
+                raise Unkeyable(f"wrapped callable {obj!r}")
+            self.put("wrapped", obj.__module__, obj.__qualname__)
         else:
             self._object(obj)
 
@@ -409,6 +468,8 @@ class _CachedJit:
             return self._jit(*args, **kwargs)
         dyn, static = eqx.partition(args, eqx.is_array)
         leaves, dyn_tree = jax.tree.flatten(dyn)
+        if any(isinstance(a, jax.core.Tracer) for a in leaves):
+            return self._jit(*args)  # inside another transformation: traced as part of it
         try:
             key = _key(self._fn, static, leaves, dyn_tree)
         except (Unkeyable, Exception, RecursionError) as e:
@@ -441,6 +502,8 @@ class _CachedJit:
 
     def _load(self, key: str, leaves) -> _Entry | None:
         path = _DIR / f"{key}.program"
+        if not path.exists() or not _sources_unchanged():
+            return None
         try:
             blob = pickle.loads(path.read_bytes())
             from jax.experimental.serialize_executable import deserialize_and_load
@@ -485,7 +548,12 @@ class _CachedJit:
         from jax.experimental.serialize_executable import serialize
 
         unloaded = getattr(compiled._executable, "_unloaded_executable", None)
-        if unloaded is None or unloaded.host_callbacks or unloaded.ordered_effects:
+        if (
+            unloaded is None
+            or unloaded.host_callbacks
+            or unloaded.ordered_effects
+            or not _sources_unchanged()
+        ):
             stats["unstored"] += 1
             return
         try:
@@ -512,6 +580,20 @@ class _CachedJit:
         except OSError:
             stats["unstored"] += 1
             tmp.unlink(missing_ok=True)
+
+
+def _digest_sources() -> str:
+    h = hashlib.sha256()
+    root = Path(__file__).parent
+    for path in _sources():
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+# the code this process runs: its files as they were when the library was imported
+_IMPORTED_SOURCES = _stat(_sources())
+_IMPORTED_SOURCE_DIGEST = _digest_sources()
 
 
 def jit(fn: Callable) -> Callable:

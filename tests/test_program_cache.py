@@ -221,3 +221,62 @@ def test_a_program_in_the_compilation_cache_is_compiled_before_it_is_stored(
     assert pc.stats["broken"] == before["broken"]
     assert pc.counts_since(before) == {"loaded": 1, "compiled": 0, "uncached": 0}
     np.testing.assert_array_equal(first, loaded)
+
+
+def _digest(obj) -> str:
+    fp = pc._Fingerprint()
+    fp.value(obj)
+    return fp.h.hexdigest()
+
+
+def test_static_values_that_differ_fingerprint_apart():
+    """Values a program can depend on that a repr would merge (helper-found cases)."""
+    from gencontrol_jax.scenario import SegmentKind
+
+    assert _digest(0.0) != _digest(-0.0)
+    assert _digest(float("nan")) != _digest(-float("nan"))
+    assert _digest(1) != _digest(True) != _digest(1.0)
+    assert _digest((1, 2)) != _digest([1, 2])
+    assert _digest({"a": 1, "b": 2}) != _digest({"b": 2, "a": 1})  # iteration order
+    kinds = list(SegmentKind)[:2]
+    assert _digest(frozenset(kinds)) == _digest(frozenset(reversed(kinds)))
+    # two local functions of one line (a library module's): told apart by their code
+    f, g = (lambda x: x + 1.0), (lambda x: x * 10.0)
+    for h in (f, g):
+        h.__module__ = "gencontrol_jax.scenario"
+    assert _digest(f) != _digest(g)
+
+    # from outside the library, in a set, or behind a wrapper: no fingerprint
+    class Local:
+        pass
+
+    for unkeyable in (Local, frozenset({Local()}), jax.custom_jvp(lambda x: x)):
+        with pytest.raises(pc.Unkeyable):
+            _digest(unkeyable)
+
+
+def test_code_edited_after_import_is_neither_stored_nor_loaded(
+    problem, nominal, cache, monkeypatch
+):
+    """A process whose library files changed after it imported them runs the old code:
+    its programs are not stored under the files' key, nor stored ones loaded."""
+    ctrl = gc.get_template("smc").default(nominal)
+    first = evaluate(problem, ctrl)
+    pc.forget()
+    monkeypatch.setattr(pc, "_IMPORTED_SOURCES", ())  # as if every file had changed
+    before = dict(pc.stats)
+    again = evaluate(problem, ctrl)
+    assert pc.counts_since(before) == {"loaded": 0, "compiled": 1, "uncached": 0}
+    assert pc.stats["unstored"] == before["unstored"] + 1
+    _same(first, again)
+
+
+def test_a_cached_function_inside_another_transformation_is_traced_into_it(nominal, cache):
+    from gencontrol_jax.tuning import pso
+    from gencontrol_jax.tuning.space import ParameterSpace
+
+    ctrl = gc.get_template("smc").default(nominal)
+    space = ParameterSpace.of(ctrl)
+    direct = pso._encode(space, (ctrl,))
+    inside = jax.jit(lambda c: pso._encode(space, (c,)))(ctrl)
+    np.testing.assert_array_equal(direct, inside)

@@ -62,7 +62,12 @@ class Bound(NamedTuple):
 
 def gain(value) -> jax.Array:
     """Store a gain as a floating JAX array (a Python float would be static)."""
-    return jnp.asarray(value, dtype=jnp.result_type(float))
+    dtype = jnp.result_type(float)
+    if isinstance(value, (int, float, np.ndarray, np.generic)):
+        # converted on the host, then put on the device: no conversion program to compile
+        # (a fresh worker would compile one for its candidate's first gain)
+        return jnp.asarray(np.asarray(value, dtype=dtype))
+    return jnp.asarray(value, dtype=dtype)
 
 
 class Structure(enum.StrEnum):

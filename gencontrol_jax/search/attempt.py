@@ -101,7 +101,7 @@ def smoke(cls, nominal: dict, plant, scenario, *, periods: int, n_gain_sets: int
             )
         if any(a.shape != b.shape for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(state2))):
             raise CandidateFailure(stage, "the state returned by __call__ changes shape")
-        if not bool(jnp.isfinite(u).all()):
+        if not np.isfinite(np.asarray(u)).all():
             raise CandidateFailure(
                 stage,
                 "the controller returns a non-finite input (NaN/inf) at the first sample "
