@@ -88,7 +88,8 @@ def programs(events: list[dict]) -> dict:
     for e in events:
         if e["type"] == "tuned":
             for k, v in e.get("programs", {}).items():
-                out[k] = out.get(k, 0) + v
+                if isinstance(v, int):
+                    out[k] = out.get(k, 0) + v
     return out
 
 

@@ -33,7 +33,6 @@ import enum
 import functools
 import hashlib
 import importlib.metadata
-import marshal
 import os
 import pickle
 import platform
@@ -73,6 +72,10 @@ _CANDIDATES: dict[int, tuple[dict, str]] = {}
 #: "unstored" (compiled, but not storable), "broken" (a stored program that failed to
 #: run, compiled again); "why" is the last uncached call's reason
 stats: dict = {"loaded": 0, "compiled": 0, "uncached": 0, "unstored": 0, "broken": 0, "why": ""}
+
+
+#: the functions whose programs this process compiled (traced), in order
+compiled_log: list[str] = []
 
 
 def counts_since(before: dict) -> dict:
@@ -187,7 +190,8 @@ def _importable(obj) -> bool:
     target = module
     for part in qualname.split("."):
         target = getattr(target, part, None)
-    return target is obj
+    # (a function under a decorator of this module: the name holds the wrapper)
+    return target is obj or getattr(target, "__wrapped__", None) is obj
 
 
 def _trusted(module: str | None) -> bool:
@@ -237,7 +241,7 @@ class _Fingerprint:
         elif _trusted(module):
             # two lambdas of one line share a name and a line: their code tells them apart
             self.put("local-fn", module, fn.__qualname__)
-            self.h.update(hashlib.sha256(marshal.dumps(fn.__code__)).digest())
+            self.code(fn.__code__)
         else:
             raise Unkeyable(f"function {module}.{getattr(fn, '__qualname__', fn)}")
         self.value(fn.__defaults__)
@@ -248,6 +252,18 @@ class _Fingerprint:
             except ValueError:  # an empty cell
                 contents = None
             self.value(contents)
+
+    def code(self, code: types.CodeType) -> None:
+        """A code object by its contents (``marshal.dumps`` is not stable: it marks objects
+        by their reference counts at the time)."""
+        self.put("code", code.co_name, code.co_argcount, code.co_kwonlyargcount)
+        self.h.update(code.co_code)
+        self.put(code.co_names, code.co_varnames, code.co_freevars, code.co_cellvars)
+        for c in code.co_consts:
+            if isinstance(c, types.CodeType):
+                self.code(c)
+            else:
+                self.put(type(c).__name__, c)
 
     def treedef(self, td) -> None:
         data = td.node_data()
@@ -493,6 +509,7 @@ class _CachedJit:
                     self._loaded[key] = entry
                     return self._unflatten(entry, out)
             stats["compiled"] += 1
+            compiled_log.append(self._fn.__name__)
             entry = self._loaded[key] = self._build(key, static, leaves, dyn_tree)
         return self._unflatten(entry, entry.call(*leaves))
 
