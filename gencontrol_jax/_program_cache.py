@@ -74,7 +74,8 @@ _CANDIDATES: dict[int, tuple[dict, str]] = {}
 stats: dict = {"loaded": 0, "compiled": 0, "uncached": 0, "unstored": 0, "broken": 0, "why": ""}
 
 
-#: the functions whose programs this process compiled (traced), in order
+#: the functions whose programs this process compiled (traced), in order (as many as
+#: ``stats["compiled"]``)
 compiled_log: list[str] = []
 
 
@@ -82,6 +83,11 @@ def counts_since(before: dict) -> dict:
     """How many programs were loaded, compiled or left uncached since ``before`` (a copy
     of :data:`stats`)."""
     return {k: stats[k] - before.get(k, 0) for k in ("loaded", "compiled", "uncached")}
+
+
+def compiled_since(before: dict) -> list[str]:
+    """The functions compiled since ``before`` (a copy of :data:`stats`)."""
+    return compiled_log[before.get("compiled", 0) :]
 
 
 class Unkeyable(Exception):
@@ -94,10 +100,6 @@ def enable(directory: str | os.PathLike | None) -> None:
     _DIR = Path(directory) if directory is not None else None
     if _DIR is not None:
         _DIR.mkdir(parents=True, exist_ok=True)
-
-
-def enabled() -> bool:
-    return _DIR is not None
 
 
 def register_candidate(namespace: dict, source: str) -> None:
@@ -488,7 +490,7 @@ class _CachedJit:
             return self._jit(*args)  # inside another transformation: traced as part of it
         try:
             key = _key(self._fn, static, leaves, dyn_tree)
-        except (Unkeyable, Exception, RecursionError) as e:
+        except Exception as e:  # Unkeyable, or any other failure (RecursionError among them)
             # (any failure to key a call is a reason not to cache it, never a failed call:
             # eqx.filter_jit then runs it, and raises if the arguments are at fault)
             stats["uncached"] += 1
@@ -534,14 +536,13 @@ class _CachedJit:
                 jax.tree.structure(list(range(blob["n_out"]))),
                 execution_devices=devices,
             )
-        except (OSError, EOFError, KeyError, ValueError, TypeError, pickle.UnpicklingError):
-            return None
-        except Exception:  # an executable this jaxlib cannot load: compile it again
-            return None
-        out_tree = jax.tree.structure(blob["out_skeleton"], is_leaf=_is_slot)
+            out_tree = jax.tree.structure(blob["out_skeleton"], is_leaf=_is_slot)
+            out_static = blob["out_static"]
+        except Exception:  # a damaged file, an executable this jaxlib cannot load, ...
+            return None  # ... compiled again
         if out_tree.num_leaves != blob["n_out"]:
             return None
-        return _Entry(compiled, out_tree, blob["out_static"])
+        return _Entry(compiled, out_tree, out_static)
 
     def _build(self, key: str, static, leaves, dyn_tree) -> _Entry:
         box = {}
@@ -622,9 +623,9 @@ def jit(fn: Callable) -> Callable:
 
 __all__ = [
     "Unkeyable",
+    "compiled_since",
     "counts_since",
     "enable",
-    "enabled",
     "forget",
     "jit",
     "library_fingerprint",

@@ -189,7 +189,6 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
     if not static.ok:
         return {"ok": False, "stage": static.stage, "reason": static.reason, "class_name": ""}
     programs_before = dict(program_cache.stats)
-    compiled_before = len(program_cache.compiled_log)
     nominal_problem, batch_problem = problems["nominal"], problems["batch"]
     tune_problem = batch_problem or nominal_problem
     plant, scenario = nominal_problem.member(0)
@@ -331,7 +330,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
         tune_s=res.wall_time,
         programs={
             **program_cache.counts_since(programs_before),
-            "compiled_functions": program_cache.compiled_log[compiled_before:],
+            "compiled_functions": program_cache.compiled_since(programs_before),
         },
     )
     return {
