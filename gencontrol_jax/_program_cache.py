@@ -427,6 +427,42 @@ def _key(fn: Callable, static, dyn_leaves, dyn_tree) -> str:
     return fp.h.hexdigest()
 
 
+_MEMO_SIZE = 1024
+
+
+def _memo_key(static, dyn_leaves, dyn_tree) -> tuple:
+    """What tells calls apart within this process, cheaply, for the memo of their keys:
+    the static parts by hash and equality, as ``jax.jit`` and ``eqx.filter_jit`` tell
+    static arguments apart (JAX's contract: static arguments are hashable and immutable),
+    each static leaf with its type and a float by its bits (1, 1.0 and True, 0.0 and -0.0
+    are equal in Python, not in a program); the arrays by type, shape, dtype, weak type,
+    sharding and commitment; the library fingerprint and the environment as :func:`_key`
+    reads them. Raises ``TypeError`` for an unhashable static part (no memo then)."""
+    static_leaves, static_tree = jax.tree.flatten(static)
+    tagged = tuple(
+        (float, struct.pack("<d", x))
+        if type(x) is float
+        else (complex, struct.pack("<dd", x.real, x.imag))
+        if type(x) is complex
+        else (type(x), x)
+        for x in static_leaves
+    )
+    arrays = tuple(
+        (
+            type(a),
+            np.shape(a),
+            a.dtype,
+            getattr(a, "weak_type", None),
+            getattr(a, "sharding", None),
+            getattr(a, "_committed", None),
+        )
+        for a in dyn_leaves
+    )
+    memo = (library_fingerprint(), _environment(), static_tree, tagged, dyn_tree, arrays)
+    hash(memo)
+    return memo
+
+
 # --- the cached jit -----------------------------------------------------------------
 
 
@@ -471,6 +507,7 @@ def forget() -> None:
     folder, as a new process would."""
     for f in _INSTANCES:
         f._loaded.clear()
+        f._keys.clear()
 
 
 class _CachedJit:
@@ -479,6 +516,7 @@ class _CachedJit:
         self._fn = fn
         self._jit = eqx.filter_jit(fn)
         self._loaded: dict[str, _Entry] = {}
+        self._keys: dict[tuple, str] = {}  # _memo_key -> _key
         _INSTANCES.add(self)
 
     def __call__(self, *args, **kwargs):
@@ -489,7 +527,7 @@ class _CachedJit:
         if any(isinstance(a, jax.core.Tracer) for a in leaves):
             return self._jit(*args)  # inside another transformation: traced as part of it
         try:
-            key = _key(self._fn, static, leaves, dyn_tree)
+            key = self._key(static, leaves, dyn_tree)
         except Exception as e:  # Unkeyable, or any other failure (RecursionError among them)
             # (any failure to key a call is a reason not to cache it, never a failed call:
             # eqx.filter_jit then runs it, and raises if the arguments are at fault)
@@ -514,6 +552,21 @@ class _CachedJit:
             compiled_log.append(self._fn.__name__)
             entry = self._loaded[key] = self._build(key, static, leaves, dyn_tree)
         return self._unflatten(entry, entry.call(*leaves))
+
+    def _key(self, static, leaves, dyn_tree) -> str:
+        """The call's key, computed once per distinct call in this process (a swarm's
+        chunks repeat one call: fingerprinting its arguments took ~10 ms each time)."""
+        try:
+            memo = _memo_key(static, leaves, dyn_tree)
+            key = self._keys.get(memo)
+        except Exception:  # an unhashable static part, a comparison that fails: no memo
+            return _key(self._fn, static, leaves, dyn_tree)
+        if key is None:
+            key = _key(self._fn, static, leaves, dyn_tree)
+            if len(self._keys) >= _MEMO_SIZE:
+                self._keys.clear()
+            self._keys[memo] = key
+        return key
 
     @staticmethod
     def _unflatten(entry: "_Entry", leaves):

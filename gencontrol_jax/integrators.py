@@ -9,11 +9,14 @@ special and adaptive solvers see a fixed interval.
 
 import abc
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+
+if TYPE_CHECKING:
+    import diffrax
 
 VectorField = Callable[[jax.Array], jax.Array]
 
@@ -70,6 +73,12 @@ class RK4(AbstractIntegrator):
         return jnp.stack(xs)
 
 
+def _diffrax():
+    import diffrax
+
+    return diffrax
+
+
 class Diffrax(AbstractIntegrator):
     """A diffrax solve per segment: adaptive when ``rtol`` is given, else fixed-step.
 
@@ -78,7 +87,9 @@ class Diffrax(AbstractIntegrator):
         Diffrax(solver=diffrax.Dopri8(), rtol=1e-9, atol=1e-9)
     """
 
-    solver: dfx.AbstractSolver = dfx.Tsit5()
+    # (diffrax is imported where a reference solve is built: importing it costs each
+    # candidate worker ~0.8 s, and most attempts never solve a reference)
+    solver: "diffrax.AbstractSolver" = eqx.field(default_factory=lambda: _diffrax().Tsit5())
     rtol: float | None = eqx.field(static=True, default=1e-6)
     atol: float = eqx.field(static=True, default=1e-6)
     substeps: int = eqx.field(static=True, default=1)
@@ -91,6 +102,7 @@ class Diffrax(AbstractIntegrator):
         """The solve and whether diffrax reports success (``throw=False``: a solve that
         ran out of ``max_steps`` or hit a non-finite value is counted by the simulator
         as a solver failure, not raised from inside the scan)."""
+        dfx = _diffrax()
         term = dfx.ODETerm(lambda s, y, args: h * f(y))
         if self.rtol is None:
             controller = dfx.ConstantStepSize()

@@ -13,6 +13,7 @@ import pytest
 
 import gencontrol_jax as gc
 from gencontrol_jax.search import DesignSettings, design, load_best, resume
+from gencontrol_jax.search.worker import WorkerPool
 
 UNCERTAINTY = {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2}
 
@@ -21,18 +22,34 @@ def events(run_dir):
     return [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines()]
 
 
+WORKERS: list = []  # the workers the paper run started
+
+
 @pytest.fixture(scope="module")
 def paper_run(tmp_path_factory, paper):
     plant, scenario, _ = paper
     run_dir = tmp_path_factory.mktemp("design") / "paper"
-    res = design(
-        plant,
-        scenario,
-        run_dir=run_dir,
-        batch=gc.uncertainty_batch(plant, scenario, UNCERTAINTY),
-        settings=DesignSettings(population=32, generations=20),
-    )
+    new = WorkerPool._new
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(WorkerPool, "_new", lambda pool: WORKERS.append(1) or new(pool))
+        res = design(
+            plant,
+            scenario,
+            run_dir=run_dir,
+            batch=gc.uncertainty_batch(plant, scenario, UNCERTAINTY),
+            settings=DesignSettings(population=32, generations=20),
+        )
     return res
+
+
+def test_a_run_starts_one_worker_per_task(paper_run):
+    """One fresh worker per candidate (and per baseline template tuned for the report),
+    the next one started while the current one works, and none after the last task (a
+    spare would only take a core from the last swarm)."""
+    assert paper_run.stop_reason == "spec met"
+    baselines = [e for e in events(paper_run.run_dir) if e["type"] == "baseline"]
+    assert len(paper_run.history.attempts) == 4 and len(baselines) == 2
+    assert len(WORKERS) == 4 + 2
 
 
 def test_rule_policy_evolves_smc_to_adaptive(paper_run):
@@ -177,3 +194,19 @@ def test_rule_policy_grows_the_next_branch_when_the_best_has_no_move_left(paper_
     others = {a.id for a in history.pool(3)[1:]}
     assert nxt and nxt[0].parent in others
     assert RulePolicy(pool_size=1).propose(history, ctx) == []
+
+
+def test_the_last_round_is_known_before_it_runs(paper_run):
+    """The round after which the run stops for a met spec is known when it starts (so
+    its last candidate's worker starts no spare), whatever that round finds."""
+    from gencontrol_jax.search.budget import Budget
+    from gencontrol_jax.search.history import History
+
+    budget, history, answers = Budget(DesignSettings()), History(), []
+    for r in range(4):
+        answers.append(budget.last_round(history))
+        history.attempts.extend(a for a in paper_run.history.attempts if a.round == r)
+        budget.close_round(history, r)
+    assert answers == [False, False, False, True]  # the spec met in rounds 1, 2 and 3
+    usage = {"prompt_tokens": 0, "completion_tokens": 0, "cost_usd": 0.0}
+    assert budget.stop_reason(history, 0.0, usage) == "spec met"

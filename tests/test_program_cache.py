@@ -280,3 +280,91 @@ def test_a_cached_function_inside_another_transformation_is_traced_into_it(nomin
     direct = pso._encode(space, (ctrl,))
     inside = jax.jit(lambda c: pso._encode(space, (c,)))(ctrl)
     np.testing.assert_array_equal(direct, inside)
+
+
+def test_a_repeated_call_is_keyed_once(problem, nominal, cache, monkeypatch):
+    """A swarm repeats one call (its chunks): the arguments are fingerprinted for the
+    first only; a change of what the key holds is fingerprinted again."""
+    keyed = []
+    real = pc._key
+    monkeypatch.setattr(pc, "_key", lambda *a: keyed.append(a[0].__name__) or real(*a))
+    ctrl = gc.get_template("smc").default(nominal)
+    runs = [evaluate(problem, eqx.tree_at(lambda c: c.K, ctrl, ctrl.K * s)) for s in (1, 2, 3)]
+    assert keyed == ["_evaluate"]
+    assert len({r.cost for r in runs}) == 3  # the gains are the program's inputs
+    evaluate(problem, dataclasses.replace(ctrl, i_max=5.0))  # a static field
+    monkeypatch.setenv("GENCONTROL_LOOP_KERNELS", "0")  # the environment
+    evaluate(problem, ctrl)
+    assert keyed == ["_evaluate"] * 3
+    assert len(list(cache.glob("*.program"))) == 3
+
+
+def test_the_memo_tells_apart_static_leaves_python_calls_equal():
+    """0.0 and -0.0, 1, 1.0 and True are equal in Python and may trace apart."""
+    tree = jax.tree.structure(())
+
+    def memo(*static):
+        return pc._memo_key(static, [], tree)
+
+    assert memo(0.0) != memo(-0.0)
+    assert memo(1) != memo(1.0) != memo(True) != memo(1)
+    assert memo(2.5) == memo(2.5)
+    with pytest.raises(TypeError):  # no memo for an unhashable part: _key decides
+        memo({1.0})  # (a set is a leaf; a list would be a node)
+
+
+def test_a_key_from_one_stored_program_is_the_eager_key(cache):
+    """folded_key: fold_in(key(seed), ...) without an eager program per operation."""
+    from gencontrol_jax.tuning.pso import folded_key
+
+    def eager(seed, *data):
+        key = jax.random.key(seed)
+        for d in data:
+            key = jax.random.fold_in(key, d)
+        return jax.random.key_data(key)
+
+    cases = [(0, 3), (7, 2, 1), (2**31 - 1, 0), (-5, 9), (2**40, 1), (3,)]
+    for case in cases:
+        np.testing.assert_array_equal(jax.random.key_data(folded_key(*case)), eager(*case))
+    pc.forget()
+    lowered, listener = _lowerings()
+    try:
+        for case in cases[:4]:
+            folded_key(*case)
+    finally:
+        _unregister(listener)
+    assert lowered == []
+
+
+def _lowerings():
+    """A list that gets one entry per program lowered (traced to MLIR) while registered."""
+    seen = []
+
+    def listener(name, duration, **kw):
+        if name.endswith("jaxpr_to_mlir_module_duration"):
+            seen.append(kw.get("fun_name"))
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    return seen, listener
+
+
+def test_host_values_reach_the_device_without_a_program(problem, nominal):
+    """A fresh worker compiled a conversion program for each shape jnp.asarray met (a
+    candidate's gains, its search space, the nominal member's slice): none now."""
+    from gencontrol_jax.controllers.base import gain
+    from gencontrol_jax.tuning.space import ParameterSpace
+
+    ctrl = gc.get_template("adaptive_smc").default(nominal)
+    one = Problem.build(*problem.member(0), problem.objective)
+    lowered, listener = _lowerings()
+    try:
+        values = [gain(1.25), gain(np.float32(3.0)), gain(np.arange(13.0))]
+        space = ParameterSpace.of(ctrl)
+        leads = problem.leads(one)
+    finally:
+        _unregister(listener)
+    assert lowered == []
+    assert [v.dtype for v in values] == [jax.numpy.result_type(float)] * 3
+    assert float(values[0]) == 1.25 and values[2].shape == (13,)
+    assert space.low.shape == (space.dim,) and space.log.dtype == bool
+    assert leads

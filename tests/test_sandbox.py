@@ -13,7 +13,9 @@ Three layers, each tested on its own:
 
 import json
 import os
+import pickle
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -426,5 +428,36 @@ def test_the_warm_spare_outlives_its_start_and_is_used(paper, nominal):
             time.sleep(1.0)
             assert spare.proc.poll() is None, f"spare {i} died: {spare._died('')}"
         assert pool.started == 3  # two candidates' workers and one spare, none replaced
+        # the last task of a run: its worker is the spare, and no spare is started after it
+        w = pool.get(last=True)
+        assert pool._spare is None and pool.started == 3
+        assert "unknown task" in w.request({"task": "no such task"})["reason"]
+        w.close()
     finally:
         pool.close()
+
+
+def test_a_worker_imports_what_its_task_needs():
+    """What the worker imports before its first task (its start is the run's first wait):
+    not the reference solver's diffrax, scipy or optax, which most attempts never use (a
+    spare, waiting for its task, imports diffrax and evosax then)."""
+    code = (
+        "import sys, gencontrol_jax.search._worker, gencontrol_jax.search.tasks\n"
+        "print(sorted(m for m in ('diffrax', 'scipy', 'optax', 'optimistix', 'litellm')"
+        " if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+    from gencontrol_jax.search._worker import _read, _waiting
+
+    r, w = os.pipe()
+    try:
+        assert not _waiting(r)  # a spare: no task yet
+        task = pickle.dumps({"task": "exit"})
+        os.write(w, struct.pack("<Q", len(task)) + task)
+        assert _waiting(r)  # the run's first worker: its task is there
+        assert _read(r) == {"task": "exit"}
+        assert not _waiting(r)  # read unbuffered: nothing of it is left behind
+    finally:
+        os.close(w)
+        os.close(r)

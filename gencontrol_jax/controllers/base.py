@@ -66,7 +66,7 @@ def gain(value) -> jax.Array:
     if isinstance(value, (int, float, np.ndarray, np.generic)):
         # converted on the host, then put on the device: no conversion program to compile
         # (a fresh worker would compile one for its candidate's first gain)
-        return jnp.asarray(np.asarray(value, dtype=dtype))
+        return jax.device_put(np.asarray(value, dtype=dtype))  # (jnp.asarray compiles a copy)
     return jnp.asarray(value, dtype=dtype)
 
 

@@ -19,7 +19,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.linalg
 
 from .._validation import check_finite, concrete
 from ._base import Exogenous, Measurement, Physics, PlantCase, array_field
@@ -78,7 +77,9 @@ def realise(num: Sequence[float], den: Sequence[float]):
     C = c[None, :]
     # balance the companion matrix together with B and C
     M = np.block([[A, B], [C, np.zeros((1, 1))]])
-    _, (scale, _) = scipy.linalg.matrix_balance(M, permute=False, separate=True)
+    from scipy.linalg import matrix_balance  # here: scipy costs a worker ~0.3 s to import
+
+    _, (scale, _) = matrix_balance(M, permute=False, separate=True)
     T = scale[:n]
     A = A * T[None, :] / T[:, None]
     B = B / T[:, None]

@@ -15,6 +15,7 @@ import json
 import os
 import pickle
 import resource
+import select
 import signal
 import struct
 import sys
@@ -52,12 +53,30 @@ def _limit_self() -> None:
             pass
 
 
-def _read(stream):
-    head = stream.read(8)
+def _read_exactly(fd: int, n: int) -> bytes:
+    chunks = []
+    while n > 0:
+        chunk = os.read(fd, min(n, 1 << 20))
+        if not chunk:  # the parent closed the pipe
+            break
+        chunks.append(chunk)
+        n -= len(chunk)
+    return b"".join(chunks)
+
+
+def _read(fd: int):
+    """The next message from the design process (unbuffered, so that :func:`_waiting`
+    sees whether another is there)."""
+    head = _read_exactly(fd, 8)
     if len(head) < 8:
         return None
     (n,) = struct.unpack("<Q", head)
-    return pickle.loads(stream.read(n))  # from the design process: trusted
+    return pickle.loads(_read_exactly(fd, n))  # from the design process: trusted
+
+
+def _waiting(fd: int) -> bool:
+    """Is a task already there (a worker started for a candidate at once, not a spare)?"""
+    return bool(select.select([fd], [], [], 0)[0])
 
 
 def _default(o):
@@ -99,7 +118,7 @@ def main() -> None:
     os.dup2(2, 1)  # stray prints go to the stderr file
     sys.stdout = sys.stderr
     channel = Channel(protocol_fd)
-    stdin = sys.stdin.buffer
+    stdin = sys.stdin.fileno()
     setup = _read(stdin)
     if setup is None:
         return
@@ -113,9 +132,13 @@ def main() -> None:
         from .. import _program_cache
 
         _program_cache.enable(os.path.join(cache, "programs"))
-    # evosax builds its algorithms when imported (~1 s): done while the worker waits for
-    # its task (a spare warming up), not in its first swarm
-    import evosax.algorithms  # noqa: F401
+    if not _waiting(stdin):
+        # a spare, waiting for its candidate: what attempts import later is imported now
+        # (evosax builds its algorithms when imported, ~0.7 s; diffrax, ~0.8 s, for the
+        # finalist checks' reference solves), not in its first swarm. A worker whose task
+        # is already there (the run's first) imports each when it needs it, if it does.
+        import diffrax  # noqa: F401
+        import evosax.algorithms  # noqa: F401
 
     from . import tasks
 

@@ -21,6 +21,7 @@ from ..controllers import AbstractController, check_gains
 from ..scenario import truncated
 from ..simulation import initial_state, rollout
 from ..tuning import evaluate_nominal_and_batch, tune
+from ..tuning.pso import folded_key
 from ..tuning.space import ParameterSpace
 from ..verdict import Check, CheckKind, Failure, verify
 from .diagnosis import diagnose
@@ -232,7 +233,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
     )
     template = checked["controller"]
     try:
-        key = jax.random.fold_in(jax.random.key(job.seed), job.aid)  # any int seed
+        key = folded_key(job.seed, job.aid)  # any int seed
         res = tune(
             tune_problem,
             template,
@@ -255,7 +256,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
             res2 = tune(
                 tune_problem,
                 template,
-                key=jax.random.fold_in(key, 1),
+                key=folded_key(job.seed, job.aid, 1),
                 seeds=(res.controller,),
                 population=job.population,
                 generations=2 * job.generations,

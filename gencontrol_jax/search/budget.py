@@ -50,6 +50,17 @@ class Budget:
             return f"no improvement for {s.patience} rounds"
         return ""
 
+    def last_round(self, history: History) -> bool:
+        """Is the next round certainly the last? The best design passes and one more
+        round that ends with it passing stops the run, whatever that round finds (the
+        best design can only be replaced by a better one, which passes too)."""
+        best = history.best
+        return (
+            best is not None
+            and best.diagnosis.passed
+            and self.passed_rounds + 1 > self.settings.extra_rounds
+        )
+
     def room(self, history: History) -> int:
         """How many candidates the next round may still try (at least one)."""
         return max(1, self.settings.max_attempts - len(history.attempts))

@@ -223,17 +223,19 @@ class RayPool:
             raise WorkerFailure(reply["failure"])
         return reply["result"]
 
-    def run(self, task: dict, on_event=None) -> dict:
-        """Run ``task`` on the cluster and wait for it (raises :class:`WorkerFailure`)."""
+    def run(self, task: dict, on_event=None, *, last: bool = False) -> dict:
+        """Run ``task`` on the cluster and wait for it (raises :class:`WorkerFailure`;
+        ``last`` is the local pool's hint, of no use here: each task starts its own)."""
         t0 = time.monotonic()
         return self._collect(self._submit(task), t0 + self._per_try(), t0, on_event)
 
-    def map(self, tasks: list[dict], on_event=None, on_done=None) -> list:
-        """Run ``tasks`` in parallel; slot ``i`` holds task ``i``'s result or its
-        :class:`WorkerFailure`. As each task finishes (in any order), its events reach
-        ``on_event(i, event)`` and its outcome ``on_done(i, outcome)``. The wait for the
-        next result is bounded by one task's limits (each try: the worker's wall time
-        plus a margin) from the last result or the start, times the queue's waves."""
+    def map(self, tasks: list[dict], on_event=None, on_done=None, *, last: bool = False) -> list:
+        """Run ``tasks`` in parallel (``last``: as :meth:`run`); slot ``i`` holds task
+        ``i``'s result or its :class:`WorkerFailure`. As each task finishes (in any
+        order), its events reach ``on_event(i, event)`` and its outcome ``on_done(i,
+        outcome)``. The wait for the next result is bounded by one task's limits (each
+        try: the worker's wall time plus a margin) from the last result or the start,
+        times the queue's waves."""
         t0 = time.monotonic()
         waves = -(-len(tasks) // self.slots)  # tasks beyond the slots wait for a free one
         deadline = t0 + self._per_try() * waves

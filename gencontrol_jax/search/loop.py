@@ -132,7 +132,9 @@ class _Runner:
         if self.rounds_done:
             self.emit("resumed", rounds_done=self.rounds_done, attempts=len(self.history.attempts))
 
-    def attempts(self, cands: list[Candidate], round_: int, done: Callable) -> None:
+    def attempts(
+        self, cands: list[Candidate], round_: int, done: Callable, *, last: bool = False
+    ) -> None:
         """Check, tune and evaluate a round's candidates, handing each finished attempt
         to ``done`` in order as soon as it and those before it are finished (so a killed
         run loses no finished attempt). Their worker tasks go to the executor together
@@ -171,7 +173,7 @@ class _Runner:
                 self.worker_event(e)
 
         flush()
-        self.pool.map([task for _, _, task in pending], event, finished)
+        self.pool.map([task for _, _, task in pending], event, finished, last=last)
         flush()
 
     def _prepare(self, cand: Candidate, round_: int, aid: int, best: Attempt | None):
@@ -321,7 +323,10 @@ class _Runner:
                     met = self.history.best is not None and self.history.best.diagnosis.passed
                     stop = ("spec met; " if met else "") + "the policy has no further move"
                     break
-            self.attempts(cands[: budget.room(self.history)], round_, self.record)
+            # the last round of a run with no task after it: no spare worker for its
+            # last candidate (it would take a core from that candidate's swarm)
+            last = budget.last_round(self.history) and not s.baselines
+            self.attempts(cands[: budget.room(self.history)], round_, self.record, last=last)
             budget.close_round(self.history, round_)
             best = self.history.best
             self.emit(

@@ -89,10 +89,9 @@ def task_leaves(task, setup, emit):
 
 def task_baseline(task, setup, emit):
     """Tune a library template with the run's budget (the report's comparison)."""
-    import jax
-
     from ..controllers import get_template
     from ..tuning import evaluate_nominal_and_batch, tune
+    from ..tuning.pso import folded_key
 
     problems, nominal = setup["problems"], setup["nominal"]
     tune_problem = problems["batch"] or problems["nominal"]
@@ -100,7 +99,7 @@ def task_baseline(task, setup, emit):
     res = tune(
         tune_problem,
         template,
-        key=jax.random.fold_in(jax.random.key(task["seed"]), task["offset"]),
+        key=folded_key(task["seed"], task["offset"]),
         population=task["population"],
         generations=task["generations"],
     )

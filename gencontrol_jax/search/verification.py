@@ -32,7 +32,11 @@ def verify_late(
     )
     spec = {"source": best.candidate.source, "unit_point": list(best.unit_point)}
     try:
-        res = pool.run({"task": "verify", "controller": spec, "job": asdict(job)}, on_event)
+        res = pool.run(
+            {"task": "verify", "controller": spec, "job": asdict(job)},
+            on_event,
+            last=not s.baselines,  # (the baselines' tasks follow)
+        )
     except WorkerFailure as e:
         emit("check", id=best.id, ok=False, stage="verification", reason=str(e))
         return best
@@ -72,7 +76,7 @@ def tune_baselines(
         else:
             emit("baseline", **{k: v for k, v in res.items() if k != "ok"})
 
-    pool.map(tasks, None, done)
+    pool.map(tasks, None, done, last=True)
 
 
 def verification_of(best: Attempt | None) -> dict:

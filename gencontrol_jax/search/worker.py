@@ -438,16 +438,17 @@ class WorkerPool:
             numeric=self.numeric,
         )
 
-    def get(self) -> Worker:
+    def get(self, *, last: bool = False) -> Worker:
         """A started worker for the next candidate, and the one after it started now
-        (it imports Python and JAX and loads the problems while this one works)."""
+        (it imports Python and JAX and loads the problems while this one works), unless
+        ``last``: no task follows (a spare would only take a core from this one)."""
         with self._lock:
             w, self._spare = self._spare, None
         if w is None or w.proc.poll() is not None:
             if w is not None:
                 w.close()
             w = self._new()
-        if self.spares:
+        if self.spares and not last:
             try:
                 spare = self._new()
             except BaseException:
@@ -457,9 +458,10 @@ class WorkerPool:
                 self._spare = spare
         return w
 
-    def run(self, task: dict, on_event=None) -> dict:
-        """Run ``task`` in a fresh worker and retire the worker afterwards."""
-        w = self.get()
+    def run(self, task: dict, on_event=None, *, last: bool = False) -> dict:
+        """Run ``task`` in a fresh worker and retire the worker afterwards (``last``: no
+        spare is started for a task after it)."""
+        w = self.get(last=last)
         try:
             return w.request(task, on_event)
         finally:
@@ -471,16 +473,17 @@ class WorkerPool:
         if w is not None:
             w.close()
 
-    def map(self, tasks: list[dict], on_event=None, on_done=None) -> list:
+    def map(self, tasks: list[dict], on_event=None, on_done=None, *, last: bool = False) -> list:
         """Run ``tasks`` one after another, each in a fresh worker; a task's slot holds
         its result, or the :class:`WorkerFailure` that ended it (the others still run).
         ``on_event(i, event)`` gets task ``i``'s events as they happen, ``on_done(i,
-        outcome)`` its outcome as soon as it is known."""
+        outcome)`` its outcome as soon as it is known. ``last``: no task follows these
+        (the last one's worker starts no spare)."""
         out = []
         for i, task in enumerate(tasks):
             forward = None if on_event is None else (lambda e, i=i: on_event(i, e))
             try:
-                out.append(self.run(task, forward))
+                out.append(self.run(task, forward, last=last and i == len(tasks) - 1))
             except WorkerFailure as e:
                 out.append(e)
             if on_done is not None:

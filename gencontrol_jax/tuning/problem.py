@@ -93,7 +93,7 @@ class Problem(eqx.Module):
         objective and solver? Then ``other``'s evaluation is member 0 of this one's."""
         if other.batch_size != 1 or self.delay != other.delay:
             return False
-        mine = jax.tree.map(lambda a: a[:1], (self.plants, self.scenarios))
+        mine = jax.tree.map(lambda a: np.asarray(a)[:1], (self.plants, self.scenarios))
         theirs = (other.plants, other.scenarios)
         if jax.tree.structure(mine) != jax.tree.structure(theirs):
             return False

@@ -18,7 +18,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .. import _program_cache as program_cache
@@ -252,10 +251,10 @@ def minimize(
             args,
             replicated,
         )
-        best_hist.append(np.asarray(best))
+        best_hist.append(np.asarray(best))  # (on the host: no indexing program)
         gen_hist.append(np.asarray(gen_best))
         if progress is not None:
-            progress((i + 1) * length - 1, float(best[-1]))
+            progress((i + 1) * length - 1, float(best_hist[-1][-1]))
     return SwarmResult(
         best=np.asarray(state.best_solution),
         cost=float(state.best_fitness),
@@ -333,7 +332,7 @@ def tune(
         progress=progress,
         mesh=mesh,
     )
-    z_best, cost = jnp.asarray(swarm.best), swarm.cost
+    z_best, cost = jax.device_put(swarm.best), swarm.cost  # (jnp.asarray compiles a copy)
     polish = None
     if polish_steps > 0:
         z_pol, j_pol, hist = _polish(z_best, space, controller, problem, polish_steps, polish_lr)
@@ -363,6 +362,27 @@ def tune(
 
 
 @program_cache.jit
+def _folded_key(seed, data):
+    key = jax.random.key(seed)
+    for d in data:
+        key = jax.random.fold_in(key, d)
+    return key
+
+
+def folded_key(seed: int, *data: int) -> jax.Array:
+    """``fold_in(... fold_in(key(seed), data[0]) ..., data[-1])``, the same key, from one
+    stored program (eager, each of its operations is compiled in every fresh worker);
+    eager for numbers outside int32."""
+    values = (seed, *data)
+    if all(-(2**31) <= v < 2**31 for v in values) and all(v >= 0 for v in data):
+        return _folded_key(np.asarray(seed, np.int32), tuple(np.asarray(d, np.int32) for d in data))
+    key = jax.random.key(seed)
+    for d in data:
+        key = jax.random.fold_in(key, d)
+    return key
+
+
+@program_cache.jit
 def _encode(space: ParameterSpace, controllers: tuple) -> jax.Array:
     """The unit-cube points of ``controllers``, stacked (one program)."""
     return jnp.stack([space.encode(c) for c in controllers])
@@ -370,6 +390,8 @@ def _encode(space: ParameterSpace, controllers: tuple) -> jax.Array:
 
 @eqx.filter_jit
 def _polish(z0, space, template, problem, steps: int, lr: float):
+    import optax  # here: only a polish needs it
+
     opt = optax.adam(lr)
 
     def loss(z):

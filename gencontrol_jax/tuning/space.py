@@ -37,9 +37,10 @@ class ParameterSpace(eqx.Module):
             highs += [b.high] * size
             logs += [b.log] * size
         f = jnp.result_type(float)
-        return cls(
-            names=names, low=jnp.asarray(lows, f), high=jnp.asarray(highs, f), log=jnp.asarray(logs)
-        )
+        # put on the device from the host (jnp.asarray would compile a conversion)
+        low, high, log = (np.asarray(lows, f), np.asarray(highs, f), np.asarray(logs, bool))
+        low, high, log = jax.device_put((low, high, log))
+        return cls(names=names, low=low, high=high, log=log)
 
     @property
     def dim(self) -> int:
