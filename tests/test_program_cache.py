@@ -368,3 +368,27 @@ def test_host_values_reach_the_device_without_a_program(problem, nominal):
     assert float(values[0]) == 1.25 and values[2].shape == (13,)
     assert space.low.shape == (space.dim,) and space.log.dtype == bool
     assert leads
+
+
+def test_the_reports_linear_analysis_is_loaded_not_traced(paper, nominal, cache):
+    """The report's worker linearises the final loop: from stored programs, the same
+    figures as traced ones."""
+    from gencontrol_jax.analysis import analyse
+
+    plant, scenario, _ = paper
+    scenario = truncated(scenario, 1500)
+    ctrl = gc.get_template("smc_boundary_layer").default(nominal)
+    pc.enable(None)
+    plain = analyse(plant, ctrl, scenario)
+    pc.enable(cache)
+    analyse(plant, ctrl, scenario)  # traced and stored
+    pc.forget()
+    seen, listener = _traces("_linearise_jit")
+    before = dict(pc.stats)
+    try:
+        loaded = analyse(plant, ctrl, scenario)
+    finally:
+        _unregister(listener)
+    assert seen == [] and pc.counts_since(before)["loaded"] == 2
+    np.testing.assert_array_equal(loaded.poles_z, plain.poles_z)
+    assert loaded.phase_margin == plain.phase_margin

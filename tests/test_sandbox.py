@@ -440,11 +440,13 @@ def test_the_warm_spare_outlives_its_start_and_is_used(paper, nominal):
 def test_a_worker_imports_what_its_task_needs():
     """What the worker imports before its first task (its start is the run's first wait):
     not the reference solver's diffrax, scipy or optax, which most attempts never use (a
-    spare, waiting for its task, imports diffrax and evosax then)."""
+    spare, waiting for its task, imports diffrax and evosax then), nor matplotlib (the
+    report's worker only simulates and linearises)."""
     code = (
         "import sys, gencontrol_jax.search._worker, gencontrol_jax.search.tasks\n"
-        "print(sorted(m for m in ('diffrax', 'scipy', 'optax', 'optimistix', 'litellm')"
-        " if m in sys.modules))"
+        "import gencontrol_jax.analysis  # the report task's linear analysis\n"
+        "print(sorted(m for m in ('diffrax', 'scipy', 'optax', 'optimistix', 'litellm',"
+        " 'matplotlib') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

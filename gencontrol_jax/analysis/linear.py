@@ -6,10 +6,10 @@ plots live in :mod:`gencontrol_jax.report.plots`."""
 
 from dataclasses import dataclass, field
 
-import equinox as eqx
 import jax
 import numpy as np
 
+from .. import _program_cache as program_cache
 from ..controllers import AbstractController
 from ..integrators import RK4, AbstractIntegrator
 from ..plants import AbstractPlant
@@ -75,8 +75,16 @@ class LoopAnalysis:
         }
 
 
-_linearise_jit = eqx.filter_jit(linearise)
-_op_jit = eqx.filter_jit(operating_point)
+@program_cache.jit
+def _op_jit(plant, controller, scenario, integrator, delay: bool):
+    # (positional: the program cache keys positional calls; a worker running the
+    # report's analysis loads both programs instead of tracing them)
+    return operating_point(plant, controller, scenario, integrator=integrator, delay=delay)
+
+
+@program_cache.jit
+def _linearise_jit(plant, controller, op, dt: float, integrator, delay: bool):
+    return linearise(plant, controller, op, dt, integrator=integrator, delay=delay)
 
 
 def analyse(
@@ -97,10 +105,8 @@ def analyse(
     from scipy.optimize import brentq
 
     if op is None:
-        op = _op_jit(plant, controller, scenario, integrator=integrator, delay=delay)
-    lin = _linearise_jit(
-        plant, controller, op, scenario.control_period, integrator=integrator, delay=delay
-    )
+        op = _op_jit(plant, controller, scenario, integrator, delay)
+    lin = _linearise_jit(plant, controller, op, scenario.control_period, integrator, delay)
     lin64 = jax.tree.map(lambda a: np.asarray(a, dtype=np.float64), lin)
 
     def loop_at(w):
