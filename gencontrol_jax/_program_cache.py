@@ -458,9 +458,14 @@ def _memo_key(static, dyn_leaves, dyn_tree) -> tuple:
         )
         for a in dyn_leaves
     )
-    memo = (library_fingerprint(), _environment(), static_tree, tagged, dyn_tree, arrays)
+    env = _environment()
+    env = _ENVIRONMENTS.setdefault(env, env)  # one copy of each (~5 KB) for every entry
+    memo = (library_fingerprint(), env, static_tree, tagged, dyn_tree, arrays)
     hash(memo)
     return memo
+
+
+_ENVIRONMENTS: dict[bytes, bytes] = {}
 
 
 # --- the cached jit -----------------------------------------------------------------
@@ -555,13 +560,19 @@ class _CachedJit:
 
     def _key(self, static, leaves, dyn_tree) -> str:
         """The call's key, computed once per distinct call in this process (a swarm's
-        chunks repeat one call: fingerprinting its arguments took ~10 ms each time)."""
+        chunks repeat one call: fingerprinting its arguments took ~10 ms each time).
+
+        A memo hit is trusted only for a program this process holds: the memo compares
+        static fields by ``==`` (as ``eqx.filter_jit`` does, so a hit runs the program
+        filter_jit would), where the key tells apart values ``==`` merges (1 and 1.0,
+        0.0 and -0.0 in a static field); every program stored or loaded is keyed by a
+        fingerprint of its own call."""
         try:
             memo = _memo_key(static, leaves, dyn_tree)
             key = self._keys.get(memo)
         except Exception:  # an unhashable static part, a comparison that fails: no memo
             return _key(self._fn, static, leaves, dyn_tree)
-        if key is None:
+        if key is None or key not in self._loaded:
             key = _key(self._fn, static, leaves, dyn_tree)
             if len(self._keys) >= _MEMO_SIZE:
                 self._keys.clear()

@@ -37,19 +37,20 @@ def paper_run(tmp_path_factory, paper):
             scenario,
             run_dir=run_dir,
             batch=gc.uncertainty_batch(plant, scenario, UNCERTAINTY),
-            settings=DesignSettings(population=32, generations=20),
+            # (no comparison templates: nothing follows the rounds, as in design_time.py)
+            settings=DesignSettings(population=32, generations=20, baselines=()),
         )
     return res
 
 
-def test_a_run_starts_one_worker_per_task(paper_run):
-    """One fresh worker per candidate (and per baseline template tuned for the report),
-    the next one started while the current one works, and none after the last task (a
-    spare would only take a core from the last swarm)."""
+def test_a_run_starts_one_worker_per_attempt(paper_run):
+    """One fresh worker per candidate, the next one started while the current one
+    works, and none after the last (its round ends the run, the spec met, and no
+    baseline follows: a spare would only take a core from the last swarm)."""
     assert paper_run.stop_reason == "spec met"
-    baselines = [e for e in events(paper_run.run_dir) if e["type"] == "baseline"]
-    assert len(paper_run.history.attempts) == 4 and len(baselines) == 2
-    assert len(WORKERS) == 4 + 2
+    assert not [e for e in events(paper_run.run_dir) if e["type"] == "baseline"]
+    assert len(paper_run.history.attempts) == 4
+    assert len(WORKERS) == 4
 
 
 def test_rule_policy_evolves_smc_to_adaptive(paper_run):

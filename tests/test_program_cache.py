@@ -297,6 +297,13 @@ def test_a_repeated_call_is_keyed_once(problem, nominal, cache, monkeypatch):
     evaluate(problem, ctrl)
     assert keyed == ["_evaluate"] * 3
     assert len(list(cache.glob("*.program"))) == 3
+    # a memo hit is trusted only for a program this process holds (one whose build
+    # failed, or one dropped: its call is fingerprinted again)
+    from gencontrol_jax.tuning import problem as problem_module
+
+    problem_module._evaluate._loaded.clear()
+    evaluate(problem, ctrl)
+    assert keyed == ["_evaluate"] * 4
 
 
 def test_the_memo_tells_apart_static_leaves_python_calls_equal():
@@ -323,17 +330,14 @@ def test_a_key_from_one_stored_program_is_the_eager_key(cache):
             key = jax.random.fold_in(key, d)
         return jax.random.key_data(key)
 
-    cases = [(0, 3), (7, 2, 1), (2**31 - 1, 0), (-5, 9), (2**40, 1), (3,)]
-    for case in cases:
+    stored = [(0, 3), (7, 2, 1), (2**31 - 1, 0), (12, 9)]  # two programs: 1 and 2 folds
+    for case in [*stored, (-5, 9), (2**40, 1), (3,)]:  # (the last three eager)
         np.testing.assert_array_equal(jax.random.key_data(folded_key(*case)), eager(*case))
     pc.forget()
-    lowered, listener = _lowerings()
-    try:
-        for case in cases[:4]:
-            folded_key(*case)
-    finally:
-        _unregister(listener)
-    assert lowered == []
+    before = dict(pc.stats)
+    for case in stored:
+        np.testing.assert_array_equal(jax.random.key_data(folded_key(*case)), eager(*case))
+    assert pc.counts_since(before) == {"loaded": 2, "compiled": 0, "uncached": 0}
 
 
 def _lowerings():
@@ -348,26 +352,46 @@ def _lowerings():
     return seen, listener
 
 
-def test_host_values_reach_the_device_without_a_program(problem, nominal):
-    """A fresh worker compiled a conversion program for each shape jnp.asarray met (a
-    candidate's gains, its search space, the nominal member's slice): none now."""
-    from gencontrol_jax.controllers.base import gain
-    from gencontrol_jax.tuning.space import ParameterSpace
+HOST_VALUES = """
+import jax, numpy as np
+import gencontrol_jax as gc
+from gencontrol_jax.controllers.base import gain
+from gencontrol_jax.scenario import truncated
+from gencontrol_jax.tuning import Problem
+from gencontrol_jax.tuning.space import ParameterSpace
 
-    ctrl = gc.get_template("adaptive_smc").default(nominal)
-    one = Problem.build(*problem.member(0), problem.objective)
-    lowered, listener = _lowerings()
-    try:
-        values = [gain(1.25), gain(np.float32(3.0)), gain(np.arange(13.0))]
-        space = ParameterSpace.of(ctrl)
-        leads = problem.leads(one)
-    finally:
-        _unregister(listener)
-    assert lowered == []
-    assert [v.dtype for v in values] == [jax.numpy.result_type(float)] * 3
-    assert float(values[0]) == 1.25 and values[2].shape == (13,)
-    assert space.low.shape == (space.dim,) and space.log.dtype == bool
-    assert leads
+case = gc.paper_case()
+plant, scenario, objective = case
+batch = Problem.build(*gc.uncertainty_batch(plant, truncated(scenario, 100), {"inductance": 0.3}))
+ctrl = gc.get_template("adaptive_smc").default(case.nominal_values())
+one = Problem.build(*batch.member(0), batch.objective)
+lowered = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda name, d, **kw: name.endswith("jaxpr_to_mlir_module_duration")
+    and lowered.append(kw.get("fun_name"))
+)
+values = [gain(1.25), gain(np.float32(3.0)), gain(np.arange(13.0))]
+space = ParameterSpace.of(ctrl)
+assert batch.leads(one)
+assert [v.dtype for v in values] == [jax.numpy.result_type(float)] * 3
+assert float(values[0]) == 1.25 and values[2].shape == (13,)
+assert space.low.shape == (space.dim,) and space.log.dtype == bool
+print(lowered)
+"""
+
+
+def test_host_values_reach_the_device_without_a_program():
+    """A fresh worker compiled a conversion program for each shape jnp.asarray met (a
+    candidate's gains, its search space, the nominal member's slice): none now (in a
+    fresh process, so no program an earlier test compiled hides one)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", HOST_VALUES], capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]"
 
 
 def test_the_reports_linear_analysis_is_loaded_not_traced(paper, nominal, cache):

@@ -118,7 +118,10 @@ def main() -> None:
     os.dup2(2, 1)  # stray prints go to the stderr file
     sys.stdout = sys.stderr
     channel = Channel(protocol_fd)
-    stdin = sys.stdin.fileno()
+    stdin = os.dup(0)  # the protocol's input, private (as its output is)
+    devnull = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(devnull, 0)
+    os.close(devnull)
     setup = _read(stdin)
     if setup is None:
         return

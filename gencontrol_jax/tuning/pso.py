@@ -372,9 +372,10 @@ def _folded_key(seed, data):
 def folded_key(seed: int, *data: int) -> jax.Array:
     """``fold_in(... fold_in(key(seed), data[0]) ..., data[-1])``, the same key, from one
     stored program (eager, each of its operations is compiled in every fresh worker);
-    eager for numbers outside int32."""
+    eager for anything but ints in ``[0, 2**31)``."""
     values = (seed, *data)
-    if all(-(2**31) <= v < 2**31 for v in values) and all(v >= 0 for v in data):
+    # (non-negative ints only: a negative seed's key has another high word under x64)
+    if all(isinstance(v, (int, np.integer)) and 0 <= v < 2**31 for v in values):
         return _folded_key(np.asarray(seed, np.int32), tuple(np.asarray(d, np.int32) for d in data))
     key = jax.random.key(seed)
     for d in data:
