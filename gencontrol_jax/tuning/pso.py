@@ -361,12 +361,14 @@ def tune(
     )
 
 
-@program_cache.jit
-def _folded_key(seed, data):
+def _fold(seed, data):
     key = jax.random.key(seed)
     for d in data:
         key = jax.random.fold_in(key, d)
     return key
+
+
+_folded_key = program_cache.jit(_fold)
 
 
 def folded_key(seed: int, *data: int) -> jax.Array:
@@ -377,10 +379,7 @@ def folded_key(seed: int, *data: int) -> jax.Array:
     # (non-negative ints only: a negative seed's key has another high word under x64)
     if all(isinstance(v, (int, np.integer)) and 0 <= v < 2**31 for v in values):
         return _folded_key(np.asarray(seed, np.int32), tuple(np.asarray(d, np.int32) for d in data))
-    key = jax.random.key(seed)
-    for d in data:
-        key = jax.random.fold_in(key, d)
-    return key
+    return _fold(seed, data)
 
 
 @program_cache.jit
