@@ -69,15 +69,17 @@ def _relays() -> list[int]:
     return out
 
 
-def _kill_one_relay_when(run: Path, ready, killed: list, timeout=240.0):
-    """Once ``ready(events)`` holds, SIGKILL the first Ray worker seen running a task
-    (its title is ray::_relay from the task's start to its reply, which includes the
-    sandboxed worker's start: seconds)."""
+def _kill_one_relay_when(run: Path, ready, killed: list, together: list, timeout=240.0):
+    """Once ``ready(events)`` holds and two Ray workers are running a task at the same
+    time (a round's two candidates in parallel), SIGKILL the first of them; ``together``
+    gets the pids seen running at once. A Ray worker's title is ray::_relay from its
+    task's start to its reply, which includes the sandboxed worker's start: seconds."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         if ready(_events(run)):
             pids = _relays()
-            if pids:
+            if len(pids) >= 2:
+                together.extend(pids)
                 os.kill(pids[0], signal.SIGKILL)
                 killed.append(pids[0])
                 return
@@ -88,12 +90,32 @@ def _round_one_started(events):
     return any(e["type"] == "proposal" and e["id"] == 1 for e in events)
 
 
+def _warm_two_ray_workers():
+    """Two Ray worker processes import the library at the same time (a relay task's
+    import), so that a round's two tasks start together: a cold Ray worker takes seconds
+    to import it, longer than the small design's tasks run with warm caches, and the
+    round's second task would then start only after the first had ended."""
+
+    def warm(seconds):  # defined here: Ray ships it by value
+        import gencontrol_jax.search.cluster  # noqa: F401
+
+        time.sleep(seconds)
+        return os.getpid()
+
+    task = ray.remote(num_cpus=1)(warm)
+    pids = ray.get([task.remote(2.0) for _ in range(2)], timeout=300)
+    assert len(set(pids)) == 2, pids
+
+
 def _design_killing_one_worker(run: Path, retries: int):
     """The small design with two candidates per round on Ray, one Ray worker SIGKILLed
-    as soon as round 1 has started: ``(result, [killed pid])``."""
+    once round 1 has started and both its candidates run: ``(result, [killed pid],
+    [pids running at once])``."""
+    _warm_two_ray_workers()
     killed: list[int] = []
+    together: list[int] = []
     watcher = threading.Thread(
-        target=_kill_one_relay_when, args=(run, _round_one_started, killed), daemon=True
+        target=_kill_one_relay_when, args=(run, _round_one_started, killed, together), daemon=True
     )
     watcher.start()
     plant, scenario, _ = gc.paper_case()
@@ -105,15 +127,15 @@ def _design_killing_one_worker(run: Path, retries: int):
         settings=DesignSettings(**SMALL, workers="ray", worker_retries=retries),
     )
     watcher.join()
-    return res, killed
+    return res, killed, together
 
 
 def test_ray_round_runs_in_parallel_and_survives_a_killed_worker(cluster, local_run, tmp_path):
     """Two candidates per round on two Ray workers; one worker is SIGKILLed mid-tune:
     Ray retries its task and the run ends with exactly the local run's attempts."""
     run = tmp_path / "run"
-    res, killed = _design_killing_one_worker(run, retries=2)
-    assert killed, "no Ray worker was running a task to kill"
+    res, killed, together = _design_killing_one_worker(run, retries=2)
+    assert killed, "round 1's two candidates never ran at the same time on two Ray workers"
     assert _outcome(res) == _outcome(local_run)
     assert [a.round for a in res.history.attempts] == [0, 1, 1]
     assert res.best.id == local_run.best.id and res.best.cost == local_run.best.cost
@@ -124,10 +146,10 @@ def test_ray_round_runs_in_parallel_and_survives_a_killed_worker(cluster, local_
     assert sorted(ran_on) == [0, 1, 2]
     # the killed worker answered nothing in round 1 (it may have run round 0 before)
     assert killed[0] not in (ran_on[1], ran_on[2])
-    # the round's two tasks ran at the same time on two Ray workers
-    spans = {e["id"]: (e["t_start"], e["t_end"]) for e in events if e["type"] == "ran_on"}
-    (a0, a1), (b0, b1) = spans[1], spans[2]
-    assert a0 < b1 and b0 < a1, spans
+    # the round's two tasks ran at the same time on two Ray workers (seen by the watcher
+    # before its kill; the killed task's retry waits for a new Ray worker, so the spans
+    # of the tasks' last tries need not overlap)
+    assert len(set(together)) >= 2, together
     from gencontrol_jax.report.build import _ran_on_text
 
     assert "task(s) on" in _ran_on_text(events)
@@ -137,7 +159,7 @@ def test_ray_retries_are_bounded(cluster, tmp_path):
     """With no retries, a killed worker's candidate is a failed attempt naming the lost
     worker, and the run goes on to its next candidate."""
     run = tmp_path / "run"
-    res, killed = _design_killing_one_worker(run, retries=0)
+    res, killed, _ = _design_killing_one_worker(run, retries=0)
     assert killed
     failed = [a for a in res.history.attempts if not a.ok]
     assert len(failed) == 1 and "Ray worker lost after 0 retries" in failed[0].failure
