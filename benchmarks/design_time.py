@@ -27,10 +27,21 @@ from git revision ``REV`` (a temporary worktree, this environment, in a child pr
 then from this tree, and prints each phase of both with the ratio: a speed change
 measured beside its baseline in one invocation, with both lineages compared.
 
+With ``--command`` it times the README's main command itself, ``gencontrol design --out
+DIR`` (``--no-report`` with ``--command-args``), as a user waits for it: a child process
+from start to exit, its interpreter start and imports included; the phases come from its
+event log (``start-up``: from the command's start to its run's first event). On a fresh
+compilation cache it runs once to fill it, then ``--repeat`` times warm. With ``--against
+REV`` the same from a worktree of ``REV`` (its code on ``PYTHONPATH``, this environment),
+the two trees' warm runs alternating (REV, this, REV, this, ...) so that drift of a
+shared machine falls on both.
+
 Writes ``benchmarks/results/design_time.json``.
 
     python benchmarks/design_time.py [--report] [--cold-and-warm | --xla-defaults-baseline]
         [--cold-and-warm --against REV] [--out runs/design_time]
+    python benchmarks/design_time.py --command [--against REV] [--repeat 2]
+        [--command-args="--no-report"]
 """
 
 import argparse
@@ -125,6 +136,99 @@ def run_once(cfg, out: Path, report: bool) -> dict:
     return row
 
 
+def run_command(tree: Path, out: Path, cache: Path, extra: list[str]) -> dict:
+    """The main command from ``tree``'s code in a child process: its wall time and the
+    breakdown of its event log."""
+    if out.exists():
+        shutil.rmtree(out)
+    path = [str(tree), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(path),
+        "GENCONTROL_COMPILATION_CACHE": str(cache),
+    }
+    cmd = [sys.executable, "-m", "gencontrol_jax.cli", "design", "--out", str(out), *extra]
+    t0 = time.time()
+    done = subprocess.run(cmd, env=env, cwd=str(tree), capture_output=True, text=True)
+    wall = time.time() - t0
+    if done.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stdout}\n{done.stderr}")
+    events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
+    row = {"start-up": events[0]["time"] - t0, **breakdown(events)}
+    row["after the run"] = wall - (events[-1]["time"] - t0)  # the report, the exit
+    row["wall"] = wall
+    lines = [x for x in done.stdout.splitlines() if x.startswith("lineage: ")]
+    row["lineage"] = lines[0][len("lineage: ") :] if lines else None
+    return row
+
+
+def command_times(args, out: Path) -> dict:
+    """``--command``: the main command timed cold, then warm ``--repeat`` times, from this
+    tree and (``--against``) a worktree of another revision, alternating."""
+    extra = args.command_args.split() if args.command_args else []
+    root = Path(__file__).resolve().parents[1]
+    trees = {"this": root}
+    scratch = Path(tempfile.mkdtemp(prefix="gencontrol-cmd-"))
+    if args.against:
+        trees = {args.against: scratch / "tree", "this": root}
+        subprocess.run(
+            [
+                "git",
+                "-C",
+                str(root),
+                "worktree",
+                "add",
+                "--detach",
+                "-q",
+                str(trees[args.against]),
+                args.against,
+            ],
+            check=True,
+        )
+    try:
+        caches = {label: scratch / f"cache-{i}" for i, label in enumerate(trees)}
+        runs: dict[str, list[dict]] = {label: [] for label in trees}
+        for label, tree in trees.items():
+            print(f"{label}: filling a fresh cache", flush=True)
+            runs[label].append(run_command(tree, out / label, caches[label], extra))
+        for i in range(args.repeat):
+            for label, tree in trees.items():
+                runs[label].append(run_command(tree, out / label, caches[label], extra))
+                print(f"{label} warm {i + 1}: {runs[label][-1]['wall']:.1f} s", flush=True)
+    finally:
+        if args.against:
+            subprocess.run(
+                ["git", "-C", str(root), "worktree", "remove", "--force", str(trees[args.against])]
+            )
+        shutil.rmtree(scratch, ignore_errors=True)
+    keys = [k for k, v in runs["this"][0].items() if isinstance(v, float)]
+    head = "".join(
+        f" {label + (' cold' if j == 0 else f' w{j}'):>12s}"
+        for label in runs
+        for j in range(len(runs[label]))
+    )
+    print(f"{'phase':14s}{head}")
+    for k in keys:
+        print(
+            f"{k:14s}" + "".join(f" {r.get(k, 0.0):12.1f}" for label in runs for r in runs[label])
+        )
+    result = {"command": ["gencontrol", "design", "--out", "DIR", *extra], "runs": runs}
+    if args.against:
+        base = [r["wall"] for r in runs[args.against][1:]]
+        mine = [r["wall"] for r in runs["this"][1:]]
+        ratio = (sum(mine) / len(mine)) / (sum(base) / len(base))
+        same = all(
+            r["lineage"] == runs["this"][0]["lineage"] for label in runs for r in runs[label]
+        )
+        print(
+            f"warm wall, mean: {args.against} {sum(base) / len(base):.1f} s, this "
+            f"{sum(mine) / len(mine):.1f} s, ratio {ratio:.2f}; lineage "
+            f"{'identical' if same else 'DIFFERS'}: {runs['this'][0]['lineage']}"
+        )
+        result.update(ratio_warm_wall=ratio, identical_lineage=same)
+    return result
+
+
 def compare(a: dict, b: dict, labels: tuple[str, str]) -> dict:
     """Print two breakdowns side by side with their ratio ``b / a``."""
     print(f"{'phase':14s} {labels[0]:>10s} {labels[1]:>10s} {'ratio':>7s}")
@@ -164,10 +268,22 @@ def main() -> None:
         metavar="REV",
         help="first measure git revision REV the same way (temporary worktree), then this tree",
     )
+    ap.add_argument(
+        "--command",
+        action="store_true",
+        help="time the README's main command (gencontrol design) in child processes",
+    )
+    ap.add_argument("--repeat", type=int, default=2, help="warm runs per tree (--command)")
+    ap.add_argument("--command-args", default="", help="extra arguments (--command)")
     ap.add_argument("--out", default="runs/design_time")
     args = ap.parse_args()
-    cfg = load_config()
     out = Path(args.out)
+    if args.command:
+        result = command_times(args, out.resolve())
+        RESULTS.mkdir(exist_ok=True)
+        (RESULTS / "design_time_command.json").write_text(json.dumps(result, indent=2))
+        return
+    cfg = load_config()
     if args.against:
         if not args.cold_and_warm or args.xla_defaults_baseline:
             # (plain runs would share the machine's cache: the second warmed by the first)

@@ -12,8 +12,7 @@ swarm is padded with masked particles; tested).
 """
 
 import os
-
-import jax
+import sys
 
 _COUNT = "--xla_force_host_platform_device_count"
 _WIDTH = "--xla_cpu_prefer_vector_width"
@@ -46,6 +45,8 @@ def _has_avx512() -> bool:
 
 
 def _backend_started() -> bool:
+    if "jax" not in sys.modules:  # no JAX import yet (the command's first step): no backend
+        return False
     try:
         from jax._src import xla_bridge
 
@@ -137,6 +138,8 @@ def use_host_devices(
     if _COUNT in flags:  # the user's own XLA flag wins
         count = int(flags.split(_COUNT + "=", 1)[1].split()[0])
     if _backend_started():
+        import jax
+
         have = len(jax.devices("cpu"))
         if have != count:
             raise RuntimeError(
@@ -149,6 +152,7 @@ def use_host_devices(
     if flags != os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = flags
     if _COUNT not in flags:
-        jax.config.update("jax_num_cpu_devices", count)
-        os.environ["JAX_NUM_CPU_DEVICES"] = str(count)  # for child processes
+        os.environ["JAX_NUM_CPU_DEVICES"] = str(count)  # read by JAX at its import; children
+        if "jax" in sys.modules:  # imported already: its configuration read the old value
+            sys.modules["jax"].config.update("jax_num_cpu_devices", count)
     return count

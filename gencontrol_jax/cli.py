@@ -390,6 +390,13 @@ def main(argv=None) -> int:
         from ._devices import use_host_devices
 
         use_host_devices()  # every core a JAX device (GENCONTROL_HOST_DEVICES=n to choose)
+        if args.func is cmd_design:
+            from .search.worker import prestart
+
+            # the run's first candidate worker starts now (it imports JAX while this
+            # process imports the library and builds the run's problems); a run on Ray
+            # closes it unused
+            prestart()
         return args.func(args)
     except (ValueError, FileNotFoundError, FileExistsError, ImportError, RuntimeError) as e:
         print(f"gencontrol: error: {e}", file=sys.stderr)

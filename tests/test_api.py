@@ -3,6 +3,7 @@ exported, and no exported name hiding a module of the package."""
 
 import importlib
 import inspect
+import os
 import pkgutil
 import types
 
@@ -70,6 +71,47 @@ def test_the_facade_lists_every_re_export_in_all():
     from pathlib import Path
 
     source = Path(gc.__file__).read_text()
-    imported = set(re.findall(r"^from \S+ import \S+ as (\S+)$", source, re.M))
-    assert set(gc.__all__) == imported
+    imported = set(re.findall(r"^    from \S+ import \S+ as (\S+)$", source, re.M))
+    assert set(gc.__all__) == imported == set(gc._LAZY)  # static tools see what runs
     assert all(hasattr(gc, name) for name in gc.__all__)
+
+
+_LAZY_IMPORT = """
+import os, sys
+import gencontrol_jax as gc
+from gencontrol_jax import cli, search
+from gencontrol_jax.search import worker
+assert gc.use_host_devices(3) == 3
+light = sorted(m for m in ("jax", "equinox", "numpy") if m in sys.modules)
+print(light, os.environ["JAX_NUM_CPU_DEVICES"])
+import jax
+print(len(jax.devices("cpu")))
+print(gc.metrics.Metrics is gc.Metrics, search.design.__module__, callable(gc.paper_case))
+try:
+    gc.no_such_name
+except AttributeError as e:
+    print("AttributeError:", e)
+namespace = {}
+exec("from gencontrol_jax import *", namespace)
+print(sorted(set(gc.__all__) - set(namespace)), set(gc.__all__) <= set(dir(gc)))
+"""
+
+
+def test_the_package_imports_its_names_when_used():
+    """``import gencontrol_jax`` (and the worker module, and the host devices' set-up:
+    the ``gencontrol`` command's first steps) imports no JAX, so the command can start
+    its first candidate worker at once; every public name, submodule (``gc.metrics``)
+    and ``import *`` still works, the device count reaches JAX, and an unknown name is
+    an AttributeError."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    out = subprocess.run(
+        [sys.executable, "-c", _LAZY_IMPORT], capture_output=True, text=True, env=env, check=True
+    ).stdout.splitlines()
+    assert out[0] == "[] 3"
+    assert out[1] == "3"
+    assert out[2] == "True gencontrol_jax.search.loop True"
+    assert out[3].startswith("AttributeError:") and "no_such_name" in out[3]
+    assert out[4] == "[] True"

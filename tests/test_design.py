@@ -13,7 +13,7 @@ import pytest
 
 import gencontrol_jax as gc
 from gencontrol_jax.search import DesignSettings, design, load_best, resume
-from gencontrol_jax.search.worker import WorkerPool
+from gencontrol_jax.search.worker import Worker
 
 UNCERTAINTY = {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2}
 
@@ -29,9 +29,14 @@ WORKERS: list = []  # the workers the paper run started
 def paper_run(tmp_path_factory, paper):
     plant, scenario, _ = paper
     run_dir = tmp_path_factory.mktemp("design") / "paper"
-    new = WorkerPool._new
+    start = Worker.__init__
+
+    def counted(worker, setup, **kw):
+        WORKERS.append(setup is None)  # True: started before its setup (prestarted)
+        start(worker, setup, **kw)
+
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(WorkerPool, "_new", lambda pool: WORKERS.append(1) or new(pool))
+        mp.setattr(Worker, "__init__", counted)
         res = design(
             plant,
             scenario,
@@ -44,13 +49,15 @@ def paper_run(tmp_path_factory, paper):
 
 
 def test_a_run_starts_one_worker_per_attempt(paper_run):
-    """One fresh worker per candidate, the next one started while the current one
-    works, and none after the last (its round ends the run, the spec met, and no
-    baseline follows: a spare would only take a core from the last swarm)."""
+    """One fresh worker per candidate, the first started before the run's problems
+    were built, the next one started while the current one works, and none after the
+    last (its round ends the run, the spec met, and no baseline follows: a spare would
+    only take a core from the last swarm)."""
     assert paper_run.stop_reason == "spec met"
     assert not [e for e in events(paper_run.run_dir) if e["type"] == "baseline"]
     assert len(paper_run.history.attempts) == 4
-    assert len(WORKERS) == 4
+    # the first started at design's first line, before its problems existed
+    assert WORKERS == [True, False, False, False]
 
 
 def test_rule_policy_evolves_smc_to_adaptive(paper_run):

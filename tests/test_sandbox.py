@@ -437,6 +437,117 @@ def test_the_warm_spare_outlives_its_start_and_is_used(paper, nominal):
         pool.close()
 
 
+def test_a_prestarted_worker_is_the_first_pools_first_worker(paper, nominal):
+    """``worker.prestart`` (the command's first step, design's first line) starts the
+    run's first worker before its problems exist: the first pool that needs a worker
+    adopts it, with the pool's limits, sends it its setup, and it runs the task on it.
+    One started in another numeric environment is closed, not adopted, and a worker
+    closed before its setup came leaves no thread waiting for it."""
+    from gencontrol_jax.search import worker
+
+    plant, scenario, _ = paper
+    setup = {"problems": {"nominal": gc.Problem.build(plant, scenario), "batch": None}}
+    setup["nominal"] = nominal
+    worker.prestart()
+    early = worker._PRESTARTED[0]
+    pool = WorkerPool(setup, limits=Limits(wall_time=120), spares=False)
+    try:
+        w = pool.get()
+        assert w is early and not worker._PRESTARTED and pool.started == 1
+        assert w.limits == Limits(wall_time=120)
+        res = w.request({"task": "smoke", "source": gc.template_source("smc")})
+        assert res["ok"], res  # the smoke test simulated the setup's problem
+        w.close()
+        # a worker started before the environment changed is not what a pool starts now
+        worker.prestart()
+        stale = worker._PRESTARTED[0]
+        flags = os.environ.get("XLA_FLAGS")
+        os.environ["XLA_FLAGS"] = f"{flags or ''} --xla_cpu_use_thunk_runtime=true".strip()
+        try:
+            w = pool.get()
+        finally:
+            if flags is None:
+                os.environ.pop("XLA_FLAGS")
+            else:
+                os.environ["XLA_FLAGS"] = flags
+        assert w is not stale and stale.proc.poll() is not None and pool.started == 2
+        assert not stale._setup.is_alive()  # its setup thread ended with it
+        w.close()
+        worker.prestart()
+        unused = worker._PRESTARTED[0]
+        worker.discard_prestarted()
+        assert unused.proc.poll() is not None and not unused._setup.is_alive()
+        assert not worker._PRESTARTED
+    finally:
+        worker.discard_prestarted()
+        pool.close()
+
+
+_COMMAND_FIRST_STEP = """
+import sys
+from gencontrol_jax import cli
+from gencontrol_jax.search import worker
+
+def design_command(args):  # what the command has done before its design starts
+    w = worker._PRESTARTED[0]
+    print(len(worker._PRESTARTED), w.proc.poll() is None, "jax" in sys.modules)
+    print(w.proc.pid, w.scratch)
+    return 0
+
+cli.cmd_design = design_command
+sys.exit(cli.main(["design", "--out", sys.argv[1]]))
+"""
+
+
+def test_the_design_command_starts_its_first_worker_before_importing_jax(tmp_path):
+    """``gencontrol design``'s first step: the run's first worker is running before the
+    command has imported JAX (its own imports overlap the worker's), and it is closed
+    when the command exits without a pool taking it."""
+    out = subprocess.run(
+        [sys.executable, "-c", _COMMAND_FIRST_STEP, str(tmp_path / "run")],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+    )
+    first, (pid, scratch) = out.stdout.split()[:3], out.stdout.split()[3:]
+    assert first == ["1", "True", "False"], out.stderr
+    assert not Path(scratch).exists()  # closed at exit: its scratch folder is gone
+    try:  # and its process ended (gone, or a zombie not yet reaped by init)
+        state = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        state = "State:\tZ"
+    assert "State:\tZ" in state, state
+
+
+def test_library_tasks_share_one_worker_with_the_same_numbers(paper, nominal):
+    """The comparison templates (the library's own code, never a candidate's) are tuned
+    one after another in one worker, with the numbers each gets in a worker of its own;
+    a candidate's task is refused such a worker."""
+    plant, scenario, _ = paper
+    setup = {"problems": {"nominal": gc.Problem.build(plant, scenario), "batch": None}}
+    setup["nominal"] = nominal
+    tasks = [
+        {"task": "baseline", "template": name, "seed": 3, "offset": 10_000 + i}
+        | {"population": 4, "generations": 2}
+        for i, name in enumerate(("cascaded_pi", "pi_voltage"))
+    ]
+    alone = WorkerPool(setup, limits=Limits(wall_time=300))
+    shared = WorkerPool(setup, limits=Limits(wall_time=300))
+    try:
+        apart = alone.map(tasks, last=True)
+        together = shared.map(tasks, last=True, library=True)
+        assert alone.started == 2 and shared.started == 1
+        for a, b in zip(apart, together, strict=True):
+            assert a["ok"] and b["ok"], (a, b)
+            assert (a["template"], a["cost"], a["gains"]) == (b["template"], b["cost"], b["gains"])
+        with pytest.raises(ValueError, match="own worker"):
+            shared.map([{"task": "smoke", "source": gc.template_source("smc")}], library=True)
+    finally:
+        alone.close()
+        shared.close()
+
+
 def test_a_worker_imports_what_its_task_needs():
     """What the worker imports before its first task (its start is the run's first wait):
     not the reference solver's diffrax, scipy or optax, which most attempts never use (a

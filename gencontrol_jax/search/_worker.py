@@ -122,9 +122,7 @@ def main() -> None:
     devnull = os.open(os.devnull, os.O_RDONLY)
     os.dup2(devnull, 0)
     os.close(devnull)
-    setup = _read(stdin)
-    if setup is None:
-        return
+    first = sys.argv[2:3] == ["first"]  # the run's first worker: its task comes at once
     cache = os.environ.get("GENCONTROL_COMPILATION_CACHE")
     import jax
 
@@ -135,15 +133,18 @@ def main() -> None:
         from .. import _program_cache
 
         _program_cache.enable(os.path.join(cache, "programs"))
-    if not _waiting(stdin):
+    from . import tasks  # before the setup: a worker started early imports while it waits
+
+    setup = _read(stdin)
+    if setup is None:
+        return
+    if not first and not _waiting(stdin):
         # a spare, waiting for its candidate: what attempts import later is imported now
         # (evosax builds its algorithms when imported, ~0.7 s; diffrax, ~0.8 s, for the
         # finalist checks' reference solves), not in its first swarm. A worker whose task
         # is already there (the run's first) imports each when it needs it, if it does.
         import diffrax  # noqa: F401
         import evosax.algorithms  # noqa: F401
-
-    from . import tasks
 
     while True:
         task = _read(stdin)

@@ -229,8 +229,17 @@ class RayPool:
         t0 = time.monotonic()
         return self._collect(self._submit(task), t0 + self._per_try(), t0, on_event)
 
-    def map(self, tasks: list[dict], on_event=None, on_done=None, *, last: bool = False) -> list:
-        """Run ``tasks`` in parallel (``last``: as :meth:`run`); slot ``i`` holds task
+    def map(
+        self,
+        tasks: list[dict],
+        on_event=None,
+        on_done=None,
+        *,
+        last: bool = False,
+        library: bool = False,
+    ) -> list:
+        """Run ``tasks`` in parallel (``last``: as :meth:`run`; ``library``: the local
+        pool's hint, of no use here: each task runs in its own Ray task); slot ``i`` holds task
         ``i``'s result or its :class:`WorkerFailure`. As each task finishes (in any
         order), its events reach ``on_event(i, event)`` and its outcome ``on_done(i,
         outcome)``. The wait for the next result is bounded by one task's limits (each

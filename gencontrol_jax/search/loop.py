@@ -31,7 +31,7 @@ from .restricted import check_source
 from .settings import DesignSettings
 from .store import RunStore, load_best
 from .verification import tune_baselines, verification_of, verify_late
-from .worker import Limits, WorkerFailure
+from .worker import Limits, WorkerFailure, discard_prestarted, prestart
 
 
 @dataclass
@@ -403,6 +403,34 @@ def design(
         result.best.class_name, result.best.diagnosis.passed
     """
     policy = policy or RulePolicy()
+    if settings.workers is Workers.LOCAL:
+        prestart()  # the first worker imports JAX while the problems are built and stored
+    else:
+        discard_prestarted()  # (the command's, for a run whose workers are elsewhere)
+    try:
+        store = _create(
+            plant,
+            scenario,
+            objective,
+            run_dir,
+            policy,
+            batch,
+            settings,
+            extra_config,
+            implementation,
+        )
+        runner = _Runner(store, policy, progress)
+    except BaseException:
+        discard_prestarted()
+        raise
+    try:
+        return runner.run()
+    finally:
+        discard_prestarted()  # (a run that needed no worker)
+
+
+def _create(plant, scenario, objective, run_dir, policy, batch, settings, extra_config, impl):
+    """The run folder of a new design run, its settings and problems checked and stored."""
     objective = objective or Objective()
     fits = templates_for(plant)
     if settings.start is None:
@@ -415,7 +443,6 @@ def design(
             f"{' or '.join(f.__name__ for f in family)} plants; for "
             f"{type(plant).__name__} start from one of {', '.join(fits)}"
         )
-    impl = implementation
     nominal_problem = Problem.build(plant, scenario, objective=objective, implementation=impl)
     batch_problem = (
         Problem.build(*batch, objective=objective, implementation=impl)
@@ -431,9 +458,7 @@ def design(
         "implementation": impl.describe() if impl is not None else None,
         **(extra_config or {}),
     }
-    store = RunStore.create(run_dir, config, {"nominal": nominal_problem, "batch": batch_problem})
-    runner = _Runner(store, policy, progress)
-    return runner.run()
+    return RunStore.create(run_dir, config, {"nominal": nominal_problem, "batch": batch_problem})
 
 
 def resume(
@@ -457,4 +482,7 @@ def resume(
         raise
     if finished and runner.rounds_done:
         runner.emit("resumed_finished_run")
-    return runner.run()
+    try:
+        return runner.run()
+    finally:
+        discard_prestarted()  # the command's, when every attempt was reused

@@ -76,7 +76,7 @@ def tune_baselines(
         else:
             emit("baseline", **{k: v for k, v in res.items() if k != "ok"})
 
-    pool.map(tasks, None, done, last=True)
+    pool.map(tasks, None, done, last=True, library=True)  # templates: one worker for all
 
 
 def verification_of(best: Attempt | None) -> dict:

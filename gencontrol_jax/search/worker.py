@@ -21,9 +21,13 @@ problems and jobs) to the worker's stdin; the worker answers with JSON lines on 
 stdout (events as they happen, then the result). The parent never unpickles anything
 a worker sends. A :class:`WorkerPool` keeps the next worker started (Python and JAX
 imported) while the current one works, so a candidate costs its trace and compile,
-not an interpreter start.
+not an interpreter start. The run's first worker can start before its setup exists
+(:func:`prestart`): the ``gencontrol`` command starts it as its first step, and
+:func:`~gencontrol_jax.search.design` at its top, so the worker's interpreter and JAX
+import overlap the design process's own imports and problem building.
 """
 
+import atexit
 import enum
 import json
 import os
@@ -37,6 +41,7 @@ import sys
 import tempfile
 import threading
 import time
+from concurrent.futures import CancelledError, Future
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -212,6 +217,11 @@ def compilation_cache_dir() -> Path | None:
     return Path.home() / ".cache" / "gencontrol_jax" / "xla"
 
 
+#: the worker tasks that run only the library's own code (a template named by the task,
+#: never a candidate's source): the ones that may share a worker
+LIBRARY_TASKS = frozenset({"baseline"})
+
+
 class WorkerFailure(RuntimeError):
     """The worker died, hung or exceeded a limit; the reason is one line."""
 
@@ -235,6 +245,23 @@ def _rss_mb(pid: int) -> float:
     return total
 
 
+def _environment(scratch: Path, limits: Limits, cache_dir, numeric: dict | None) -> dict:
+    """A worker's environment: scrubbed, with its limits and compilation cache."""
+    env = scrubbed_environment(scratch, numeric)
+    env["GENCONTROL_WORKER_LIMITS"] = json.dumps(
+        {"cpu_seconds": limits.cpu_seconds, "file_mb": 2048}
+    )
+    if cache_dir is not None:
+        env["GENCONTROL_COMPILATION_CACHE"] = str(cache_dir)
+    return env
+
+
+def _started_as(env: dict, scratch: Path, level) -> tuple:
+    """What a worker process was started with (its environment and isolation), without
+    the per-worker scratch folder."""
+    return (level, tuple(sorted((k, v.replace(str(scratch), "")) for k, v in env.items())))
+
+
 class Worker:
     """One worker process (one candidate). Start it early: it imports JAX and loads the
     run's problems before the first task arrives."""
@@ -247,7 +274,11 @@ class Worker:
         level: Isolation | None = None,
         cache_dir: Path | str | None = "default",
         numeric: dict | None = None,
+        first: bool = False,
     ):
+        """``setup``: the run's problems, or ``None`` to give them later (:meth:`provide`;
+        the process starts now and imports JAX meanwhile). ``first``: the run's first
+        worker, whose task follows its setup at once (it imports no spare's modules)."""
         if cache_dir == "default":
             cache_dir = compilation_cache_dir()
         self.limits = limits
@@ -264,14 +295,13 @@ class Worker:
                 os.chmod(cache_dir, 0o777)
             writable.append(cache_dir)
         cmd = [sys.executable, "-m", "gencontrol_jax.search._worker", str(os.getpid())]
+        cmd += ["first"] if first else []
         if self.level is Isolation.BUBBLEWRAP:
             cmd = [*_bwrap_prefix(self.scratch, writable), *cmd]
-        env = scrubbed_environment(self.scratch, numeric)
-        env["GENCONTROL_WORKER_LIMITS"] = json.dumps(
-            {"cpu_seconds": limits.cpu_seconds, "file_mb": 2048}
-        )
-        if cache_dir is not None:
-            env["GENCONTROL_COMPILATION_CACHE"] = str(cache_dir)
+        env = _environment(self.scratch, limits, cache_dir, numeric)
+        #: how this process was started, but for its scratch folder: a pool adopts a
+        #: prestarted worker only if it would have started it the same way
+        self.started_as = _started_as(env, self.scratch, self.level)
         self._stderr = open(self.scratch / "stderr.txt", "wb")
         self.proc = subprocess.Popen(
             cmd,
@@ -289,14 +319,23 @@ class Worker:
         # the parent-death signal (ours and bubblewrap's) when the *thread* that started
         # a child exits, so a worker started from a short-lived thread was killed with it
         self._setup_error: WorkerFailure | None = None
-        self._setup = threading.Thread(target=self._send_setup, args=(setup,), daemon=True)
+        self._setup_value: Future = Future()
+        if setup is not None:
+            self._setup_value.set_result(setup)
+        self._setup = threading.Thread(target=self._send_setup, daemon=True)
         self._setup.start()
         self.started = time.monotonic()
 
+    def provide(self, setup: dict) -> None:
+        """The setup of a worker started without one (sent from the helper thread)."""
+        self._setup_value.set_result(setup)
+
     # -- protocol --------------------------------------------------------------------
-    def _send_setup(self, setup) -> None:
+    def _send_setup(self) -> None:
         try:
-            self._write(setup)
+            self._write(self._setup_value.result())
+        except CancelledError:  # closed before its setup came: nothing to send
+            self._setup_error = WorkerFailure("the worker was closed before its setup")
         except WorkerFailure as e:
             self._setup_error = e
         except BaseException as e:  # a setup that does not pickle, a closed pipe
@@ -391,6 +430,7 @@ class Worker:
     def close(self) -> None:
         """End the worker at once (SIGKILL to its process group: a retired worker has
         nothing to flush, and an orderly exit of a JAX process takes about a second)."""
+        self._setup_value.cancel()  # a setup still to come: its thread ends now
         self.kill()
         self._setup.join(timeout=5)  # its write fails once the process is gone
         for stream in (self.proc.stdin, self.proc.stdout, self._stderr):
@@ -438,12 +478,31 @@ class WorkerPool:
             numeric=self.numeric,
         )
 
+    def _adopt(self) -> Worker | None:
+        """The prestarted worker (:func:`prestart`), given this pool's setup, if it was
+        started as this pool would start one now (same environment, limits, cache and
+        isolation); else it is closed and ``None``."""
+        w = _take_prestarted()
+        if w is None:
+            return None
+        cache_dir = compilation_cache_dir() if self.cache_dir == "default" else self.cache_dir
+        env = _environment(w.scratch, self.limits, cache_dir, self.numeric)
+        if w.started_as != _started_as(env, w.scratch, self.level) or w.proc.poll() is not None:
+            w.close()
+            return None
+        w.limits = self.limits  # the parent-side limits (wall time, memory) are this pool's
+        w.provide(self.setup)
+        self.started += 1
+        return w
+
     def get(self, *, last: bool = False) -> Worker:
         """A started worker for the next candidate, and the one after it started now
         (it imports Python and JAX and loads the problems while this one works), unless
         ``last``: no task follows (a spare would only take a core from this one)."""
         with self._lock:
             w, self._spare = self._spare, None
+        if w is None:
+            w = self._adopt()
         if w is None or w.proc.poll() is not None:
             if w is not None:
                 w.close()
@@ -473,24 +532,89 @@ class WorkerPool:
         if w is not None:
             w.close()
 
-    def map(self, tasks: list[dict], on_event=None, on_done=None, *, last: bool = False) -> list:
+    def map(
+        self,
+        tasks: list[dict],
+        on_event=None,
+        on_done=None,
+        *,
+        last: bool = False,
+        library: bool = False,
+    ) -> list:
         """Run ``tasks`` one after another, each in a fresh worker; a task's slot holds
         its result, or the :class:`WorkerFailure` that ended it (the others still run).
         ``on_event(i, event)`` gets task ``i``'s events as they happen, ``on_done(i,
         outcome)`` its outcome as soon as it is known. ``last``: no task follows these
-        (the last one's worker starts no spare)."""
+        (the last one's worker starts no spare).
+
+        ``library``: the tasks run only the library's own code (its templates, never a
+        candidate's source), so they share one worker, one after another (a fresh one
+        after a task that ended its worker): no candidate's code ever runs in it, and
+        the next task costs no new interpreter."""
+        if library and any(t.get("task") not in LIBRARY_TASKS for t in tasks):
+            raise ValueError(
+                f"WorkerPool.map(library=True) runs only {', '.join(sorted(LIBRARY_TASKS))} "
+                "tasks (the library's own templates); a candidate's task needs its own worker"
+            )
         out = []
-        for i, task in enumerate(tasks):
-            forward = None if on_event is None else (lambda e, i=i: on_event(i, e))
-            try:
-                out.append(self.run(task, forward, last=last and i == len(tasks) - 1))
-            except WorkerFailure as e:
-                out.append(e)
-            if on_done is not None:
-                on_done(i, out[-1])
+        shared = None
+        try:
+            for i, task in enumerate(tasks):
+                forward = None if on_event is None else (lambda e, i=i: on_event(i, e))
+                final = last and i == len(tasks) - 1
+                try:
+                    if not library:
+                        out.append(self.run(task, forward, last=final))
+                    else:
+                        shared = shared or self.get(last=last)
+                        out.append(shared.request(task, forward))
+                except WorkerFailure as e:
+                    out.append(e)
+                    if shared is not None:
+                        shared.close()  # it died or was killed: the next task gets a fresh one
+                        shared = None
+                if on_done is not None:
+                    on_done(i, out[-1])
+        finally:
+            if shared is not None:
+                shared.close()
         return out
 
     @property
     def description(self) -> dict:
         """How candidates run, for the event log and the report."""
         return {"executor": "local", "isolation": self.level.value, "text": self.level.text}
+
+
+# -- the run's first worker, started before its setup exists ---------------------------
+_PRESTARTED: list[Worker] = []
+_PRESTARTED_LOCK = threading.Lock()
+
+
+def prestart(*, limits: Limits = Limits()) -> None:
+    """Start the next :class:`WorkerPool`'s first worker now, before the run's problems
+    exist: it imports Python and JAX while this process builds them; the first pool to
+    need a worker adopts it (when it would have started it the same way) and sends it
+    its setup. Call it from the thread that will drive the pool (see
+    :class:`WorkerPool`). One at a time; closed at exit if no pool took it."""
+    with _PRESTARTED_LOCK:
+        if _PRESTARTED and _PRESTARTED[0].proc.poll() is None:
+            return
+        for w in _PRESTARTED:
+            w.close()
+        _PRESTARTED[:] = [Worker(None, limits=limits, first=True)]
+
+
+def _take_prestarted() -> Worker | None:
+    with _PRESTARTED_LOCK:
+        return _PRESTARTED.pop() if _PRESTARTED else None
+
+
+def discard_prestarted() -> None:
+    """Close the prestarted worker, if any (a run that will not use it)."""
+    w = _take_prestarted()
+    if w is not None:
+        w.close()
+
+
+atexit.register(discard_prestarted)
