@@ -34,9 +34,9 @@ event log (``start-up``: from the command's start to its run's first event). On 
 compilation cache it runs once to fill it, then ``--repeat`` times warm. With ``--against
 REV`` the same from a worktree of ``REV`` (its code on ``PYTHONPATH``, this environment),
 the two trees' warm runs alternating (REV, this, REV, this, ...) so that drift of a
-shared machine falls on both.
+shared machine falls on both. Writes ``benchmarks/results/design_time_command.json``.
 
-Writes ``benchmarks/results/design_time.json``.
+Otherwise it writes ``benchmarks/results/design_time.json``.
 
     python benchmarks/design_time.py [--report] [--cold-and-warm | --xla-defaults-baseline]
         [--cold-and-warm --against REV] [--out runs/design_time]
@@ -279,6 +279,8 @@ def main() -> None:
     args = ap.parse_args()
     out = Path(args.out)
     if args.command:
+        if args.repeat < 1:
+            ap.error("--repeat takes a whole number >= 1 (the warm runs per tree)")
         result = command_times(args, out.resolve())
         RESULTS.mkdir(exist_ok=True)
         (RESULTS / "design_time_command.json").write_text(json.dumps(result, indent=2))

@@ -14,15 +14,14 @@ import gencontrol_jax as gc
 
 
 def test_no_facade_name_shadows_a_module_of_the_package():
-    for info in pkgutil.walk_packages(gc.__path__, prefix="gencontrol_jax."):
-        name = info.name.removeprefix("gencontrol_jax.")
-        if "." in name:
-            continue
-        importlib.import_module(info.name)
-        value = getattr(gc, name, None)
-        assert value is None or isinstance(value, types.ModuleType), (
-            f"gc.{name} is {value!r}, which hides the module gencontrol_jax.{name}"
+    modules = {info.name for info in pkgutil.iter_modules(gc.__path__)}
+    for name, module in gc._LAZY.items():  # a name the facade imports from a module
+        assert module is None or name not in modules, (
+            f"gc.{name} (from {module}) would hide the module gencontrol_jax.{name}"
         )
+    for name in modules:
+        importlib.import_module(f"gencontrol_jax.{name}")
+        assert isinstance(getattr(gc, name), types.ModuleType), name
 
 
 def test_the_facade_exports_every_registered_plant_and_the_registries():
@@ -94,6 +93,9 @@ except AttributeError as e:
 namespace = {}
 exec("from gencontrol_jax import *", namespace)
 print(sorted(set(gc.__all__) - set(namespace)), set(gc.__all__) <= set(dir(gc)))
+namespace = {}
+exec("from gencontrol_jax.search import *", namespace)
+print(sorted(set(search._LAZY) - set(namespace)))
 """
 
 
@@ -115,3 +117,4 @@ def test_the_package_imports_its_names_when_used():
     assert out[2] == "True gencontrol_jax.search.loop True"
     assert out[3].startswith("AttributeError:") and "no_such_name" in out[3]
     assert out[4] == "[] True"
+    assert out[5] == "[]"

@@ -18,6 +18,7 @@ import signal
 import struct
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -475,9 +476,25 @@ def test_a_prestarted_worker_is_the_first_pools_first_worker(paper, nominal):
         w.close()
         worker.prestart()
         unused = worker._PRESTARTED[0]
+        with pytest.raises(worker.WorkerFailure, match="no setup"):  # not adopted: no task
+            unused.request({"task": "no such task"})
         worker.discard_prestarted()
         assert unused.proc.poll() is not None and not unused._setup.is_alive()
         assert not worker._PRESTARTED
+        # one started by another thread would die with that thread: not adopted
+        release = threading.Event()
+        starter = threading.Thread(target=lambda: worker.prestart() or release.wait(60))
+        starter.start()
+        try:
+            while not worker._PRESTARTED:
+                time.sleep(0.01)
+            theirs = worker._PRESTARTED[0]
+            w = pool.get()
+            assert w is not theirs and theirs.proc.poll() is not None and pool.started == 3
+            w.close()
+        finally:
+            release.set()
+            starter.join()
     finally:
         worker.discard_prestarted()
         pool.close()
@@ -546,6 +563,46 @@ def test_library_tasks_share_one_worker_with_the_same_numbers(paper, nominal):
     finally:
         alone.close()
         shared.close()
+
+
+class _ScriptedWorker:
+    """A stand-in worker answering its tasks from a script (a result, or a failure)."""
+
+    def __init__(self, *outcomes):
+        self.outcomes, self.closed = list(outcomes), False
+
+    def request(self, task, on_event=None):
+        outcome = self.outcomes.pop(0)
+        if isinstance(outcome, Exception):
+            raise outcome
+        return outcome
+
+    def close(self):
+        self.closed = True
+
+
+def test_a_shared_worker_that_fails_is_replaced_and_its_task_retried_once(monkeypatch):
+    """library=True: a task that fails on a worker which ran an earlier task is run
+    again in a fresh worker (the CPU and memory limits are per process: what the earlier
+    tasks used must not fail it); one that fails on a fresh worker is its own failure,
+    and the next task gets a fresh worker."""
+    from gencontrol_jax.search.worker import WorkerFailure
+
+    lost = WorkerFailure("the worker process crashed (killed by signal SIGXCPU)")
+    ok = [{"ok": True, "i": i} for i in range(4)]
+    workers = [
+        _ScriptedWorker(ok[0], lost),  # task 0; dies in task 1
+        _ScriptedWorker(ok[1], lost),  # task 1 again: done; dies in task 2
+        _ScriptedWorker(lost),  # task 2 again, fresh: task 2's own failure
+        _ScriptedWorker(ok[3]),  # task 3, fresh
+    ]
+    handed = iter(workers)
+    pool = WorkerPool({}, spares=False)
+    monkeypatch.setattr(pool, "get", lambda last=False: next(handed))
+    out = pool.map([{"task": "baseline", "i": i} for i in range(4)], library=True)
+    assert out == [ok[0], ok[1], lost, ok[3]]
+    assert all(w.closed and not w.outcomes for w in workers)
+    assert next(handed, None) is None
 
 
 def test_a_worker_imports_what_its_task_needs():

@@ -64,3 +64,8 @@ def __getattr__(name: str):
 
 def __dir__() -> list[str]:
     return sorted({*globals(), *_LAZY})
+
+
+#: the public names (``from gencontrol_jax.search import *``: a star import reads
+#: ``__all__``, never ``__getattr__``)
+__all__ = sorted(_LAZY)

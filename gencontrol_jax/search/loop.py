@@ -474,11 +474,18 @@ def resume(
     finished = store.events("finished")
     if policy is None and store.config.get("policy") == RulePolicy.name:
         policy = RulePolicy(**store.config.get("policy_settings", {}))
-    runner = _Runner(store, policy or RulePolicy(), progress)
+    try:
+        runner = _Runner(store, policy or RulePolicy(), progress)
+    except BaseException:
+        discard_prestarted()
+        raise
+    if runner.settings.workers is not Workers.LOCAL:
+        discard_prestarted()  # the command's: this run's workers are elsewhere
     try:
         runner.replay()
     except BaseException:
         runner.pool.close()
+        discard_prestarted()
         raise
     if finished and runner.rounds_done:
         runner.emit("resumed_finished_run")

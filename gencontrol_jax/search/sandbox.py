@@ -43,7 +43,10 @@ def smoke_test(
         "nominal": nominal,
     }
     worker = Worker(
-        setup, limits=Limits(wall_time=timeout, memory_mb=memory_mb), cache_dir=cache_dir
+        setup,
+        limits=Limits(wall_time=timeout, memory_mb=memory_mb),
+        cache_dir=cache_dir,
+        first=True,  # its task follows at once
     )
     try:
         res = worker.request(

@@ -278,7 +278,8 @@ class Worker:
     ):
         """``setup``: the run's problems, or ``None`` to give them later (:meth:`provide`;
         the process starts now and imports JAX meanwhile). ``first``: the run's first
-        worker, whose task follows its setup at once (it imports no spare's modules)."""
+        worker or one started for the task at hand, which follows its setup at once (it
+        imports no spare's modules first)."""
         if cache_dir == "default":
             cache_dir = compilation_cache_dir()
         self.limits = limits
@@ -302,6 +303,7 @@ class Worker:
         #: how this process was started, but for its scratch folder: a pool adopts a
         #: prestarted worker only if it would have started it the same way
         self.started_as = _started_as(env, self.scratch, self.level)
+        self.thread = threading.get_ident()  # its parent-death signal fires when this ends
         self._stderr = open(self.scratch / "stderr.txt", "wb")
         self.proc = subprocess.Popen(
             cmd,
@@ -342,6 +344,8 @@ class Worker:
             self._setup_error = WorkerFailure(f"the worker's setup was not sent: {e!r}")
 
     def _send(self, obj) -> None:
+        if not self._setup_value.done():
+            raise WorkerFailure("the worker has no setup yet (a prestarted worker not adopted)")
         self._setup.join()
         if self._setup_error is not None:
             raise self._setup_error
@@ -468,7 +472,8 @@ class WorkerPool:
         self._lock = threading.Lock()
         self.started = 0
 
-    def _new(self) -> Worker:
+    def _new(self, *, first: bool = False) -> Worker:
+        """A worker started now (``first``: for the task at hand, not a spare)."""
         self.started += 1
         return Worker(
             self.setup,
@@ -476,18 +481,22 @@ class WorkerPool:
             level=self.level,
             cache_dir=self.cache_dir,
             numeric=self.numeric,
+            first=first,
         )
 
     def _adopt(self) -> Worker | None:
         """The prestarted worker (:func:`prestart`), given this pool's setup, if it was
-        started as this pool would start one now (same environment, limits, cache and
-        isolation); else it is closed and ``None``."""
+        started as this pool would start one now (same environment, CPU limit, cache and
+        isolation) by this thread; else it is closed and ``None``. The parent-side limits
+        (wall time, memory) are the pool's."""
         w = _take_prestarted()
         if w is None:
             return None
         cache_dir = compilation_cache_dir() if self.cache_dir == "default" else self.cache_dir
         env = _environment(w.scratch, self.limits, cache_dir, self.numeric)
-        if w.started_as != _started_as(env, w.scratch, self.level) or w.proc.poll() is not None:
+        same = w.started_as == _started_as(env, w.scratch, self.level)
+        # started by another thread, it would die with that thread (parent-death signal)
+        if not same or w.thread != threading.get_ident() or w.proc.poll() is not None:
             w.close()
             return None
         w.limits = self.limits  # the parent-side limits (wall time, memory) are this pool's
@@ -506,7 +515,7 @@ class WorkerPool:
         if w is None or w.proc.poll() is not None:
             if w is not None:
                 w.close()
-            w = self._new()
+            w = self._new(first=True)
         if self.spares and not last:
             try:
                 spare = self._new()
@@ -532,6 +541,27 @@ class WorkerPool:
         if w is not None:
             w.close()
 
+    def _shared_request(
+        self, w: Worker | None, task: dict, forward, last: bool
+    ) -> tuple[dict, Worker]:
+        """``task`` on the shared worker ``w`` (a new one when ``None``): its result and
+        the worker to go on with; a worker that fails is closed, and the task retried
+        once in a fresh worker if ``w`` had run tasks before."""
+        fresh = w is None
+        w = w or self.get(last=last)
+        try:
+            return w.request(task, forward), w
+        except WorkerFailure:
+            w.close()
+            if fresh:
+                raise
+        w = self.get(last=last)
+        try:
+            return w.request(task, forward), w
+        except WorkerFailure:
+            w.close()
+            raise
+
     def map(
         self,
         tasks: list[dict],
@@ -548,9 +578,11 @@ class WorkerPool:
         (the last one's worker starts no spare).
 
         ``library``: the tasks run only the library's own code (its templates, never a
-        candidate's source), so they share one worker, one after another (a fresh one
-        after a task that ended its worker): no candidate's code ever runs in it, and
-        the next task costs no new interpreter."""
+        candidate's source), so they share one worker, one after another: no candidate's
+        code ever runs in it, and the next task costs no new interpreter. A task that
+        ends a worker which ran tasks before it is run again in a fresh one (the
+        worker's CPU-time and memory limits are per process: a task alone within them
+        is not failed for what the earlier ones used)."""
         if library and any(t.get("task") not in LIBRARY_TASKS for t in tasks):
             raise ValueError(
                 f"WorkerPool.map(library=True) runs only {', '.join(sorted(LIBRARY_TASKS))} "
@@ -566,13 +598,11 @@ class WorkerPool:
                     if not library:
                         out.append(self.run(task, forward, last=final))
                     else:
-                        shared = shared or self.get(last=last)
-                        out.append(shared.request(task, forward))
+                        result, shared = self._shared_request(shared, task, forward, last)
+                        out.append(result)
                 except WorkerFailure as e:
                     out.append(e)
-                    if shared is not None:
-                        shared.close()  # it died or was killed: the next task gets a fresh one
-                        shared = None
+                    shared = None  # (closed): the next task gets a fresh one
                 if on_done is not None:
                     on_done(i, out[-1])
         finally:
