@@ -1,7 +1,8 @@
 """Upper level: policies, sandbox, the design loop and its run store."""
 
-import importlib
 from typing import TYPE_CHECKING
+
+from .._lazy import lazy_names as _lazy_names
 
 if TYPE_CHECKING:  # what static tools see: the names, imported eagerly
     from .diagnosis import Diagnosis as Diagnosis
@@ -45,25 +46,7 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str):
-    module = _LAZY.get(name)
-    if name.startswith("_"):  # a probe (``__wrapped__``, ``__file__``): not a module
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    if module is not None:
-        value = getattr(importlib.import_module(module, __name__), name)
-    else:  # a subpackage or module (``gc.plants``, ``gc.metrics``), as an eager import had
-        try:
-            value = importlib.import_module(f".{name}", __name__)
-        except ModuleNotFoundError as e:
-            if e.name != f"{__name__}.{name}":
-                raise  # the module exists and failed to import one of its own imports
-            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
-    globals()[name] = value  # imported once: later lookups skip this function
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *_LAZY})
+__getattr__, __dir__ = _lazy_names(__name__, _LAZY)
 
 
 #: the public names (``from gencontrol_jax.search import *``: a star import reads

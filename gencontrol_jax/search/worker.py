@@ -547,14 +547,11 @@ class WorkerPool:
         """``task`` on the shared worker ``w`` (a new one when ``None``): its result and
         the worker to go on with; a worker that fails is closed, and the task retried
         once in a fresh worker if ``w`` had run tasks before."""
-        fresh = w is None
-        w = w or self.get(last=last)
-        try:
-            return w.request(task, forward), w
-        except WorkerFailure:
-            w.close()
-            if fresh:
-                raise
+        if w is not None:  # it ran tasks before: a failure there gets a fresh worker
+            try:
+                return w.request(task, forward), w
+            except WorkerFailure:
+                w.close()
         w = self.get(last=last)
         try:
             return w.request(task, forward), w
