@@ -60,7 +60,12 @@ def cmd_design(args) -> int:
         stored = RunStore(args.resume).config
         printer = make_progress(stored["settings"]["max_attempts"])
         try:
-            result = resume(args.resume, policy=_policy(args, stored_llm(stored)), progress=printer)
+            result = resume(
+                args.resume,
+                policy=_policy(args, stored_llm(stored)),
+                progress=printer,
+                report_follows=not args.no_report,
+            )
         finally:
             printer.close()
         printer = PlainProgress()
@@ -98,6 +103,7 @@ def cmd_design(args) -> int:
                 progress=printer,
                 extra_config={"config": cfg.raw},
                 implementation=cfg.implementation,
+                report_follows=not args.no_report,
             )
         finally:
             printer.close()

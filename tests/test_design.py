@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import gencontrol_jax as gc
-from gencontrol_jax.search import DesignSettings, design, load_best, resume
+from gencontrol_jax.search import DesignSettings, design, load_best, resume, worker
 from gencontrol_jax.search.worker import Worker
 
 UNCERTAINTY = {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2}
@@ -58,6 +58,7 @@ def test_a_run_starts_one_worker_per_attempt(paper_run):
     assert len(paper_run.history.attempts) == 4
     # the first started at design's first line, before its problems existed
     assert WORKERS == [True, False, False, False]
+    assert not worker._PRESTARTED  # no report follows (report_follows=False): none left
 
 
 def test_rule_policy_evolves_smc_to_adaptive(paper_run):

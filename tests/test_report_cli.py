@@ -10,7 +10,10 @@ import pytest
 import gencontrol_jax as gc
 from gencontrol_jax.cli import main
 from gencontrol_jax.report import build_report
-from gencontrol_jax.search import DesignSettings, design
+from gencontrol_jax.search import DesignSettings, design, worker
+
+#: the worker the small run left for its report (``design(report_follows=True)``)
+LEFT_FOR_REPORT: list = []
 
 
 @pytest.fixture(scope="module")
@@ -23,12 +26,35 @@ def small_run(tmp_path_factory, paper):
         run_dir=run_dir,
         batch=gc.uncertainty_batch(plant, scenario, {"inductance": 0.3}),
         settings=DesignSettings(population=8, generations=3, max_attempts=2, verify=True),
+        report_follows=True,
     )
+    LEFT_FOR_REPORT[:] = list(worker._PRESTARTED)
     return run_dir
 
 
-def test_report_is_self_contained(small_run):
+def test_report_is_self_contained(small_run, monkeypatch):
+    """The report, from its run folder; its worker is the one the run started while
+    the comparison templates were tuned (``report_follows``): no worker starts here.
+    The waveform figures are drawn while the worker still runs the linear analysis."""
+    from gencontrol_jax.report import build
+
+    (left,) = LEFT_FOR_REPORT
+    assert left.proc.poll() is None and left.started_as is not None
+    started, order = [], []
+    start, request, waveforms = worker.Worker.__init__, worker.Worker.request, build._waveforms
+    monkeypatch.setattr(
+        worker.Worker, "__init__", lambda w, *a, **kw: started.append(w) or start(w, *a, **kw)
+    )
+    monkeypatch.setattr(
+        worker.Worker, "request", lambda *a, **kw: (request(*a, **kw), order.append("result"))[0]
+    )
+    monkeypatch.setattr(
+        build, "_waveforms", lambda *a, **kw: (order.append("waveforms"), waveforms(*a, **kw))[1]
+    )
     paths = build_report(small_run)
+    assert not started and not worker._PRESTARTED
+    assert left.proc.poll() is not None  # adopted, used and closed by the report
+    assert order == ["waveforms", "result"]
     md = paths["markdown"].read_text()
     for section in (
         "## Convergence",
@@ -214,7 +240,10 @@ def test_the_report_takes_the_final_nominal_run_from_its_batch_run(monkeypatch):
             ("final", {"template": "smc_boundary_layer"}),
         ]
     }
-    out = tasks.task_report(task, setup, lambda *a, **k: None)
+    sent = []
+    rest = tasks.task_report(task, setup, lambda type_, **data: sent.append((type_, data)))
+    ((kind, out),) = sent  # the recorded runs go out first, as one event
+    assert kind == "report_waveforms" and "linear" in rest and "waveforms" not in rest
     recorded = [c for c in calls if c[1]]
     assert recorded == [(1, True), (batch_problem.batch_size, True)]
 

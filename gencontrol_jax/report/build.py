@@ -24,6 +24,7 @@ import numpy as np
 from ..search.history import Attempt, rank
 from ..search.llm import cost_text, usage_of
 from ..search.store import RunStore
+from ..search.tasks import WAVEFORM_KEYS
 from ..search.worker import WorkerPool
 
 
@@ -230,7 +231,10 @@ def _linear(data: dict | None):
     ax_ny = fig.add_subplot(1, 2, 2)
     plot_bode(a, ax=[ax_mag, ax_ph])
     plot_nyquist(a, ax=ax_ny)
-    fig.tight_layout()
+    # fixed spacing (tight_layout would draw the figure twice more to find it); the
+    # saved image is cropped to its contents (bbox_inches="tight")
+    ax_mag.tick_params(labelbottom=False)  # the phase plot below shares its frequencies
+    fig.subplots_adjust(left=0.07, right=0.97, bottom=0.12, top=0.9, wspace=0.12, hspace=0.08)
     rows = [
         ["phase margin", f"{a.phase_margin:.2f} deg at {a.gain_crossover:.4g} rad/s"],
         ["gain margin", f"{a.gain_margin_db:.2f} dB at {a.phase_crossover:.4g} rad/s"],
@@ -360,6 +364,24 @@ def build_report(run_dir: Path | str) -> dict:
     verification = (finished or {}).get("verification", {})
     out = Path(run_dir) / "report"
     out.mkdir(exist_ok=True)
+    plant = nominal_problem.plants
+    effects = nominal_problem.implementation
+    effects_text = effects.describe() if effects is not None else ""
+    waves: dict = {}
+
+    def draw_waveforms(event: dict) -> None:
+        """The recorded runs' figures, drawn as soon as the worker sends the runs (it
+        goes on with the linear analysis meanwhile)."""
+        if event.get("type") != "report_waveforms" or waves:
+            return
+        waves.update({k: event.get(k) for k in WAVEFORM_KEYS})
+        images["waveforms.png"] = _waveforms(
+            plant, waves["waveforms"], waves["ideal_waveforms"], effects_text
+        )
+        if waves["envelope"] is not None:
+            ref = _array(next(iter(waves["waveforms"].values()))["reference"])
+            images["envelope.png"] = _envelope(plant, waves["envelope"], ref)
+
     # the candidates' code runs in a worker; this process only plots the numbers (the
     # worker starts first: it imports JAX while the convergence plot is drawn here)
     pool = WorkerPool({"problems": problems, "nominal": nominal}, spares=False)
@@ -374,7 +396,8 @@ def build_report(run_dir: Path | str) -> dict:
                         (f"initial: {first.class_name}", _spec(first)),
                         (f"final: {best.class_name}", _spec(best)),
                     ],
-                }
+                },
+                on_event=draw_waveforms,
             )
         finally:
             worker.close()
@@ -382,15 +405,9 @@ def build_report(run_dir: Path | str) -> dict:
         pool.close()
     if not data.get("ok"):
         raise ValueError(f"{run_dir}: the report's simulations failed: {data.get('reason')}")
-    plant = nominal_problem.plants
-    effects = nominal_problem.implementation
-    effects_text = effects.describe() if effects is not None else ""
-    images["waveforms.png"] = _waveforms(
-        plant, data["waveforms"], data.get("ideal_waveforms"), effects_text
-    )
-    if data["envelope"] is not None:
-        ref = _array(next(iter(data["waveforms"].values()))["reference"])
-        images["envelope.png"] = _envelope(plant, data["envelope"], ref)
+    if not waves:
+        raise ValueError(f"{run_dir}: the report's worker sent no recorded runs")
+    data.update(waves)
     loop_png, loop_rows, loop_note = _linear(data["linear"])
     if loop_png is not None:
         images["loop.png"] = loop_png

@@ -102,6 +102,7 @@ class _Runner:
         self.logged: set[int] = set()  # ids of the cached attempts whose record is logged
         self.rounds_done = 0
         self.elapsed_before = 0.0
+        self.report_follows = False  # see design()
 
     def emit(self, type_, **data):
         event = self.store.append(type_, **data)
@@ -344,6 +345,10 @@ class _Runner:
             best = verify_late(self.pool, s, best, self.emit, self.worker_event)
             self.history.attempts[best.id] = best
         verification = verification_of(best)
+        if self.report_follows:
+            # the report's worker (a local pool, whatever ran the candidates) imports
+            # JAX while the comparison templates are tuned; the report's pool adopts it
+            prestart()
         done = {e["template"] for e in self.store.events("baseline")}
         tune_baselines(self.pool, s, self.context.templates, done, self.emit)
         self.emit(
@@ -376,6 +381,7 @@ def design(
     progress: Callable[[dict], None] | None = None,
     extra_config: dict | None = None,
     implementation: Implementation | None = None,
+    report_follows: bool = False,
 ) -> DesignResult:
     """Run the bi-level design loop on ``(plant, scenario)``.
 
@@ -393,6 +399,10 @@ def design(
     - ``implementation``: ADC, noise, filter and PWM effects (``[implementation]`` of a
       config); every candidate is tuned and every check judged with them on, and the
       verdict says so (``None``: the ideal loop).
+    - ``report_follows``: the caller builds the run's report next
+      (:func:`gencontrol_jax.report.build_report`, from this thread): its worker is
+      started while the comparison templates are tuned, and the report adopts it
+      (closed at exit if nothing does).
 
     Example::
 
@@ -423,10 +433,21 @@ def design(
     except BaseException:
         discard_prestarted()
         raise
+    runner.report_follows = report_follows
+    return _finish(runner, report_follows)
+
+
+def _finish(runner: "_Runner", report_follows: bool) -> DesignResult:
+    """``runner.run()``; then the prestarted worker is closed (one the run never
+    needed), unless a report follows (the report's, or the run's own unused one)."""
     try:
-        return runner.run()
-    finally:
-        discard_prestarted()  # (a run that needed no worker)
+        result = runner.run()
+    except BaseException:
+        discard_prestarted()
+        raise
+    if not report_follows:
+        discard_prestarted()
+    return result
 
 
 def _create(plant, scenario, objective, run_dir, policy, batch, settings, extra_config, impl):
@@ -466,8 +487,10 @@ def resume(
     *,
     policy: AbstractPolicy | None = None,
     progress: Callable[[dict], None] | None = None,
+    report_follows: bool = False,
 ) -> DesignResult:
-    """Continue an interrupted run from its folder, reusing every finished attempt."""
+    """Continue an interrupted run from its folder, reusing every finished attempt
+    (``report_follows``: as for :func:`design`)."""
     store = RunStore(run_dir)
     if not store.events_path.exists():
         raise FileNotFoundError(f"{run_dir} holds no run (no events.jsonl)")
@@ -489,7 +512,5 @@ def resume(
         raise
     if finished and runner.rounds_done:
         runner.emit("resumed_finished_run")
-    try:
-        return runner.run()
-    finally:
-        discard_prestarted()  # the command's, when every attempt was reused
+    runner.report_follows = report_follows
+    return _finish(runner, report_follows)

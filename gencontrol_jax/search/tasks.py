@@ -119,7 +119,9 @@ def task_baseline(task, setup, emit):
 
 
 def task_report(task, setup, emit):
-    """Recorded runs and the linear analysis of the report's controllers."""
+    """Recorded runs and the linear analysis of the report's controllers. The recorded
+    runs go out first, as a ``report_waveforms`` event (the report draws them while the
+    linear analysis runs here); the result holds the rest."""
     from ..tuning import evaluate, evaluate_nominal_and_batch
 
     problems, nominal = setup["problems"], setup["nominal"]
@@ -147,12 +149,17 @@ def task_report(task, setup, emit):
             traj = evaluate(problems["nominal"].ideal, ctrl, record=True).trajectory
             out["ideal_waveforms"][label] = {k: _npy(traj[k][0]) for k in keys}
         final = ctrl
+    emit("report_waveforms", **{k: out.pop(k) for k in WAVEFORM_KEYS if k in out})
     if implemented and final is not None:
         out["loops"] = _loops(problems, final)
     if final is not None:
         out["linear"] = _linear(problems["nominal"], final)
         out["transfer_functions"] = _transfer_functions(problems["nominal"], final)
     return out
+
+
+#: what :func:`task_report` sends in its ``report_waveforms`` event
+WAVEFORM_KEYS = ("waveforms", "envelope", "ideal_waveforms")
 
 
 def task_waveforms(task, setup, emit):
