@@ -9,9 +9,13 @@ sets the count).
 """
 
 import argparse
+import atexit
+import os
 import sys
+import threading
 import time
 from pathlib import Path
+from typing import NoReturn
 
 
 def _policy(args, llm: dict):
@@ -415,5 +419,25 @@ def main(argv=None) -> int:
         return 130
 
 
+def run(argv=None) -> NoReturn:
+    """The ``gencontrol`` command: :func:`main`, then the process ends without Python's
+    interpreter teardown, which with JAX loaded takes about 0.6 s after everything is
+    written. What that teardown does for a program is done first: other non-daemon
+    threads are waited for, the exit handlers run (the prestarted worker is closed,
+    logging is flushed), the standard streams are flushed. An exception (argparse's
+    exit included) leaves as usual."""
+    code = main(argv)
+    for thread in threading.enumerate():
+        if thread is not threading.current_thread() and not thread.daemon:
+            thread.join()
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more to write
+            pass
+    os._exit(code if isinstance(code, int) else 0)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -537,6 +537,53 @@ def test_the_design_command_starts_its_first_worker_before_importing_jax(tmp_pat
     assert "State:\tZ" in state, state
 
 
+_COMMAND_EXIT = """
+import sys, threading, time
+from pathlib import Path
+from gencontrol_jax import cli
+from gencontrol_jax.search import worker
+
+def design_command(args):
+    w = worker._PRESTARTED[0]
+    print(w.proc.pid, w.scratch)  # piped stdout: block-buffered, not flushed here
+    late = lambda: (time.sleep(0.5), Path(sys.argv[1], "late").write_text("written"))
+    threading.Thread(target=late).start()  # a non-daemon thread still working
+    print("x" * 100_000)
+    print("done")
+    return 3
+
+cli.cmd_design = design_command
+cli.run(["design", "--out", sys.argv[1]])
+print("never printed: run() does not return")
+"""
+
+
+def test_the_command_exits_at_once_with_everything_done(tmp_path):
+    """``gencontrol`` (``cli.run``) ends its process without the interpreter's
+    teardown, having done what that teardown does for a program: the command's exit
+    status, all its output (buffered, unflushed) written, a non-daemon thread's work
+    finished, the exit handlers run (the unused prestarted worker closed)."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # buffered
+    res = subprocess.run(
+        [sys.executable, "-c", _COMMAND_EXIT, str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert res.returncode == 3, res.stderr
+    lines = res.stdout.splitlines()
+    assert lines[1:] == ["x" * 100_000, "done"], res.stdout[-300:]
+    pid, scratch = lines[0].split()
+    assert (tmp_path / "late").read_text() == "written"
+    assert not Path(scratch).exists()  # closed by its exit handler
+    try:
+        state = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        state = "State:\tZ"
+    assert "State:\tZ" in state, state
+
+
 def test_library_tasks_share_one_worker_with_the_same_numbers(paper, nominal):
     """The comparison templates (the library's own code, never a candidate's) are tuned
     one after another in one worker, with the numbers each gets in a worker of its own;
