@@ -422,14 +422,14 @@ def main(argv=None) -> int:
 def run(argv=None) -> NoReturn:
     """The ``gencontrol`` command: :func:`main`, then the process ends without Python's
     interpreter teardown, which with JAX loaded takes about 0.6 s after everything is
-    written. What that teardown does for a program is done first: other non-daemon
-    threads are waited for, the exit handlers run (the prestarted worker is closed,
-    logging is flushed), the standard streams are flushed. An exception (argparse's
-    exit included) leaves as usual."""
+    written. What that teardown does for a program is done first, in its order: the
+    threading module's shutdown (idle thread-pool workers told to stop, other
+    non-daemon threads waited for), the exit handlers (the prestarted worker is closed,
+    logging is flushed), the standard streams flushed. An exception (argparse's exit
+    included) leaves as usual."""
     code = main(argv)
-    for thread in threading.enumerate():
-        if thread is not threading.current_thread() and not thread.daemon:
-            thread.join()
+    # the interpreter's own first step at exit (CPython; skipped where it is missing)
+    getattr(threading, "_shutdown", lambda: None)()
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
         try:

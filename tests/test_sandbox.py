@@ -538,16 +538,21 @@ def test_the_design_command_starts_its_first_worker_before_importing_jax(tmp_pat
 
 
 _COMMAND_EXIT = """
-import sys, threading, time
+import concurrent.futures, sys, threading, time
 from pathlib import Path
 from gencontrol_jax import cli
 from gencontrol_jax.search import worker
+
+POOLS = []
 
 def design_command(args):
     w = worker._PRESTARTED[0]
     print(w.proc.pid, w.scratch)  # piped stdout: block-buffered, not flushed here
     late = lambda: (time.sleep(0.5), Path(sys.argv[1], "late").write_text("written"))
     threading.Thread(target=late).start()  # a non-daemon thread still working
+    # an idle thread-pool worker (litellm's kind): told to stop at exit, not waited on
+    POOLS.append(concurrent.futures.ThreadPoolExecutor(1))  # kept alive to the end
+    POOLS[0].submit(lambda: None).result()
     print("x" * 100_000)
     print("done")
     return 3
@@ -562,7 +567,8 @@ def test_the_command_exits_at_once_with_everything_done(tmp_path):
     """``gencontrol`` (``cli.run``) ends its process without the interpreter's
     teardown, having done what that teardown does for a program: the command's exit
     status, all its output (buffered, unflushed) written, a non-daemon thread's work
-    finished, the exit handlers run (the unused prestarted worker closed)."""
+    finished, an idle thread pool stopped, the exit handlers run (the unused prestarted
+    worker closed)."""
     env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # buffered
     res = subprocess.run(
         [sys.executable, "-c", _COMMAND_EXIT, str(tmp_path)],
