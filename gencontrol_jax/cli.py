@@ -431,10 +431,10 @@ def run(argv=None) -> NoReturn:
     # the interpreter's own first step at exit (CPython; skipped where it is missing)
     getattr(threading, "_shutdown", lambda: None)()
     atexit._run_exitfuncs()
-    for stream in (sys.stdout, sys.stderr):
+    for stream in (sys.stdout, sys.stderr, sys.__stdout__, sys.__stderr__):
         try:
             stream.flush()
-        except (OSError, ValueError):  # a closed pipe or stream: nothing more to write
+        except (OSError, ValueError, AttributeError):  # closed, a broken pipe, or none
             pass
     os._exit(code if isinstance(code, int) else 0)
 

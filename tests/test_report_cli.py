@@ -16,20 +16,37 @@ from gencontrol_jax.search import DesignSettings, design, worker
 LEFT_FOR_REPORT: list = []
 
 
+#: whether the report's worker was running when the comparison templates began
+RUNNING_AT_TEMPLATES: list = []
+
+
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory, paper):
+    from gencontrol_jax.search import loop
+
     plant, scenario, _ = paper
     run_dir = tmp_path_factory.mktemp("report") / "run"
-    design(
-        plant,
-        scenario,
-        run_dir=run_dir,
-        batch=gc.uncertainty_batch(plant, scenario, {"inductance": 0.3}),
-        settings=DesignSettings(population=8, generations=3, max_attempts=2, verify=True),
-        report_follows=True,
-    )
+    tune = loop.tune_baselines
+
+    def templates(*args, **kwargs):
+        RUNNING_AT_TEMPLATES.append(
+            len(worker._PRESTARTED) == 1 and worker._PRESTARTED[0].proc.poll() is None
+        )
+        return tune(*args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(loop, "tune_baselines", templates)
+        design(
+            plant,
+            scenario,
+            run_dir=run_dir,
+            batch=gc.uncertainty_batch(plant, scenario, {"inductance": 0.3}),
+            settings=DesignSettings(population=8, generations=3, max_attempts=2, verify=True),
+            report_follows=True,
+        )
     LEFT_FOR_REPORT[:] = list(worker._PRESTARTED)
-    return run_dir
+    yield run_dir
+    worker.discard_prestarted()  # (when the first test did not take it)
 
 
 def test_report_is_self_contained(small_run, monkeypatch):
@@ -38,8 +55,9 @@ def test_report_is_self_contained(small_run, monkeypatch):
     The waveform figures are drawn while the worker still runs the linear analysis."""
     from gencontrol_jax.report import build
 
+    assert RUNNING_AT_TEMPLATES == [True]
     (left,) = LEFT_FOR_REPORT
-    assert left.proc.poll() is None and left.started_as is not None
+    assert left.proc.poll() is None
     started, order = [], []
     start, request, waveforms = worker.Worker.__init__, worker.Worker.request, build._waveforms
     monkeypatch.setattr(
@@ -241,6 +259,13 @@ def test_the_report_takes_the_final_nominal_run_from_its_batch_run(monkeypatch):
         ]
     }
     sent = []
+    linear = tasks._linear
+
+    def analysed(*args):  # the recorded runs went out before the linear analysis
+        assert [kind for kind, _ in sent] == ["report_waveforms"]
+        return linear(*args)
+
+    monkeypatch.setattr(tasks, "_linear", analysed)
     rest = tasks.task_report(task, setup, lambda type_, **data: sent.append((type_, data)))
     ((kind, out),) = sent  # the recorded runs go out first, as one event
     assert kind == "report_waveforms" and "linear" in rest and "waveforms" not in rest

@@ -24,8 +24,7 @@ import numpy as np
 from ..search.history import Attempt, rank
 from ..search.llm import cost_text, usage_of
 from ..search.store import RunStore
-from ..search.tasks import WAVEFORM_KEYS
-from ..search.worker import WorkerPool
+from ..search.worker import WAVEFORM_KEYS, WorkerPool
 
 
 def _spec(attempt: Attempt) -> dict:

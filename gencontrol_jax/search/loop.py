@@ -345,10 +345,14 @@ class _Runner:
             best = verify_late(self.pool, s, best, self.emit, self.worker_event)
             self.history.attempts[best.id] = best
         verification = verification_of(best)
-        if self.report_follows:
+        if self.report_follows and best is not None:
             # the report's worker (a local pool, whatever ran the candidates) imports
-            # JAX while the comparison templates are tuned; the report's pool adopts it
-            prestart()
+            # JAX while the comparison templates are tuned; the report's pool adopts it.
+            # Only a head start: a worker that cannot start now fails in the report.
+            try:
+                prestart()
+            except Exception:
+                discard_prestarted()
         done = {e["template"] for e in self.store.events("baseline")}
         tune_baselines(self.pool, s, self.context.templates, done, self.emit)
         self.emit(

@@ -13,6 +13,7 @@ import numpy as np
 from .attempt import AttemptJob, controller_bytes, controller_from, run_attempt, smoke
 from .errors import describe_error
 from .restricted import SandboxError, check_source, load_controller_class
+from .worker import WAVEFORM_KEYS
 
 
 def _npy(array) -> str:
@@ -156,10 +157,6 @@ def task_report(task, setup, emit):
         out["linear"] = _linear(problems["nominal"], final)
         out["transfer_functions"] = _transfer_functions(problems["nominal"], final)
     return out
-
-
-#: what :func:`task_report` sends in its ``report_waveforms`` event
-WAVEFORM_KEYS = ("waveforms", "envelope", "ideal_waveforms")
 
 
 def task_waveforms(task, setup, emit):

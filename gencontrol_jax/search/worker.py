@@ -221,6 +221,10 @@ def compilation_cache_dir() -> Path | None:
 #: never a candidate's source): the ones that may share a worker
 LIBRARY_TASKS = frozenset({"baseline"})
 
+#: what the ``report`` task sends first, in its ``report_waveforms`` event (the report
+#: draws them while the task goes on); its result holds the rest
+WAVEFORM_KEYS = ("waveforms", "envelope", "ideal_waveforms")
+
 
 class WorkerFailure(RuntimeError):
     """The worker died, hung or exceeded a limit; the reason is one line."""
