@@ -406,7 +406,6 @@ def build_report(run_dir: Path | str) -> dict:
         raise ValueError(f"{run_dir}: the report's simulations failed: {data.get('reason')}")
     if not waves:
         raise ValueError(f"{run_dir}: the report's worker sent no recorded runs")
-    data.update(waves)
     loop_png, loop_rows, loop_note = _linear(data["linear"])
     if loop_png is not None:
         images["loop.png"] = loop_png

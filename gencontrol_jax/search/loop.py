@@ -437,13 +437,13 @@ def design(
     except BaseException:
         discard_prestarted()
         raise
-    runner.report_follows = report_follows
     return _finish(runner, report_follows)
 
 
 def _finish(runner: "_Runner", report_follows: bool) -> DesignResult:
     """``runner.run()``; then the prestarted worker is closed (one the run never
     needed), unless a report follows (the report's, or the run's own unused one)."""
+    runner.report_follows = report_follows
     try:
         result = runner.run()
     except BaseException:
@@ -516,5 +516,4 @@ def resume(
         raise
     if finished and runner.rounds_done:
         runner.emit("resumed_finished_run")
-    runner.report_follows = report_follows
     return _finish(runner, report_follows)
