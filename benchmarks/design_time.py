@@ -10,7 +10,8 @@ wall time of each phase, measured from the events the run logs as it goes:
   measured them;
 - verification: the finalist checks (switched model, reference solver, agreement);
 - evaluation: the rest of the attempt (scoring the tuned controller, diagnosis);
-- baselines and report (with ``--report``).
+- baselines and report (with ``--report``): ``baselines`` is the wait for the comparison
+  templates after the last round (tuned beside the rounds, 0 when they finished first).
 
 With ``--cold-and-warm`` it runs the design twice in one invocation with a fresh
 persistent compilation cache: first cold (every structure compiled), then warm (the
@@ -86,8 +87,8 @@ def breakdown(events: list[dict]) -> dict:
     rounds = [e for e in events if e["type"] == "round_done"]
     base = [e for e in events if e["type"] == "baseline"]
     out["design"] = (rounds[-1]["time"] if rounds else events[-1]["time"]) - t0
-    if base:
-        out["baselines"] = base[-1]["time"] - rounds[-1]["time"]
+    if base:  # the wait for them after the rounds (tuned beside the rounds: 0 if done)
+        out["baselines"] = max(0.0, base[-1]["time"] - (rounds[-1]["time"] if rounds else t0))
     out["total"] = events[-1]["time"] - t0
     return out
 

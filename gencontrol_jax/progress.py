@@ -54,6 +54,11 @@ def describe(e: dict) -> str | None:
     if kind == "finished":
         verdict = (e.get("verdict") or {}).get("text", "")
         return f"finished: {e['stop_reason']}" + (f"; best design: {verdict}" if verdict else "")
+    if kind == "baseline":  # tuned beside the design, for the report's comparison
+        verdict = "spec met" if e["passed"] else "spec not met"
+        return f"  comparison template {e['template']}: J = {e['cost']:.4f}, {verdict}"
+    if kind == "baseline_failed":
+        return f"  comparison template {e['template']} failed: {e['reason']}"
     if kind == "policy_error":
         return f"policy error: {e['error']}"
     if kind == "resumed":

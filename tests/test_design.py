@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -59,6 +60,67 @@ def test_a_run_starts_one_worker_per_attempt(paper_run):
     # the first started at design's first line, before its problems existed
     assert WORKERS == [True, False, False, False]
     assert not worker._PRESTARTED  # no report follows (report_follows=False): none left
+
+
+def test_a_run_that_fails_ends_its_comparison_templates(tmp_path, paper, monkeypatch):
+    """The comparison templates are tuned beside the rounds, by a thread and a worker of
+    their own (running at the first candidate's check, its scheduling group at
+    niceness 19: it takes the CPU the candidate leaves); a run that ends with an error
+    kills that worker and ends that thread before it returns."""
+    import threading
+
+    from test_sandbox import _parent, _workers
+
+    def niceness(w) -> int:  # of the worker's processes (bubblewrap's included)
+        out = []
+        for pid in _workers():
+            up = pid
+            while up > 1 and up != w.proc.pid:
+                up = _parent(up)
+            if up == w.proc.pid:
+                # a kernel with autogroups schedules by the group's niceness
+                group = Path(f"/proc/{pid}/autogroup")
+                if group.exists():
+                    out.append(int(group.read_text().split()[-1]))
+                else:
+                    out.append(os.getpriority(os.PRIO_PROCESS, pid))
+        return max(out)
+
+    plant, scenario, _ = paper
+    before = _workers(mine=True)
+    started, at_check = [], []
+    start = Worker.__init__
+
+    def counted(w, *args, **kw):
+        start(w, *args, **kw)
+        started.append((threading.current_thread().name, w))
+
+    def progress(e):
+        if e["type"] == "check":
+            at_check.append([(n, niceness(w)) for n, w in started if w.proc.poll() is None])
+            raise RuntimeError("the user's progress callback failed")
+
+    monkeypatch.setattr(Worker, "__init__", counted)
+    with pytest.raises(RuntimeError, match="progress callback"):
+        design(
+            plant,
+            scenario,
+            run_dir=tmp_path / "run",
+            settings=DesignSettings(population=8, generations=3, max_attempts=2),
+            progress=progress,
+        )
+    # alive at the check: the candidate's worker, its spare, the templates' worker
+    assert sorted(at_check[0]) == [
+        ("MainThread", 0),
+        ("MainThread", 0),
+        ("gencontrol-baselines", 19),
+    ]
+    assert all(w.proc.poll() is not None for _, w in started)
+    assert "gencontrol-baselines" not in {t.name for t in threading.enumerate()}
+    deadline = time.monotonic() + 5  # (the sandbox's own processes exit after its init)
+    while _workers(mine=True) - before and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _workers(mine=True) - before
 
 
 def test_rule_policy_evolves_smc_to_adaptive(paper_run):

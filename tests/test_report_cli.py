@@ -16,26 +16,27 @@ from gencontrol_jax.search import DesignSettings, design, worker
 LEFT_FOR_REPORT: list = []
 
 
-#: whether the report's worker was running when the comparison templates began
-RUNNING_AT_TEMPLATES: list = []
+#: where and when the comparison templates began: (thread, design rounds done by then)
+TEMPLATES_BEGAN: list = []
 
 
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory, paper):
-    from gencontrol_jax.search import loop
+    import threading
+
+    from gencontrol_jax.search import verification
 
     plant, scenario, _ = paper
     run_dir = tmp_path_factory.mktemp("report") / "run"
-    tune = loop.tune_baselines
+    tune = verification.tune_baselines
 
     def templates(*args, **kwargs):
-        RUNNING_AT_TEMPLATES.append(
-            len(worker._PRESTARTED) == 1 and worker._PRESTARTED[0].proc.poll() is None
-        )
+        rounds = (run_dir / "events.jsonl").read_text().count('"type": "round_done"')
+        TEMPLATES_BEGAN.append((threading.current_thread().name, rounds))
         return tune(*args, **kwargs)
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(loop, "tune_baselines", templates)
+        mp.setattr(verification, "tune_baselines", templates)
         design(
             plant,
             scenario,
@@ -50,12 +51,14 @@ def small_run(tmp_path_factory, paper):
 
 
 def test_report_is_self_contained(small_run, monkeypatch):
-    """The report, from its run folder; its worker is the one the run started while
-    the comparison templates were tuned (``report_follows``): no worker starts here.
-    The waveform figures are drawn while the worker still runs the linear analysis."""
+    """The report, from its run folder; its worker is the one the run started as its
+    rounds ended (``report_follows``): no worker starts here. The comparison templates
+    were tuned beside the rounds, in a thread of their own that began before any round
+    ended. The waveform figures are drawn while the worker still runs the linear
+    analysis."""
     from gencontrol_jax.report import build
 
-    assert RUNNING_AT_TEMPLATES == [True]
+    assert TEMPLATES_BEGAN == [("gencontrol-baselines", 0)]
     (left,) = LEFT_FOR_REPORT
     assert left.proc.poll() is None
     started, order = [], []

@@ -618,13 +618,47 @@ def test_library_tasks_share_one_worker_with_the_same_numbers(paper, nominal):
         shared.close()
 
 
+def test_a_cancelled_task_is_killed_and_a_pool_may_leave_the_prestarted_worker(paper, nominal):
+    """``cancel`` (a run that ended with an error, for its comparison templates' pool):
+    the running task's worker is killed at once, long before its wall-time limit, and
+    no later task starts. A pool made with ``adopt=False`` (driven by another thread)
+    starts its own worker and leaves the prestarted one running, for the pool that
+    will adopt it."""
+    from gencontrol_jax.search import worker
+    from gencontrol_jax.search.worker import TaskCancelled
+
+    plant, scenario, _ = paper
+    setup = {"problems": {"nominal": gc.Problem.build(plant, scenario), "batch": None}}
+    setup["nominal"] = nominal
+    hang = {"task": "smoke", "source": (CORPUS / "hang_in_default.py").read_text()}
+    worker.prestart()
+    early = worker._PRESTARTED[0]
+    pool = WorkerPool(setup, limits=Limits(wall_time=300), spares=False, adopt=False)
+    cancel = threading.Event()
+    try:
+        w = pool.get()
+        assert w is not early and worker._PRESTARTED == [early] and early.proc.poll() is None
+        threading.Timer(4.0, cancel.set).start()  # the candidate hangs inside its worker
+        t0 = time.monotonic()
+        with pytest.raises(TaskCancelled):
+            w.request(hang, None, cancel)
+        assert time.monotonic() - t0 < 30 and w.proc.poll() is not None
+        w.close()
+        with pytest.raises(TaskCancelled):  # set already: no task starts
+            pool.map([hang], library=False, cancel=cancel)
+        assert pool.started == 1 and early.proc.poll() is None
+    finally:
+        worker.discard_prestarted()
+        pool.close()
+
+
 class _ScriptedWorker:
     """A stand-in worker answering its tasks from a script (a result, or a failure)."""
 
     def __init__(self, *outcomes):
         self.outcomes, self.closed = list(outcomes), False
 
-    def request(self, task, on_event=None):
+    def request(self, task, on_event=None, cancel=None):
         outcome = self.outcomes.pop(0)
         if isinstance(outcome, Exception):
             raise outcome

@@ -40,6 +40,20 @@ def _limit_self() -> None:
     limits = json.loads(os.environ.get("GENCONTROL_WORKER_LIMITS", "{}"))
     cpu = int(limits.get("cpu_seconds", 3600))
     file_mb = int(limits.get("file_mb", 2048))
+    nice = int(limits.get("nice", 0))
+    if nice > 0:  # before any thread starts: they all inherit it
+        try:
+            os.nice(nice)
+        except OSError:
+            pass
+        # with the kernel's autogroups each session (a worker is one) is scheduled as a
+        # group against the others, whatever its processes' niceness: the group's own
+        # niceness is what lowers its share
+        try:
+            with open("/proc/self/autogroup", "w") as f:
+                f.write(str(nice))
+        except OSError:
+            pass
     for res, value in (
         (resource.RLIMIT_CPU, cpu),
         (resource.RLIMIT_FSIZE, file_mb << 20),

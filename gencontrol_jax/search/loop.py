@@ -7,6 +7,7 @@ is appended to the run's event log as it happens; the per-attempt PRNG key is
 as an uninterrupted one without repeating finished attempts.
 """
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -30,7 +31,7 @@ from .policies import AbstractPolicy, RulePolicy, default_start
 from .restricted import check_source
 from .settings import DesignSettings
 from .store import RunStore, load_best
-from .verification import tune_baselines, verification_of, verify_late
+from .verification import BaselinesBeside, tune_baselines, verification_of, verify_late
 from .worker import Limits, WorkerFailure, discard_prestarted, prestart
 
 
@@ -103,10 +104,12 @@ class _Runner:
         self.rounds_done = 0
         self.elapsed_before = 0.0
         self.report_follows = False  # see design()
+        self._emitting = threading.Lock()  # the comparison templates' thread emits too
 
     def emit(self, type_, **data):
-        event = self.store.append(type_, **data)
-        self.progress(event)
+        with self._emitting:  # one event at a time: the log's order is the progress order
+            event = self.store.append(type_, **data)
+            self.progress(event)
         return event
 
     def replay(self):
@@ -301,8 +304,34 @@ class _Runner:
             self.pool.close()
 
     def _run(self) -> DesignResult:
-        s = self.settings
         self.emit("workers", **self.pool.description)
+        beside = self._baselines_beside()
+        try:
+            return self._rounds(beside)
+        except BaseException:
+            if beside is not None:
+                beside.cancel()
+            raise
+
+    def _baselines_beside(self) -> BaselinesBeside | None:
+        """The comparison templates, started now beside the rounds (local workers); on
+        Ray they run as a round of tasks after the design (``None``)."""
+        s = self.settings
+        if not s.baselines or s.workers is not Workers.LOCAL:
+            return None
+        return BaselinesBeside(
+            self.pool.setup,
+            self.pool.limits,
+            s,
+            self.context.templates,
+            {e["template"] for e in self.store.events("baseline")},
+            self.emit,
+        )
+
+    def _rounds(self, beside: BaselinesBeside | None) -> DesignResult:
+        s = self.settings
+        # tasks follow the rounds on this pool: the templates' round (on Ray)
+        after = bool(s.baselines) and beside is None
         t0 = time.monotonic()
         budget = Budget(s)
         for r in range(self.rounds_done):  # the replayed rounds, counted as they ran
@@ -326,7 +355,7 @@ class _Runner:
                     break
             # the last round of a run with no task after it: no spare worker for its
             # last candidate (it would take a core from that candidate's swarm)
-            last = budget.last_round(self.history) and not s.baselines
+            last = budget.last_round(self.history) and not after
             self.attempts(cands[: budget.room(self.history)], round_, self.record, last=last)
             budget.close_round(self.history, round_)
             best = self.history.best
@@ -342,19 +371,22 @@ class _Runner:
         if best is not None and best.diagnosis.verdict.pending:
             # the best design never reached the finalist checks (it failed the averaged
             # ones): run them anyway, so the report shows how it does on each model
-            best = verify_late(self.pool, s, best, self.emit, self.worker_event)
+            best = verify_late(self.pool, s, best, self.emit, self.worker_event, last=not after)
             self.history.attempts[best.id] = best
         verification = verification_of(best)
         if self.report_follows and best is not None:
             # the report's worker (a local pool, whatever ran the candidates) imports
-            # JAX while the comparison templates are tuned; the report's pool adopts it.
+            # JAX while the comparison templates finish; the report's pool adopts it.
             # Only a head start: a worker that cannot start now fails in the report.
             try:
                 prestart()
             except Exception:
                 discard_prestarted()
-        done = {e["template"] for e in self.store.events("baseline")}
-        tune_baselines(self.pool, s, self.context.templates, done, self.emit)
+        if beside is not None:
+            beside.join()
+        else:
+            done = {e["template"] for e in self.store.events("baseline")}
+            tune_baselines(self.pool, s, self.context.templates, done, self.emit)
         self.emit(
             "finished",
             stop_reason=stop,

@@ -3,6 +3,7 @@ verification figures of the final design, and the baseline templates tuned with 
 same budget for the report's comparison. Every task runs in a worker of ``pool``
 (local or Ray); these functions only send tasks and log what comes back."""
 
+import threading
 from collections.abc import Callable
 from dataclasses import asdict, replace
 
@@ -11,15 +12,21 @@ from ..verdict import Check, CheckKind
 from .attempt import AttemptJob
 from .history import Attempt
 from .settings import DesignSettings
-from .worker import WorkerFailure
+from .worker import Limits, TaskCancelled, WorkerFailure, WorkerPool
 
 
 def verify_late(
-    pool, settings: DesignSettings, best: Attempt, emit: Callable, on_event: Callable
+    pool,
+    settings: DesignSettings,
+    best: Attempt,
+    emit: Callable,
+    on_event: Callable,
+    *,
+    last: bool = True,
 ) -> Attempt:
     """Run the finalist checks on ``best`` (it failed the averaged ones, so the worker
     skipped them): the attempt with their checks in its verdict, or ``best`` unchanged
-    when its worker fails."""
+    when its worker fails (``last``: no task follows on ``pool``)."""
     s = settings
     job = AttemptJob(
         source=best.candidate.source,
@@ -35,7 +42,7 @@ def verify_late(
         res = pool.run(
             {"task": "verify", "controller": spec, "job": asdict(job)},
             on_event,
-            last=not s.baselines,  # (the baselines' tasks follow)
+            last=last,
         )
     except WorkerFailure as e:
         emit("check", id=best.id, ok=False, stage="verification", reason=str(e))
@@ -49,10 +56,16 @@ def verify_late(
 
 
 def tune_baselines(
-    pool, settings: DesignSettings, templates: tuple, done: set, emit: Callable
+    pool,
+    settings: DesignSettings,
+    templates: tuple,
+    done: set,
+    emit: Callable,
+    cancel: threading.Event | None = None,
 ) -> None:
     """Tune library templates with the same budget, for the report's comparison (those
-    in ``done`` are logged already); a round of tasks, in parallel on Ray."""
+    in ``done`` are logged already); a round of tasks, in parallel on Ray (``cancel``:
+    see :meth:`WorkerPool.map`, local pools only)."""
     asked = settings.baselines
     # boost baselines on another plant: that plant's first two templates instead
     names = [n for n in asked if n in templates] or (list(templates[:2]) if asked else [])
@@ -76,7 +89,60 @@ def tune_baselines(
         else:
             emit("baseline", **{k: v for k, v in res.items() if k != "ok"})
 
-    pool.map(tasks, None, done, last=True, library=True)  # templates: one worker for all
+    more = {} if cancel is None else {"cancel": cancel}
+    pool.map(tasks, None, done, last=True, library=True, **more)  # one worker for all
+
+
+class BaselinesBeside:
+    """The comparison templates tuned while the design rounds run: a thread of its own
+    drives a local pool of its own (one worker, library code only: the templates
+    never depend on the design). A design worker compiles on one core most of the time;
+    the templates' worker takes the other.
+
+    ``emit`` must be safe to call from another thread. :meth:`join` waits for the
+    templates and raises what their thread raised; :meth:`cancel` kills their worker
+    (a run that ends with an error)."""
+
+    def __init__(
+        self,
+        setup: dict,
+        limits: Limits,
+        settings: DesignSettings,
+        templates: tuple,
+        done: set,
+        emit: Callable,
+    ):
+        self._cancel = threading.Event()
+        self._error: BaseException | None = None
+        args = (setup, limits, settings, templates, done, emit)
+        # (a daemon: a process that exits without join() does not wait for it; its
+        # worker dies with this thread, by the parent-death signal)
+        self._thread = threading.Thread(
+            target=self._tune, args=args, name="gencontrol-baselines", daemon=True
+        )
+        self._thread.start()
+
+    def _tune(self, setup, limits, settings, templates, done, emit) -> None:
+        # its workers are started by this thread (they die with it); the run's
+        # prestarted worker is the design pool's, not this one's
+        pool = WorkerPool(setup, limits=replace(limits, nice=19), spares=False, adopt=False)
+        try:
+            tune_baselines(pool, settings, templates, done, emit, self._cancel)
+        except TaskCancelled:
+            pass
+        except BaseException as e:
+            self._error = e
+        finally:
+            pool.close()
+
+    def join(self) -> None:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+
+    def cancel(self) -> None:
+        self._cancel.set()
+        self._thread.join()
 
 
 def verification_of(best: Attempt | None) -> dict:

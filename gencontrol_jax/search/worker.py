@@ -202,6 +202,9 @@ class Limits:
     wall_time: float = 600.0  # s per task
     memory_mb: int = 3000  # resident set
     cpu_seconds: int = 3600
+    #: the worker's niceness (the comparison templates' worker: 19, it takes only the
+    #: CPU time the candidates leave)
+    nice: int = 0
 
 
 def compilation_cache_dir() -> Path | None:
@@ -230,6 +233,11 @@ class WorkerFailure(RuntimeError):
     """The worker died, hung or exceeded a limit; the reason is one line."""
 
 
+class TaskCancelled(Exception):
+    """The caller's ``cancel`` event was set while a task ran: its worker was killed
+    (not a failure of the task)."""
+
+
 def _rss_mb(pid: int) -> float:
     """Resident memory of ``pid`` and its descendants (MB)."""
     total = 0.0
@@ -253,7 +261,7 @@ def _environment(scratch: Path, limits: Limits, cache_dir, numeric: dict | None)
     """A worker's environment: scrubbed, with its limits and compilation cache."""
     env = scrubbed_environment(scratch, numeric)
     env["GENCONTROL_WORKER_LIMITS"] = json.dumps(
-        {"cpu_seconds": limits.cpu_seconds, "file_mb": 2048}
+        {"cpu_seconds": limits.cpu_seconds, "file_mb": 2048, "nice": limits.nice}
     )
     if cache_dir is not None:
         env["GENCONTROL_COMPILATION_CACHE"] = str(cache_dir)
@@ -376,16 +384,20 @@ class Worker:
             status = f"killed by signal {signal.Signals(-code).name}"
         return f"{what} ({status})" + (f": {sanitize(tail)}" if tail else "")
 
-    def request(self, task: dict, on_event=None) -> dict:
+    def request(self, task: dict, on_event=None, cancel: threading.Event | None = None) -> dict:
         """Send ``task``; forward events to ``on_event``; return the result (JSON data).
 
         Raises :class:`WorkerFailure` when the worker dies, hangs past the wall-time
-        limit or exceeds the memory limit (it is killed then).
+        limit or exceeds the memory limit, and :class:`TaskCancelled` once ``cancel`` is
+        set (the worker is killed then).
         """
         self._send(task)
         deadline = time.monotonic() + self.limits.wall_time
         fd = self.proc.stdout.fileno()
         while True:
+            if cancel is not None and cancel.is_set():
+                self.kill()
+                raise TaskCancelled("the task was cancelled")
             while b"\n" in self._buffer:
                 line, self._buffer = self._buffer.split(b"\n", 1)
                 msg = self._parse(line)
@@ -467,10 +479,14 @@ class WorkerPool:
         cache_dir="default",
         numeric: dict | None = None,
         spares: bool = True,
+        adopt: bool = True,
     ):
         self.setup, self.limits, self.cache_dir = setup, limits, cache_dir
         self.numeric = numeric
         self.spares = spares  # False for a pool that runs one task (no worker to warm)
+        #: False: the prestarted worker (:func:`prestart`) is left for another pool
+        #: (one driven by another thread, which would have to close it)
+        self.adopt = adopt
         self.level = isolation()
         self._spare: Worker | None = None
         self._lock = threading.Lock()
@@ -514,7 +530,7 @@ class WorkerPool:
         ``last``: no task follows (a spare would only take a core from this one)."""
         with self._lock:
             w, self._spare = self._spare, None
-        if w is None:
+        if w is None and self.adopt:
             w = self._adopt()
         if w is None or w.proc.poll() is not None:
             if w is not None:
@@ -530,12 +546,12 @@ class WorkerPool:
                 self._spare = spare
         return w
 
-    def run(self, task: dict, on_event=None, *, last: bool = False) -> dict:
+    def run(self, task: dict, on_event=None, *, last: bool = False, cancel=None) -> dict:
         """Run ``task`` in a fresh worker and retire the worker afterwards (``last``: no
-        spare is started for a task after it)."""
+        spare is started for a task after it; ``cancel``: as for :meth:`Worker.request`)."""
         w = self.get(last=last)
         try:
-            return w.request(task, on_event)
+            return w.request(task, on_event, cancel)
         finally:
             w.close()
 
@@ -546,20 +562,20 @@ class WorkerPool:
             w.close()
 
     def _shared_request(
-        self, w: Worker | None, task: dict, forward, last: bool
+        self, w: Worker | None, task: dict, forward, last: bool, cancel=None
     ) -> tuple[dict, Worker]:
         """``task`` on the shared worker ``w`` (a new one when ``None``): its result and
         the worker to go on with; a worker that fails is closed, and the task retried
         once in a fresh worker if ``w`` had run tasks before."""
         if w is not None:  # it ran tasks before: a failure there gets a fresh worker
             try:
-                return w.request(task, forward), w
+                return w.request(task, forward, cancel), w
             except WorkerFailure:
                 w.close()
         w = self.get(last=last)
         try:
-            return w.request(task, forward), w
-        except WorkerFailure:
+            return w.request(task, forward, cancel), w
+        except (WorkerFailure, TaskCancelled):
             w.close()
             raise
 
@@ -571,6 +587,7 @@ class WorkerPool:
         *,
         last: bool = False,
         library: bool = False,
+        cancel: threading.Event | None = None,
     ) -> list:
         """Run ``tasks`` one after another, each in a fresh worker; a task's slot holds
         its result, or the :class:`WorkerFailure` that ended it (the others still run).
@@ -583,7 +600,10 @@ class WorkerPool:
         code ever runs in it, and the next task costs no new interpreter. A task that
         ends a worker which ran tasks before it is run again in a fresh one (the
         worker's CPU-time and memory limits are per process: a task alone within them
-        is not failed for what the earlier ones used)."""
+        is not failed for what the earlier ones used).
+
+        ``cancel``: once set, the running task's worker is killed and
+        :class:`TaskCancelled` raised (no outcome for it or the tasks after it)."""
         if library and any(t.get("task") not in LIBRARY_TASKS for t in tasks):
             raise ValueError(
                 f"WorkerPool.map(library=True) runs only {', '.join(sorted(LIBRARY_TASKS))} "
@@ -593,13 +613,15 @@ class WorkerPool:
         shared = None
         try:
             for i, task in enumerate(tasks):
+                if cancel is not None and cancel.is_set():
+                    raise TaskCancelled("the tasks were cancelled")
                 forward = None if on_event is None else (lambda e, i=i: on_event(i, e))
                 final = last and i == len(tasks) - 1
                 try:
                     if not library:
-                        out.append(self.run(task, forward, last=final))
+                        out.append(self.run(task, forward, last=final, cancel=cancel))
                     else:
-                        result, shared = self._shared_request(shared, task, forward, last)
+                        result, shared = self._shared_request(shared, task, forward, last, cancel)
                         out.append(result)
                 except WorkerFailure as e:
                     out.append(e)
