@@ -64,12 +64,15 @@ def test_a_run_starts_one_worker_per_attempt(paper_run):
 
 def test_a_run_that_fails_ends_its_comparison_templates(tmp_path, paper, monkeypatch):
     """The comparison templates are tuned beside the rounds, by a thread and a worker of
-    their own (running at the first candidate's check, its scheduling group at
-    niceness 19: it takes the CPU the candidate leaves); a run that ends with an error
-    kills that worker and ends that thread before it returns."""
+    their own (running at the first candidate's check, its scheduling group at a
+    lower priority: it takes mostly the CPU the candidate leaves); a run that ends with
+    an error kills that worker (no template finishes) and ends that thread before it
+    returns."""
     import threading
 
     from test_sandbox import _parent, _workers
+
+    from gencontrol_jax.search.verification import BASELINE_NICENESS
 
     def niceness(w) -> int:  # of the worker's processes (bubblewrap's included)
         out = []
@@ -88,7 +91,7 @@ def test_a_run_that_fails_ends_its_comparison_templates(tmp_path, paper, monkeyp
 
     plant, scenario, _ = paper
     before = _workers(mine=True)
-    started, at_check = [], []
+    started, at_check, raised = [], [], []
     start = Worker.__init__
 
     def counted(w, *args, **kw):
@@ -98,6 +101,7 @@ def test_a_run_that_fails_ends_its_comparison_templates(tmp_path, paper, monkeyp
     def progress(e):
         if e["type"] == "check":
             at_check.append([(n, niceness(w)) for n, w in started if w.proc.poll() is None])
+            raised.append(time.monotonic())
             raise RuntimeError("the user's progress callback failed")
 
     monkeypatch.setattr(Worker, "__init__", counted)
@@ -109,12 +113,16 @@ def test_a_run_that_fails_ends_its_comparison_templates(tmp_path, paper, monkeyp
             settings=DesignSettings(population=8, generations=3, max_attempts=2),
             progress=progress,
         )
+    returned = time.monotonic()
     # alive at the check: the candidate's worker, its spare, the templates' worker
     assert sorted(at_check[0]) == [
         ("MainThread", 0),
         ("MainThread", 0),
-        ("gencontrol-baselines", 19),
+        ("gencontrol-baselines", BASELINE_NICENESS),
     ]
+    # the templates' tuning was ended, not waited for
+    assert not [e for e in events(tmp_path / "run") if e["type"].startswith("baseline")]
+    assert returned - raised[0] < 5
     assert all(w.proc.poll() is not None for _, w in started)
     assert "gencontrol-baselines" not in {t.name for t in threading.enumerate()}
     deadline = time.monotonic() + 5  # (the sandbox's own processes exit after its init)

@@ -620,10 +620,11 @@ def test_library_tasks_share_one_worker_with_the_same_numbers(paper, nominal):
 
 def test_a_cancelled_task_is_killed_and_a_pool_may_leave_the_prestarted_worker(paper, nominal):
     """``cancel`` (a run that ended with an error, for its comparison templates' pool):
-    the running task's worker is killed at once, long before its wall-time limit, and
-    no later task starts. A pool made with ``adopt=False`` (driven by another thread)
-    starts its own worker and leaves the prestarted one running, for the pool that
-    will adopt it."""
+    the running task's worker is killed at once, long before its wall-time limit, also
+    while it still imports, and no later task starts; with ``clock`` (the templates
+    while the rounds run) the wall-time limit counts from when it is set. A pool made
+    with ``adopt=False`` (driven by another thread) starts its own worker and leaves
+    the prestarted one running, for the pool that will adopt it."""
     from gencontrol_jax.search import worker
     from gencontrol_jax.search.worker import TaskCancelled
 
@@ -634,6 +635,8 @@ def test_a_cancelled_task_is_killed_and_a_pool_may_leave_the_prestarted_worker(p
     worker.prestart()
     early = worker._PRESTARTED[0]
     pool = WorkerPool(setup, limits=Limits(wall_time=300), spares=False, adopt=False)
+    big = WorkerPool({**setup, "padding": bytes(4 << 20)}, spares=False, adopt=False)
+    brief = WorkerPool(setup, limits=Limits(wall_time=3), spares=False, adopt=False)
     cancel = threading.Event()
     try:
         w = pool.get()
@@ -647,9 +650,24 @@ def test_a_cancelled_task_is_killed_and_a_pool_may_leave_the_prestarted_worker(p
         with pytest.raises(TaskCancelled):  # set already: no task starts
             pool.map([hang], library=False, cancel=cancel)
         assert pool.started == 1 and early.proc.poll() is None
+        # still importing, its setup (more than a pipe holds) not read yet: cancelled too
+        w = big.get()
+        t0 = time.monotonic()
+        with pytest.raises(TaskCancelled):
+            w.request(hang, None, cancel)
+        assert time.monotonic() - t0 < 0.5 and w.proc.poll() is not None
+        w.close()
+        w, clock = brief.get(), threading.Event()
+        threading.Timer(8.0, clock.set).start()
+        t0 = time.monotonic()
+        with pytest.raises(worker.WorkerFailure, match="timed out"):
+            w.request(hang, None, None, clock)
+        assert 10.5 < time.monotonic() - t0 < 30  # 8 s unclocked, then the 3-s limit
+        w.close()
     finally:
         worker.discard_prestarted()
-        pool.close()
+        for p in (pool, big, brief):
+            p.close()
 
 
 class _ScriptedWorker:

@@ -19,6 +19,7 @@ import select
 import signal
 import struct
 import sys
+import time
 
 PR_SET_PDEATHSIG = 1
 
@@ -49,11 +50,17 @@ def _limit_self() -> None:
         # with the kernel's autogroups each session (a worker is one) is scheduled as a
         # group against the others, whatever its processes' niceness: the group's own
         # niceness is what lowers its share
-        try:
-            with open("/proc/self/autogroup", "w") as f:
-                f.write(str(nice))
-        except OSError:
-            pass
+        # (the kernel allows an unprivileged change of any group's niceness every
+        # 100 ms, machine-wide: EAGAIN when another was changed just before)
+        for _ in range(10):
+            try:
+                with open("/proc/self/autogroup", "w") as f:
+                    f.write(str(nice))
+                break
+            except BlockingIOError:
+                time.sleep(0.11)
+            except OSError:  # no autogroups here
+                break
     for res, value in (
         (resource.RLIMIT_CPU, cpu),
         (resource.RLIMIT_FSIZE, file_mb << 20),

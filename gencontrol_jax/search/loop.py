@@ -265,7 +265,8 @@ class _Runner:
         """An event from a worker: logged (PSO generations only shown as progress)."""
         kind = e.pop("type", "")
         if kind == "generation":
-            self.progress({"type": kind, **e})
+            with self._emitting:  # (the templates' thread calls progress too)
+                self.progress({"type": kind, **e})
         elif kind in ("check", "retuned", "tuned", "verification"):
             self.emit(kind, **e)
 
@@ -431,7 +432,8 @@ def design(
     - ``batch``: ``(plants, scenarios)`` from ``uncertainty_batch`` to tune and check on
       (the nominal case is always checked too).
     - ``settings``: :class:`DesignSettings` (budgets, swarm size, seed, start).
-    - ``progress``: called with every event (dict) as it happens.
+    - ``progress``: called with every event (dict) as it happens, one call at a time,
+      from this thread or (the comparison templates' events) the thread that tunes them.
     - ``implementation``: ADC, noise, filter and PWM effects (``[implementation]`` of a
       config); every candidate is tuned and every check judged with them on, and the
       verdict says so (``None``: the ideal loop).

@@ -62,10 +62,11 @@ def tune_baselines(
     done: set,
     emit: Callable,
     cancel: threading.Event | None = None,
+    clock: threading.Event | None = None,
 ) -> None:
     """Tune library templates with the same budget, for the report's comparison (those
-    in ``done`` are logged already); a round of tasks, in parallel on Ray (``cancel``:
-    see :meth:`WorkerPool.map`, local pools only)."""
+    in ``done`` are logged already); a round of tasks, in parallel on Ray (``cancel``,
+    ``clock``: see :meth:`WorkerPool.map`, local pools only)."""
     asked = settings.baselines
     # boost baselines on another plant: that plant's first two templates instead
     names = [n for n in asked if n in templates] or (list(templates[:2]) if asked else [])
@@ -89,19 +90,26 @@ def tune_baselines(
         else:
             emit("baseline", **{k: v for k, v in res.items() if k != "ok"})
 
-    more = {} if cancel is None else {"cancel": cancel}
+    more = {} if cancel is None else {"cancel": cancel, "clock": clock}
     pool.map(tasks, None, done, last=True, library=True, **more)  # one worker for all
+
+
+#: the comparison templates' worker's niceness while beside the rounds: its group gets
+#: ~10 % of a core that the candidates' workers keep busy (kernel weights 110 : 1024), a
+#: fair part of one they leave idle (they compile on one core most of a first run)
+BASELINE_NICENESS = 10
 
 
 class BaselinesBeside:
     """The comparison templates tuned while the design rounds run: a thread of its own
     drives a local pool of its own (one worker, library code only: the templates
-    never depend on the design). A design worker compiles on one core most of the time;
-    the templates' worker takes the other.
+    never depend on the design), at niceness :data:`BASELINE_NICENESS`. A design worker
+    compiles on one core most of a first run; the templates' worker takes the other.
 
-    ``emit`` must be safe to call from another thread. :meth:`join` waits for the
-    templates and raises what their thread raised; :meth:`cancel` kills their worker
-    (a run that ends with an error)."""
+    ``emit`` must be safe to call from another thread. :meth:`join` (as the rounds
+    end) starts the templates' wall-time limits (while the rounds run they wait for CPU
+    time on purpose), waits for them and raises what their thread raised;
+    :meth:`cancel` kills their worker (a run that ends with an error)."""
 
     def __init__(
         self,
@@ -113,6 +121,7 @@ class BaselinesBeside:
         emit: Callable,
     ):
         self._cancel = threading.Event()
+        self._rounds_over = threading.Event()
         self._error: BaseException | None = None
         args = (setup, limits, settings, templates, done, emit)
         # (a daemon: a process that exits without join() does not wait for it; its
@@ -125,9 +134,10 @@ class BaselinesBeside:
     def _tune(self, setup, limits, settings, templates, done, emit) -> None:
         # its workers are started by this thread (they die with it); the run's
         # prestarted worker is the design pool's, not this one's
-        pool = WorkerPool(setup, limits=replace(limits, nice=19), spares=False, adopt=False)
+        limits = replace(limits, nice=BASELINE_NICENESS)
+        pool = WorkerPool(setup, limits=limits, spares=False, adopt=False)
         try:
-            tune_baselines(pool, settings, templates, done, emit, self._cancel)
+            tune_baselines(pool, settings, templates, done, emit, self._cancel, self._rounds_over)
         except TaskCancelled:
             pass
         except BaseException as e:
@@ -136,6 +146,7 @@ class BaselinesBeside:
             pool.close()
 
     def join(self) -> None:
+        self._rounds_over.set()
         self._thread.join()
         if self._error is not None:
             raise self._error

@@ -202,8 +202,8 @@ class Limits:
     wall_time: float = 600.0  # s per task
     memory_mb: int = 3000  # resident set
     cpu_seconds: int = 3600
-    #: the worker's niceness (the comparison templates' worker: 19, it takes only the
-    #: CPU time the candidates leave)
+    #: the worker's niceness (the comparison templates' worker: it takes mostly the CPU
+    #: time the candidates leave)
     nice: int = 0
 
 
@@ -355,10 +355,14 @@ class Worker:
         except BaseException as e:  # a setup that does not pickle, a closed pipe
             self._setup_error = WorkerFailure(f"the worker's setup was not sent: {e!r}")
 
-    def _send(self, obj) -> None:
+    def _send(self, obj, cancel: threading.Event | None = None) -> None:
         if not self._setup_value.done():
             raise WorkerFailure("the worker has no setup yet (a prestarted worker not adopted)")
-        self._setup.join()
+        while self._setup.is_alive():  # the child reads its setup once it has imported
+            if cancel is not None and cancel.is_set():
+                self.kill()
+                raise TaskCancelled("the task was cancelled")
+            self._setup.join(0.05)
         if self._setup_error is not None:
             raise self._setup_error
         self._write(obj)
@@ -384,20 +388,30 @@ class Worker:
             status = f"killed by signal {signal.Signals(-code).name}"
         return f"{what} ({status})" + (f": {sanitize(tail)}" if tail else "")
 
-    def request(self, task: dict, on_event=None, cancel: threading.Event | None = None) -> dict:
+    def request(
+        self,
+        task: dict,
+        on_event=None,
+        cancel: threading.Event | None = None,
+        clock: threading.Event | None = None,
+    ) -> dict:
         """Send ``task``; forward events to ``on_event``; return the result (JSON data).
 
         Raises :class:`WorkerFailure` when the worker dies, hangs past the wall-time
         limit or exceeds the memory limit, and :class:`TaskCancelled` once ``cancel`` is
-        set (the worker is killed then).
+        set (the worker is killed then, at once, also while it still imports). With
+        ``clock``, the wall-time limit counts from when it is set (a worker that waits
+        for CPU time on purpose, at a low priority, until then).
         """
-        self._send(task)
+        self._send(task, cancel)
         deadline = time.monotonic() + self.limits.wall_time
         fd = self.proc.stdout.fileno()
         while True:
             if cancel is not None and cancel.is_set():
                 self.kill()
                 raise TaskCancelled("the task was cancelled")
+            if clock is not None and not clock.is_set():
+                deadline = time.monotonic() + self.limits.wall_time
             while b"\n" in self._buffer:
                 line, self._buffer = self._buffer.split(b"\n", 1)
                 msg = self._parse(line)
@@ -546,12 +560,15 @@ class WorkerPool:
                 self._spare = spare
         return w
 
-    def run(self, task: dict, on_event=None, *, last: bool = False, cancel=None) -> dict:
+    def run(
+        self, task: dict, on_event=None, *, last: bool = False, cancel=None, clock=None
+    ) -> dict:
         """Run ``task`` in a fresh worker and retire the worker afterwards (``last``: no
-        spare is started for a task after it; ``cancel``: as for :meth:`Worker.request`)."""
+        spare is started for a task after it; ``cancel``, ``clock``: as for
+        :meth:`Worker.request`)."""
         w = self.get(last=last)
         try:
-            return w.request(task, on_event, cancel)
+            return w.request(task, on_event, cancel, clock)
         finally:
             w.close()
 
@@ -562,19 +579,19 @@ class WorkerPool:
             w.close()
 
     def _shared_request(
-        self, w: Worker | None, task: dict, forward, last: bool, cancel=None
+        self, w: Worker | None, task: dict, forward, last: bool, cancel=None, clock=None
     ) -> tuple[dict, Worker]:
         """``task`` on the shared worker ``w`` (a new one when ``None``): its result and
         the worker to go on with; a worker that fails is closed, and the task retried
         once in a fresh worker if ``w`` had run tasks before."""
         if w is not None:  # it ran tasks before: a failure there gets a fresh worker
             try:
-                return w.request(task, forward, cancel), w
+                return w.request(task, forward, cancel, clock), w
             except WorkerFailure:
                 w.close()
         w = self.get(last=last)
         try:
-            return w.request(task, forward, cancel), w
+            return w.request(task, forward, cancel, clock), w
         except (WorkerFailure, TaskCancelled):
             w.close()
             raise
@@ -588,6 +605,7 @@ class WorkerPool:
         last: bool = False,
         library: bool = False,
         cancel: threading.Event | None = None,
+        clock: threading.Event | None = None,
     ) -> list:
         """Run ``tasks`` one after another, each in a fresh worker; a task's slot holds
         its result, or the :class:`WorkerFailure` that ended it (the others still run).
@@ -603,7 +621,8 @@ class WorkerPool:
         is not failed for what the earlier ones used).
 
         ``cancel``: once set, the running task's worker is killed and
-        :class:`TaskCancelled` raised (no outcome for it or the tasks after it)."""
+        :class:`TaskCancelled` raised (no outcome for it or the tasks after it);
+        ``clock``: the tasks' wall-time limits count from when it is set."""
         if library and any(t.get("task") not in LIBRARY_TASKS for t in tasks):
             raise ValueError(
                 f"WorkerPool.map(library=True) runs only {', '.join(sorted(LIBRARY_TASKS))} "
@@ -619,9 +638,11 @@ class WorkerPool:
                 final = last and i == len(tasks) - 1
                 try:
                     if not library:
-                        out.append(self.run(task, forward, last=final, cancel=cancel))
+                        out.append(self.run(task, forward, last=final, cancel=cancel, clock=clock))
                     else:
-                        result, shared = self._shared_request(shared, task, forward, last, cancel)
+                        result, shared = self._shared_request(
+                            shared, task, forward, last, cancel, clock
+                        )
                         out.append(result)
                 except WorkerFailure as e:
                     out.append(e)
