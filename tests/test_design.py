@@ -6,7 +6,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -70,24 +69,9 @@ def test_a_run_that_fails_ends_its_comparison_templates(tmp_path, paper, monkeyp
     returns."""
     import threading
 
-    from test_sandbox import _parent, _workers
+    from test_sandbox import _niceness, _workers
 
     from gencontrol_jax.search.verification import BASELINE_NICENESS
-
-    def niceness(w) -> int:  # of the worker's processes (bubblewrap's included)
-        out = []
-        for pid in _workers():
-            up = pid
-            while up > 1 and up != w.proc.pid:
-                up = _parent(up)
-            if up == w.proc.pid:
-                # a kernel with autogroups schedules by the group's niceness
-                group = Path(f"/proc/{pid}/autogroup")
-                if group.exists():
-                    out.append(int(group.read_text().split()[-1]))
-                else:
-                    out.append(os.getpriority(os.PRIO_PROCESS, pid))
-        return max(out)
 
     plant, scenario, _ = paper
     before = _workers(mine=True)
@@ -100,7 +84,7 @@ def test_a_run_that_fails_ends_its_comparison_templates(tmp_path, paper, monkeyp
 
     def progress(e):
         if e["type"] == "check":
-            at_check.append([(n, niceness(w)) for n, w in started if w.proc.poll() is None])
+            at_check.append([(n, _niceness(w)) for n, w in started if w.proc.poll() is None])
             raised.append(time.monotonic())
             raise RuntimeError("the user's progress callback failed")
 

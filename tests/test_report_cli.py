@@ -16,8 +16,10 @@ from gencontrol_jax.search import DesignSettings, design, worker
 LEFT_FOR_REPORT: list = []
 
 
-#: where and when the comparison templates began: (thread, design rounds done by then)
+#: where and when the comparison templates began: (thread, design rounds done by then,
+#: whether their clock ran), and that clock
 TEMPLATES_BEGAN: list = []
+CLOCKS: list = []
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +34,9 @@ def small_run(tmp_path_factory, paper):
 
     def templates(*args, **kwargs):
         rounds = (run_dir / "events.jsonl").read_text().count('"type": "round_done"')
-        TEMPLATES_BEGAN.append((threading.current_thread().name, rounds))
+        clock = args[6]  # (the wall-time limits and priority: the rounds' end)
+        TEMPLATES_BEGAN.append((threading.current_thread().name, rounds, clock.is_set()))
+        CLOCKS.append(clock)
         return tune(*args, **kwargs)
 
     with pytest.MonkeyPatch.context() as mp:
@@ -58,7 +62,8 @@ def test_report_is_self_contained(small_run, monkeypatch):
     analysis."""
     from gencontrol_jax.report import build
 
-    assert TEMPLATES_BEGAN == [("gencontrol-baselines", 0)]
+    assert TEMPLATES_BEGAN == [("gencontrol-baselines", 0, False)]
+    assert CLOCKS[0].is_set()  # set as the rounds ended
     (left,) = LEFT_FOR_REPORT
     assert left.proc.poll() is None
     started, order = [], []

@@ -618,25 +618,48 @@ def test_library_tasks_share_one_worker_with_the_same_numbers(paper, nominal):
         shared.close()
 
 
+def _niceness(w) -> int:
+    """The scheduling priority of worker ``w``'s processes (bubblewrap's included): their
+    group's niceness where the kernel has autogroups (what counts between processes
+    then), else their own."""
+    out = []
+    for pid in _workers():
+        up = pid
+        while up > 1 and up != w.proc.pid:
+            up = _parent(up)
+        if up == w.proc.pid:
+            group = Path(f"/proc/{pid}/autogroup")
+            if group.exists():
+                out.append(int(group.read_text().split()[-1]))
+            else:
+                out.append(os.getpriority(os.PRIO_PROCESS, pid))
+    return max(out)
+
+
 def test_a_cancelled_task_is_killed_and_a_pool_may_leave_the_prestarted_worker(paper, nominal):
     """``cancel`` (a run that ended with an error, for its comparison templates' pool):
     the running task's worker is killed at once, long before its wall-time limit, also
-    while it still imports, and no later task starts; with ``clock`` (the templates
-    while the rounds run) the wall-time limit counts from when it is set. A pool made
-    with ``adopt=False`` (driven by another thread) starts its own worker and leaves
-    the prestarted one running, for the pool that will adopt it."""
+    while it still imports, and no later task starts. The wall-time limit covers the
+    import and setup too. With ``clock`` (the templates while the rounds run) the limit
+    counts from when it is set, and a worker started at a lower priority gets the
+    normal one back then. A pool made with ``adopt=False`` (driven by another thread)
+    starts its own worker and leaves the prestarted one running, for the pool that will
+    adopt it."""
     from gencontrol_jax.search import worker
     from gencontrol_jax.search.worker import TaskCancelled
 
     plant, scenario, _ = paper
     setup = {"problems": {"nominal": gc.Problem.build(plant, scenario), "batch": None}}
     setup["nominal"] = nominal
+    big = {**setup, "padding": bytes(4 << 20)}  # more than a pipe holds: read after import
     hang = {"task": "smoke", "source": (CORPUS / "hang_in_default.py").read_text()}
     worker.prestart()
     early = worker._PRESTARTED[0]
-    pool = WorkerPool(setup, limits=Limits(wall_time=300), spares=False, adopt=False)
-    big = WorkerPool({**setup, "padding": bytes(4 << 20)}, spares=False, adopt=False)
-    brief = WorkerPool(setup, limits=Limits(wall_time=3), spares=False, adopt=False)
+    quiet = {"spares": False, "adopt": False}
+    pool = WorkerPool(setup, limits=Limits(wall_time=300), **quiet)
+    importing = WorkerPool(big, **quiet)
+    stalled = WorkerPool(big, limits=Limits(wall_time=0.2), **quiet)
+    low = WorkerPool(setup, limits=Limits(wall_time=3, nice=10), **quiet)
     cancel = threading.Event()
     try:
         w = pool.get()
@@ -650,23 +673,31 @@ def test_a_cancelled_task_is_killed_and_a_pool_may_leave_the_prestarted_worker(p
         with pytest.raises(TaskCancelled):  # set already: no task starts
             pool.map([hang], library=False, cancel=cancel)
         assert pool.started == 1 and early.proc.poll() is None
-        # still importing, its setup (more than a pipe holds) not read yet: cancelled too
-        w = big.get()
+        w = importing.get()  # its setup not read yet: cancelled while it imports
         t0 = time.monotonic()
         with pytest.raises(TaskCancelled):
             w.request(hang, None, cancel)
         assert time.monotonic() - t0 < 0.5 and w.proc.poll() is not None
         w.close()
-        w, clock = brief.get(), threading.Event()
+        w = stalled.get()  # the wall-time limit runs out while it imports
+        t0 = time.monotonic()
+        with pytest.raises(worker.WorkerFailure, match="timed out"):
+            w.request(hang)
+        assert time.monotonic() - t0 < 0.8 and w.proc.poll() is not None
+        w.close()
+        w, clock, seen = low.get(), threading.Event(), []
+        threading.Timer(6.0, lambda: seen.append(_niceness(w))).start()
         threading.Timer(8.0, clock.set).start()
+        threading.Timer(9.5, lambda: seen.append(_niceness(w))).start()
         t0 = time.monotonic()
         with pytest.raises(worker.WorkerFailure, match="timed out"):
             w.request(hang, None, None, clock)
         assert 10.5 < time.monotonic() - t0 < 30  # 8 s unclocked, then the 3-s limit
+        assert seen == [10, 0]  # lowered until the clock, then the candidates' priority
         w.close()
     finally:
         worker.discard_prestarted()
-        for p in (pool, big, brief):
+        for p in (pool, importing, stalled, low):
             p.close()
 
 

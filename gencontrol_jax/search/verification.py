@@ -90,13 +90,13 @@ def tune_baselines(
         else:
             emit("baseline", **{k: v for k, v in res.items() if k != "ok"})
 
-    more = {} if cancel is None else {"cancel": cancel, "clock": clock}
+    more = {k: v for k, v in (("cancel", cancel), ("clock", clock)) if v is not None}
     pool.map(tasks, None, done, last=True, library=True, **more)  # one worker for all
 
 
-#: the comparison templates' worker's niceness while beside the rounds: its group gets
-#: ~10 % of a core that the candidates' workers keep busy (kernel weights 110 : 1024), a
-#: fair part of one they leave idle (they compile on one core most of a first run)
+#: the comparison templates' worker's niceness while the rounds run: its group gets
+#: ~10 % of a core that the candidates' workers keep busy (kernel weights 110 : 1024),
+#: all of one they leave idle (they compile on one core most of a first run)
 BASELINE_NICENESS = 10
 
 
@@ -106,10 +106,11 @@ class BaselinesBeside:
     never depend on the design), at niceness :data:`BASELINE_NICENESS`. A design worker
     compiles on one core most of a first run; the templates' worker takes the other.
 
-    ``emit`` must be safe to call from another thread. :meth:`join` (as the rounds
-    end) starts the templates' wall-time limits (while the rounds run they wait for CPU
-    time on purpose), waits for them and raises what their thread raised;
-    :meth:`cancel` kills their worker (a run that ends with an error)."""
+    ``emit`` must be safe to call from another thread. :meth:`join` (the rounds and
+    the final checks done) gives the templates' worker the candidates' priority back
+    and starts its wall-time limits (until then it waits for CPU time on purpose),
+    waits for the templates and raises what their thread raised; :meth:`cancel` kills
+    their worker (a run that ends with an error)."""
 
     def __init__(
         self,

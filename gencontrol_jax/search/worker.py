@@ -238,8 +238,21 @@ class TaskCancelled(Exception):
     (not a failure of the task)."""
 
 
+def _tree(pid: int) -> list[int]:
+    """``pid`` and its descendants (bubblewrap's processes and the worker under them)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        try:
+            todo += [int(c) for c in Path(f"/proc/{p}/task/{p}/children").read_text().split()]
+        except OSError:
+            pass
+    return out
+
+
 def _rss_mb(pid: int) -> float:
-    """Resident memory of ``pid`` and its descendants (MB)."""
+    """Resident memory of ``pid`` and its children (MB)."""
     total = 0.0
     pids = [pid]
     try:
@@ -355,13 +368,14 @@ class Worker:
         except BaseException as e:  # a setup that does not pickle, a closed pipe
             self._setup_error = WorkerFailure(f"the worker's setup was not sent: {e!r}")
 
-    def _send(self, obj, cancel: threading.Event | None = None) -> None:
+    def _send(self, obj, check=None) -> None:
+        """Send ``obj`` once the setup is in (``check()``, which may raise, is called
+        while the child still imports and reads its setup)."""
         if not self._setup_value.done():
             raise WorkerFailure("the worker has no setup yet (a prestarted worker not adopted)")
         while self._setup.is_alive():  # the child reads its setup once it has imported
-            if cancel is not None and cancel.is_set():
-                self.kill()
-                raise TaskCancelled("the task was cancelled")
+            if check is not None:
+                check()
             self._setup.join(0.05)
         if self._setup_error is not None:
             raise self._setup_error
@@ -398,20 +412,37 @@ class Worker:
         """Send ``task``; forward events to ``on_event``; return the result (JSON data).
 
         Raises :class:`WorkerFailure` when the worker dies, hangs past the wall-time
-        limit or exceeds the memory limit, and :class:`TaskCancelled` once ``cancel`` is
-        set (the worker is killed then, at once, also while it still imports). With
-        ``clock``, the wall-time limit counts from when it is set (a worker that waits
-        for CPU time on purpose, at a low priority, until then).
+        limit (its import and setup included) or exceeds the memory limit, and
+        :class:`TaskCancelled` once ``cancel`` is set (the worker is killed then, at
+        once, also while it still imports). With ``clock`` (the comparison templates'
+        worker while the design rounds run), the wall-time limit counts from when it is
+        set, and a worker started at a lower priority (``Limits.nice``) gets its
+        scheduling group's back then (:meth:`restore_priority`).
         """
-        self._send(task, cancel)
-        deadline = time.monotonic() + self.limits.wall_time
-        fd = self.proc.stdout.fileno()
-        while True:
+        wall = self.limits.wall_time
+        deadline = time.monotonic() + wall
+
+        def check(running: bool) -> None:
+            nonlocal deadline, clock
             if cancel is not None and cancel.is_set():
                 self.kill()
                 raise TaskCancelled("the task was cancelled")
-            if clock is not None and not clock.is_set():
-                deadline = time.monotonic() + self.limits.wall_time
+            if clock is not None:
+                if not clock.is_set():
+                    deadline = time.monotonic() + wall
+                elif running:  # (past its start, where it lowered its own priority)
+                    clock = None
+                    self.restore_priority()
+            if time.monotonic() > deadline:
+                self.kill()
+                raise WorkerFailure(
+                    f"timed out after {wall:.0f} s (hang at import, trace or run time)"
+                )
+
+        self._send(task, lambda: check(False))
+        fd = self.proc.stdout.fileno()
+        while True:
+            check(True)
             while b"\n" in self._buffer:
                 line, self._buffer = self._buffer.split(b"\n", 1)
                 msg = self._parse(line)
@@ -420,12 +451,6 @@ class Worker:
                         on_event(msg.get("event", {}))
                 elif msg.get("kind") == "result":
                     return msg.get("result", {})
-            if time.monotonic() > deadline:
-                self.kill()
-                raise WorkerFailure(
-                    f"timed out after {self.limits.wall_time:.0f} s (hang at import, trace or "
-                    "run time)"
-                )
             if _rss_mb(self.proc.pid) > self.limits.memory_mb:
                 self.kill()
                 raise WorkerFailure(f"exceeded the memory limit of {self.limits.memory_mb} MB")
@@ -447,6 +472,25 @@ class Worker:
         except (ValueError, UnicodeDecodeError):
             return {}
         return msg if isinstance(msg, dict) else {}
+
+    def restore_priority(self) -> None:
+        """Set the scheduling group of a worker started at a lower priority
+        (``Limits.nice``) back to niceness 0: with the kernel's autogroups the group's
+        niceness is what counts between processes, and an unprivileged process may
+        raise it back to 0 (its threads keep their own niceness, which counts only
+        within the group). Nothing where the kernel has no autogroups."""
+        if self.limits.nice <= 0:
+            return
+        for pid in _tree(self.proc.pid):
+            for _ in range(10):  # the kernel's 100-ms limit on unprivileged changes
+                try:
+                    with open(f"/proc/{pid}/autogroup", "w") as f:
+                        f.write("0")
+                    break
+                except BlockingIOError:
+                    time.sleep(0.11)
+                except OSError:  # gone, or no autogroups here
+                    break
 
     def kill(self) -> None:
         try:
