@@ -439,8 +439,8 @@ def design(
       verdict says so (``None``: the ideal loop).
     - ``report_follows``: the caller builds the run's report next
       (:func:`gencontrol_jax.report.build_report`, from this thread): its worker is
-      started while the comparison templates are tuned, and the report adopts it
-      (closed at exit if nothing does).
+      started as the rounds end (while the comparison templates, tuned beside the
+      rounds, finish), and the report adopts it (closed at exit if nothing does).
 
     Example::
 
