@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -99,10 +100,12 @@ def test_a_run_that_fails_ends_its_comparison_templates(tmp_path, paper, monkeyp
         )
     returned = time.monotonic()
     # alive at the check: the candidate's worker, its spare, the templates' worker
+    low = BASELINE_NICENESS
+    group = lambda n: n if Path("/proc/self/autogroup").exists() else None  # noqa: E731
     assert sorted(at_check[0]) == [
-        ("MainThread", 0),
-        ("MainThread", 0),
-        ("gencontrol-baselines", BASELINE_NICENESS),
+        ("MainThread", (group(0), 0)),
+        ("MainThread", (group(0), 0)),
+        ("gencontrol-baselines", (group(low), low)),
     ]
     # the templates' tuning was ended, not waited for
     assert not [e for e in events(tmp_path / "run") if e["type"].startswith("baseline")]

@@ -406,6 +406,51 @@ def test_os_sandbox_claims_hold(tmp_path):
         assert out["uid"] == 65534
 
 
+_HOLD_AND_HANG = """
+import jax.numpy as jnp
+
+from gencontrol_jax.controllers.base import AbstractController, Bound, gain
+
+
+class Candidate(AbstractController):
+    k: jnp.ndarray
+
+    def bounds(self):
+        return {"k": Bound(0.0, 1.0)}
+
+    @classmethod
+    def default(cls, nominal):
+        held = jnp.ones((1 << 29,))  # 2 GiB of float32, written, then held
+        while True:
+            pass
+        return cls(k=gain(0.5) + held[0])
+
+    def init_state(self, meas, ref):
+        return {}
+
+    def __call__(self, meas, ref, state, dt):
+        return 0.5 + self.k * (ref - meas["y"]), state
+"""
+
+
+def test_the_memory_limit_holds_in_the_os_sandbox(paper, nominal):
+    """The memory limit, with the isolation this machine gives (bubblewrap where it is
+    installed, as in CI): under bubblewrap the worker is a grandchild of the process the
+    design started (bubblewrap, its PID namespace's init, then the worker), and its
+    memory is what counts. A candidate that holds 2 GiB is stopped by the limit, not
+    by the wall time."""
+    plant, scenario, _ = paper
+    setup = {"problems": {"nominal": gc.Problem.build(plant, scenario), "batch": None}}
+    setup["nominal"] = nominal
+    assert check_source(_HOLD_AND_HANG).ok
+    pool = WorkerPool(setup, limits=Limits(wall_time=60, memory_mb=1200), spares=False)
+    try:
+        res = _run_smoke(pool, _HOLD_AND_HANG)
+    finally:
+        pool.close()
+    assert not res["ok"] and "exceeded the memory limit" in res["reason"], res["reason"]
+
+
 def test_the_warm_spare_outlives_its_start_and_is_used(paper, nominal):
     """The pool's next worker is started while the current one works and is the one the
     next candidate gets: alive after its setup is in (Linux sends the parent-death
@@ -618,11 +663,11 @@ def test_library_tasks_share_one_worker_with_the_same_numbers(paper, nominal):
         shared.close()
 
 
-def _niceness(w) -> int:
-    """The scheduling priority of worker ``w``'s processes (bubblewrap's included): their
-    group's niceness where the kernel has autogroups (what counts between processes
-    then), else their own."""
-    out = []
+def _niceness(w) -> tuple:
+    """The scheduling priority of worker ``w``'s processes (bubblewrap's included), as
+    (the highest niceness of their scheduling groups, where the kernel has autogroups,
+    else ``None``; the highest niceness of their threads)."""
+    groups, threads = [], [0]
     for pid in _workers():
         up = pid
         while up > 1 and up != w.proc.pid:
@@ -630,10 +675,10 @@ def _niceness(w) -> int:
         if up == w.proc.pid:
             group = Path(f"/proc/{pid}/autogroup")
             if group.exists():
-                out.append(int(group.read_text().split()[-1]))
-            else:
-                out.append(os.getpriority(os.PRIO_PROCESS, pid))
-    return max(out)
+                groups.append(int(group.read_text().split()[-1]))
+            for task in Path(f"/proc/{pid}/task").iterdir():
+                threads.append(os.getpriority(os.PRIO_PROCESS, int(task.name)))
+    return (max(groups) if groups else None, max(threads))
 
 
 def test_a_cancelled_task_is_killed_and_a_pool_may_leave_the_prestarted_worker(paper, nominal):
@@ -660,6 +705,7 @@ def test_a_cancelled_task_is_killed_and_a_pool_may_leave_the_prestarted_worker(p
     importing = WorkerPool(big, **quiet)
     stalled = WorkerPool(big, limits=Limits(wall_time=0.2), **quiet)
     low = WorkerPool(setup, limits=Limits(wall_time=3, nice=10), **quiet)
+    late = WorkerPool(setup, limits=Limits(wall_time=8, nice=10), **quiet)
     cancel = threading.Event()
     try:
         w = pool.get()
@@ -693,11 +739,22 @@ def test_a_cancelled_task_is_killed_and_a_pool_may_leave_the_prestarted_worker(p
         with pytest.raises(worker.WorkerFailure, match="timed out"):
             w.request(hang, None, None, clock)
         assert 10.5 < time.monotonic() - t0 < 30  # 8 s unclocked, then the 3-s limit
-        assert seen == [10, 0]  # lowered until the clock, then the candidates' priority
+        group = 10 if seen[0][0] is not None else None  # (a kernel with autogroups)
+        # lowered until the clock, then the candidates' priority: the group's (what
+        # counts between processes), and the threads' own where this process may (root)
+        assert seen == [(group, 10), (group and 0, 0 if os.geteuid() == 0 else 10)]
+        w.close()
+        # a task given a worker after its clock was set: the worker lowers itself as it
+        # starts, then gets the normal priority back as well
+        w, seen = late.get(), []
+        threading.Timer(5.0, lambda: seen.append(_niceness(w))).start()
+        with pytest.raises(worker.WorkerFailure, match="timed out"):
+            w.request(hang, None, None, clock)
+        assert seen == [(group and 0, 0 if os.geteuid() == 0 else 10)]
         w.close()
     finally:
         worker.discard_prestarted()
-        for p in (pool, importing, stalled, low):
+        for p in (pool, importing, stalled, low, late):
             p.close()
 
 

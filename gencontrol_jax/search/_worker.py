@@ -43,13 +43,10 @@ def _limit_self() -> None:
     file_mb = int(limits.get("file_mb", 2048))
     nice = int(limits.get("nice", 0))
     if nice > 0:  # before any thread starts: they all inherit it
-        try:
-            os.nice(nice)
-        except OSError:
-            pass
         # with the kernel's autogroups each session (a worker is one) is scheduled as a
         # group against the others, whatever its processes' niceness: the group's own
-        # niceness is what lowers its share
+        # niceness is what lowers its share (set first: a parent that restores the
+        # priority and finds this process's own niceness lowered finds the group's too)
         # (the kernel allows an unprivileged change of any group's niceness every
         # 100 ms, machine-wide: EAGAIN when another was changed just before)
         for _ in range(10):
@@ -61,6 +58,10 @@ def _limit_self() -> None:
                 time.sleep(0.11)
             except OSError:  # no autogroups here
                 break
+        try:
+            os.nice(nice)
+        except OSError:
+            pass
     for res, value in (
         (resource.RLIMIT_CPU, cpu),
         (resource.RLIMIT_FSIZE, file_mb << 20),

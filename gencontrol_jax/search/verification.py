@@ -123,6 +123,7 @@ class BaselinesBeside:
     ):
         self._cancel = threading.Event()
         self._rounds_over = threading.Event()
+        self._pool: WorkerPool | None = None
         self._error: BaseException | None = None
         args = (setup, limits, settings, templates, done, emit)
         # (a daemon: a process that exits without join() does not wait for it; its
@@ -135,8 +136,9 @@ class BaselinesBeside:
     def _tune(self, setup, limits, settings, templates, done, emit) -> None:
         # its workers are started by this thread (they die with it); the run's
         # prestarted worker is the design pool's, not this one's
-        limits = replace(limits, nice=BASELINE_NICENESS)
-        pool = WorkerPool(setup, limits=limits, spares=False, adopt=False)
+        nice = 0 if self._rounds_over.is_set() else BASELINE_NICENESS
+        pool = WorkerPool(setup, limits=replace(limits, nice=nice), spares=False, adopt=False)
+        self._pool = pool
         try:
             tune_baselines(pool, settings, templates, done, emit, self._cancel, self._rounds_over)
         except TaskCancelled:
@@ -147,7 +149,10 @@ class BaselinesBeside:
             pool.close()
 
     def join(self) -> None:
-        self._rounds_over.set()
+        pool = self._pool
+        if pool is not None:  # a worker started from now on starts at the normal priority
+            pool.limits = replace(pool.limits, nice=0)
+        self._rounds_over.set()  # (the running one gets it back: Worker.request's clock)
         self._thread.join()
         if self._error is not None:
             raise self._error

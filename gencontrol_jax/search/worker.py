@@ -252,15 +252,10 @@ def _tree(pid: int) -> list[int]:
 
 
 def _rss_mb(pid: int) -> float:
-    """Resident memory of ``pid`` and its children (MB)."""
+    """Resident memory of ``pid`` and its descendants (MB): under bubblewrap the worker
+    is a grandchild (bubblewrap, its PID namespace's init, then the worker)."""
     total = 0.0
-    pids = [pid]
-    try:
-        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-        pids += [int(c) for c in children]
-    except OSError:
-        pass
-    for p in pids:
+    for p in _tree(pid):
         try:
             for line in Path(f"/proc/{p}/status").read_text().splitlines():
                 if line.startswith("VmRSS:"):
@@ -422,7 +417,7 @@ class Worker:
         wall = self.limits.wall_time
         deadline = time.monotonic() + wall
 
-        def check(running: bool) -> None:
+        def check() -> None:
             nonlocal deadline, clock
             if cancel is not None and cancel.is_set():
                 self.kill()
@@ -430,19 +425,24 @@ class Worker:
             if clock is not None:
                 if not clock.is_set():
                     deadline = time.monotonic() + wall
-                elif running:  # (past its start, where it lowered its own priority)
+                elif (
+                    self.limits.nice <= 0
+                    or self.restore_priority()
+                    # (a worker lowers itself as it starts: until then there is nothing
+                    # to restore, and long after, nothing was lowered)
+                    or time.monotonic() - self.started > 30
+                ):
                     clock = None
-                    self.restore_priority()
             if time.monotonic() > deadline:
                 self.kill()
                 raise WorkerFailure(
                     f"timed out after {wall:.0f} s (hang at import, trace or run time)"
                 )
 
-        self._send(task, lambda: check(False))
+        self._send(task, check)
         fd = self.proc.stdout.fileno()
         while True:
-            check(True)
+            check()
             while b"\n" in self._buffer:
                 line, self._buffer = self._buffer.split(b"\n", 1)
                 msg = self._parse(line)
@@ -473,24 +473,40 @@ class Worker:
             return {}
         return msg if isinstance(msg, dict) else {}
 
-    def restore_priority(self) -> None:
-        """Set the scheduling group of a worker started at a lower priority
-        (``Limits.nice``) back to niceness 0: with the kernel's autogroups the group's
-        niceness is what counts between processes, and an unprivileged process may
-        raise it back to 0 (its threads keep their own niceness, which counts only
-        within the group). Nothing where the kernel has no autogroups."""
-        if self.limits.nice <= 0:
-            return
+    def restore_priority(self) -> bool:
+        """Give a worker started at a lower priority (``Limits.nice``) the normal one
+        back: its scheduling group's niceness set to 0 (with the kernel's autogroups
+        that is what counts between processes, and an unprivileged process may raise
+        a group back to 0), and, where this process may (root), its threads' own.
+        Returns whether a lowered group or thread was found (``False`` while the worker
+        has not lowered itself yet)."""
+        found, groups = False, set()
         for pid in _tree(self.proc.pid):
-            for _ in range(10):  # the kernel's 100-ms limit on unprivileged changes
+            try:
+                group = Path(f"/proc/{pid}/autogroup").read_text().split()
+                tasks = list(Path(f"/proc/{pid}/task").iterdir())
+            except OSError:  # gone, or no autogroups here
+                group, tasks = [], []
+            if len(group) == 3 and group[0] not in groups and int(group[2]) > 0:
+                groups.add(group[0])
+                found = True
+                for _ in range(10):  # the kernel's 100-ms limit on unprivileged changes
+                    try:
+                        with open(f"/proc/{pid}/autogroup", "w") as f:
+                            f.write("0")
+                        break
+                    except BlockingIOError:
+                        time.sleep(0.11)
+                    except OSError:
+                        break
+            for task in tasks:
                 try:
-                    with open(f"/proc/{pid}/autogroup", "w") as f:
-                        f.write("0")
-                    break
-                except BlockingIOError:
-                    time.sleep(0.11)
-                except OSError:  # gone, or no autogroups here
-                    break
+                    if os.getpriority(os.PRIO_PROCESS, int(task.name)) > 0:
+                        found = True
+                        os.setpriority(os.PRIO_PROCESS, int(task.name), 0)
+                except (OSError, ValueError):  # gone, or not ours to raise (not root)
+                    pass
+        return found
 
     def kill(self) -> None:
         try:
