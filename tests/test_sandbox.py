@@ -445,6 +445,8 @@ def test_the_memory_limit_holds_in_the_os_sandbox(paper, nominal):
     assert check_source(_HOLD_AND_HANG).ok
     pool = WorkerPool(setup, limits=Limits(wall_time=60, memory_mb=1200), spares=False)
     try:
+        # (the control: a candidate within the limit passes under it)
+        assert _run_smoke(pool, gc.template_source("smc"))["ok"]
         res = _run_smoke(pool, _HOLD_AND_HANG)
     finally:
         pool.close()
@@ -681,6 +683,12 @@ def _niceness(w) -> tuple:
     return (max(groups) if groups else None, max(threads))
 
 
+def _may_raise_priority() -> bool:
+    """Whether this process may lower a niceness (``CAP_SYS_NICE``): tried in a child."""
+    probe = "import os; os.nice(1); os.setpriority(os.PRIO_PROCESS, 0, 0)"
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True).returncode == 0
+
+
 def test_a_cancelled_task_is_killed_and_a_pool_may_leave_the_prestarted_worker(paper, nominal):
     """``cancel`` (a run that ended with an error, for its comparison templates' pool):
     the running task's worker is killed at once, long before its wall-time limit, also
@@ -741,8 +749,9 @@ def test_a_cancelled_task_is_killed_and_a_pool_may_leave_the_prestarted_worker(p
         assert 10.5 < time.monotonic() - t0 < 30  # 8 s unclocked, then the 3-s limit
         group = 10 if seen[0][0] is not None else None  # (a kernel with autogroups)
         # lowered until the clock, then the candidates' priority: the group's (what
-        # counts between processes), and the threads' own where this process may (root)
-        assert seen == [(group, 10), (group and 0, 0 if os.geteuid() == 0 else 10)]
+        # counts between processes), and the threads' own where this process may
+        threads = 0 if _may_raise_priority() else 10
+        assert seen == [(group, 10), (group and 0, threads)]
         w.close()
         # a task given a worker after its clock was set: the worker lowers itself as it
         # starts, then gets the normal priority back as well
@@ -750,7 +759,7 @@ def test_a_cancelled_task_is_killed_and_a_pool_may_leave_the_prestarted_worker(p
         threading.Timer(5.0, lambda: seen.append(_niceness(w))).start()
         with pytest.raises(worker.WorkerFailure, match="timed out"):
             w.request(hang, None, None, clock)
-        assert seen == [(group and 0, 0 if os.geteuid() == 0 else 10)]
+        assert seen == [(group and 0, threads)]
         w.close()
     finally:
         worker.discard_prestarted()

@@ -46,7 +46,7 @@ def _limit_self() -> None:
         # with the kernel's autogroups each session (a worker is one) is scheduled as a
         # group against the others, whatever its processes' niceness: the group's own
         # niceness is what lowers its share (set first: a parent that restores the
-        # priority and finds this process's own niceness lowered finds the group's too)
+        # priority once this process's own niceness is lowered finds the group's too)
         # (the kernel allows an unprivileged change of any group's niceness every
         # 100 ms, machine-wide: EAGAIN when another was changed just before)
         for _ in range(10):

@@ -124,6 +124,7 @@ class BaselinesBeside:
         self._cancel = threading.Event()
         self._rounds_over = threading.Event()
         self._pool: WorkerPool | None = None
+        self._lock = threading.Lock()
         self._error: BaseException | None = None
         args = (setup, limits, settings, templates, done, emit)
         # (a daemon: a process that exits without join() does not wait for it; its
@@ -136,9 +137,10 @@ class BaselinesBeside:
     def _tune(self, setup, limits, settings, templates, done, emit) -> None:
         # its workers are started by this thread (they die with it); the run's
         # prestarted worker is the design pool's, not this one's
-        nice = 0 if self._rounds_over.is_set() else BASELINE_NICENESS
-        pool = WorkerPool(setup, limits=replace(limits, nice=nice), spares=False, adopt=False)
-        self._pool = pool
+        with self._lock:  # (join() either sees this pool or this sees the rounds over)
+            nice = 0 if self._rounds_over.is_set() else BASELINE_NICENESS
+            limits = replace(limits, nice=nice)
+            pool = self._pool = WorkerPool(setup, limits=limits, spares=False, adopt=False)
         try:
             tune_baselines(pool, settings, templates, done, emit, self._cancel, self._rounds_over)
         except TaskCancelled:
@@ -149,10 +151,10 @@ class BaselinesBeside:
             pool.close()
 
     def join(self) -> None:
-        pool = self._pool
-        if pool is not None:  # a worker started from now on starts at the normal priority
-            pool.limits = replace(pool.limits, nice=0)
-        self._rounds_over.set()  # (the running one gets it back: Worker.request's clock)
+        with self._lock:
+            if self._pool is not None:  # a worker started from now on: normal priority
+                self._pool.limits = replace(self._pool.limits, nice=0)
+            self._rounds_over.set()  # (a running one gets it back: the request's clock)
         self._thread.join()
         if self._error is not None:
             raise self._error

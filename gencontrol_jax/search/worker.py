@@ -42,7 +42,7 @@ import tempfile
 import threading
 import time
 from concurrent.futures import CancelledError, Future
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -426,8 +426,7 @@ class Worker:
                 if not clock.is_set():
                     deadline = time.monotonic() + wall
                 elif (
-                    self.limits.nice <= 0
-                    or self.restore_priority()
+                    self.restore_priority()
                     # (a worker lowers itself as it starts: until then there is nothing
                     # to restore, and long after, nothing was lowered)
                     or time.monotonic() - self.started > 30
@@ -477,36 +476,53 @@ class Worker:
         """Give a worker started at a lower priority (``Limits.nice``) the normal one
         back: its scheduling group's niceness set to 0 (with the kernel's autogroups
         that is what counts between processes, and an unprivileged process may raise
-        a group back to 0), and, where this process may (root), its threads' own.
-        Returns whether a lowered group or thread was found (``False`` while the worker
-        has not lowered itself yet)."""
-        found, groups = False, set()
-        for pid in _tree(self.proc.pid):
+        a group back to 0), and, where this process may (``CAP_SYS_NICE``, as root
+        usually has), its threads' own. Returns whether the worker had lowered itself
+        (``False`` until it has: its threads' niceness is the last thing it sets, after
+        its group's); a worker restored once needs nothing more."""
+        if self.limits.nice <= 0:
+            return True
+        pids = _tree(self.proc.pid)
+        tasks = []
+        for pid in pids:
+            try:
+                tasks += [int(t.name) for t in Path(f"/proc/{pid}/task").iterdir()]
+            except OSError:  # gone
+                pass
+        lowered = []
+        for tid in tasks:
+            try:
+                if os.getpriority(os.PRIO_PROCESS, tid) > 0:
+                    lowered.append(tid)
+            except OSError:
+                pass
+        if not lowered:
+            return False
+        groups = set()
+        for pid in pids:
             try:
                 group = Path(f"/proc/{pid}/autogroup").read_text().split()
-                tasks = list(Path(f"/proc/{pid}/task").iterdir())
             except OSError:  # gone, or no autogroups here
-                group, tasks = [], []
-            if len(group) == 3 and group[0] not in groups and int(group[2]) > 0:
-                groups.add(group[0])
-                found = True
-                for _ in range(10):  # the kernel's 100-ms limit on unprivileged changes
-                    try:
-                        with open(f"/proc/{pid}/autogroup", "w") as f:
-                            f.write("0")
-                        break
-                    except BlockingIOError:
-                        time.sleep(0.11)
-                    except OSError:
-                        break
-            for task in tasks:
+                continue
+            if len(group) != 3 or group[0] in groups or int(group[2]) <= 0:
+                continue
+            groups.add(group[0])
+            for _ in range(10):  # the kernel's 100-ms limit on unprivileged changes
                 try:
-                    if os.getpriority(os.PRIO_PROCESS, int(task.name)) > 0:
-                        found = True
-                        os.setpriority(os.PRIO_PROCESS, int(task.name), 0)
-                except (OSError, ValueError):  # gone, or not ours to raise (not root)
-                    pass
-        return found
+                    with open(f"/proc/{pid}/autogroup", "w") as f:
+                        f.write("0")
+                    break
+                except BlockingIOError:
+                    time.sleep(0.11)
+                except OSError:
+                    break
+        for tid in lowered:
+            try:
+                os.setpriority(os.PRIO_PROCESS, tid, 0)
+            except OSError:  # gone, or not ours to raise
+                pass
+        self.limits = replace(self.limits, nice=0)  # (its next task: nothing to do)
+        return True
 
     def kill(self) -> None:
         try:
