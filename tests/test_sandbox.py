@@ -773,7 +773,7 @@ class _ScriptedWorker:
     def __init__(self, *outcomes):
         self.outcomes, self.closed = list(outcomes), False
 
-    def request(self, task, on_event=None, cancel=None):
+    def request(self, task, on_event=None, cancel=None, clock=None):
         outcome = self.outcomes.pop(0)
         if isinstance(outcome, Exception):
             raise outcome
