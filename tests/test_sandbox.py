@@ -115,6 +115,7 @@ RUNTIME = {
     "jnp_save": "jnp.save is not available",
     "memory_bomb": "memory",
     "memory_in_default": "memory",
+    "memory_held_in_default": "memory",
     "missing_default": "classmethod default",
     "namespace_set": "may not write to Namespace",
     "nan_law": "non-finite input",
@@ -406,48 +407,22 @@ def test_os_sandbox_claims_hold(tmp_path):
         assert out["uid"] == 65534
 
 
-_HOLD_AND_HANG = """
-import jax.numpy as jnp
-
-from gencontrol_jax.controllers.base import AbstractController, Bound, gain
-
-
-class Candidate(AbstractController):
-    k: jnp.ndarray
-
-    def bounds(self):
-        return {"k": Bound(0.0, 1.0)}
-
-    @classmethod
-    def default(cls, nominal):
-        held = jnp.ones((1 << 29,))  # 2 GiB of float32, written, then held
-        while True:
-            pass
-        return cls(k=gain(0.5) + held[0])
-
-    def init_state(self, meas, ref):
-        return {}
-
-    def __call__(self, meas, ref, state, dt):
-        return 0.5 + self.k * (ref - meas["y"]), state
-"""
-
-
 def test_the_memory_limit_holds_in_the_os_sandbox(paper, nominal):
     """The memory limit, with the isolation this machine gives (bubblewrap where it is
     installed, as in CI): under bubblewrap the worker is a grandchild of the process the
     design started (bubblewrap, its PID namespace's init, then the worker), and its
-    memory is what counts. A candidate that holds 2 GiB is stopped by the limit, not
+    memory is what counts. A candidate that holds 4 GiB is stopped by the limit, not
     by the wall time."""
+    held = (CORPUS / "memory_held_in_default.py").read_text()
     plant, scenario, _ = paper
     setup = {"problems": {"nominal": gc.Problem.build(plant, scenario), "batch": None}}
     setup["nominal"] = nominal
-    assert check_source(_HOLD_AND_HANG).ok
+    assert check_source(held).ok
     pool = WorkerPool(setup, limits=Limits(wall_time=60, memory_mb=1200), spares=False)
     try:
         # (the control: a candidate within the limit passes under it)
         assert _run_smoke(pool, gc.template_source("smc"))["ok"]
-        res = _run_smoke(pool, _HOLD_AND_HANG)
+        res = _run_smoke(pool, held)
     finally:
         pool.close()
     assert not res["ok"] and "exceeded the memory limit" in res["reason"], res["reason"]

@@ -37,6 +37,23 @@ def _die_with_parent(parent: int) -> None:
         os._exit(0)
 
 
+def set_group_niceness(pid, nice: int) -> bool:
+    """Set the niceness of process ``pid``'s scheduling group (``/proc/PID/autogroup``;
+    ``"self"``: this process's). The kernel allows an unprivileged change of any
+    group's niceness every 100 ms, machine-wide (EAGAIN when another was changed just
+    before): retried. ``False`` where there are no autogroups or the change is refused."""
+    for _ in range(10):
+        try:
+            with open(f"/proc/{pid}/autogroup", "w") as f:
+                f.write(str(nice))
+            return True
+        except BlockingIOError:
+            time.sleep(0.11)
+        except OSError:
+            return False
+    return False
+
+
 def _limit_self() -> None:
     limits = json.loads(os.environ.get("GENCONTROL_WORKER_LIMITS", "{}"))
     cpu = int(limits.get("cpu_seconds", 3600))
@@ -47,17 +64,7 @@ def _limit_self() -> None:
         # group against the others, whatever its processes' niceness: the group's own
         # niceness is what lowers its share (set first: a parent that restores the
         # priority once this process's own niceness is lowered finds the group's too)
-        # (the kernel allows an unprivileged change of any group's niceness every
-        # 100 ms, machine-wide: EAGAIN when another was changed just before)
-        for _ in range(10):
-            try:
-                with open("/proc/self/autogroup", "w") as f:
-                    f.write(str(nice))
-                break
-            except BlockingIOError:
-                time.sleep(0.11)
-            except OSError:  # no autogroups here
-                break
+        set_group_niceness("self", nice)
         try:
             os.nice(nice)
         except OSError:

@@ -46,6 +46,7 @@ from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
+from ._worker import set_group_niceness
 from .errors import sanitize
 
 MAX_REPLY = 256 << 20  # bytes of JSON a worker may send back
@@ -416,22 +417,19 @@ class Worker:
         """
         wall = self.limits.wall_time
         deadline = time.monotonic() + wall
+        restoring = clock is not None  # the priority to give back once the clock is set
 
         def check() -> None:
-            nonlocal deadline, clock
+            nonlocal deadline, restoring
             if cancel is not None and cancel.is_set():
                 self.kill()
                 raise TaskCancelled("the task was cancelled")
-            if clock is not None:
-                if not clock.is_set():
-                    deadline = time.monotonic() + wall
-                elif (
-                    self.restore_priority()
-                    # (a worker lowers itself as it starts: until then there is nothing
-                    # to restore, and long after, nothing was lowered)
-                    or time.monotonic() - self.started > 30
-                ):
-                    clock = None
+            if clock is not None and not clock.is_set():
+                deadline = time.monotonic() + wall
+            elif restoring:
+                # (a worker lowers itself as it starts: until then there is nothing to
+                # restore, and long after, nothing was lowered)
+                restoring = not self.restore_priority() and time.monotonic() - self.started <= 30
             if time.monotonic() > deadline:
                 self.kill()
                 raise WorkerFailure(
@@ -507,15 +505,7 @@ class Worker:
             if len(group) != 3 or group[0] in groups or int(group[2]) <= 0:
                 continue
             groups.add(group[0])
-            for _ in range(10):  # the kernel's 100-ms limit on unprivileged changes
-                try:
-                    with open(f"/proc/{pid}/autogroup", "w") as f:
-                        f.write("0")
-                    break
-                except BlockingIOError:
-                    time.sleep(0.11)
-                except OSError:
-                    break
+            set_group_niceness(pid, 0)
         for tid in lowered:
             try:
                 os.setpriority(os.PRIO_PROCESS, tid, 0)
