@@ -75,8 +75,9 @@ stats: dict = {"loaded": 0, "compiled": 0, "uncached": 0, "unstored": 0, "broken
 
 
 #: the functions whose programs this process compiled (traced), in order (as many as
-#: ``stats["compiled"]``)
+#: ``stats["compiled"]``), and those whose stored programs it loaded (``stats["loaded"]``)
 compiled_log: list[str] = []
+loaded_log: list[str] = []
 
 
 def counts_since(before: dict) -> dict:
@@ -88,6 +89,11 @@ def counts_since(before: dict) -> dict:
 def compiled_since(before: dict) -> list[str]:
     """The functions compiled since ``before`` (a copy of :data:`stats`)."""
     return compiled_log[before.get("compiled", 0) :]
+
+
+def loaded_since(before: dict) -> list[str]:
+    """The functions whose stored programs were loaded since ``before``."""
+    return loaded_log[before.get("loaded", 0) :]
 
 
 class Unkeyable(Exception):
@@ -551,6 +557,7 @@ class _CachedJit:
                     entry = None
                 else:
                     stats["loaded"] += 1
+                    loaded_log.append(self._fn.__name__)
                     self._loaded[key] = entry
                     return self._unflatten(entry, out)
             stats["compiled"] += 1
@@ -693,5 +700,6 @@ __all__ = [
     "forget",
     "jit",
     "library_fingerprint",
+    "loaded_since",
     "register_candidate",
 ]

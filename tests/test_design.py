@@ -177,6 +177,11 @@ def test_run_folder_records_everything_and_reloads(paper_run):
         if r is not None:  # both swarms' times are logged (the benchmark sums them)
             assert r["first_tune_s"] > 0 and r["tune_s"] > 0
             assert e["tune_s"] == (r["tune_s"] if kept_second else r["first_tune_s"])
+        # one swarm program per attempt, a second swarm included (it runs in the first
+        # one's chunks), compiled or loaded from an earlier run's programs
+        programs = e["programs"]
+        ran = programs["compiled_functions"] + programs["loaded_functions"]
+        assert ran.count("_run_chunk") == 1, programs
     loaded = load_best(res.run_dir)
     assert type(loaded).__name__ == res.best.class_name
     for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(res.controller)):

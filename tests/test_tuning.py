@@ -211,6 +211,80 @@ def test_swarm_cost_compiles_once_per_structure(nominal_problem, nominal):
     assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
 
 
+def test_chunk_lengths_pad_a_prime_step_count_and_never_exceed_the_chunk():
+    length = pso_mod._chunk_length
+    assert length(21, 10) == 7  # a divisor near the chunk: no padding
+    assert length(41, 10) == 7  # prime: 6 chunks of 7 (one step of padding), not 41 of 1
+    assert length(41, 7) == 7  # a longer second swarm in the first one's chunks
+    assert length(7, 3) == 2 and length(7, 5) == 4 and length(7, 1) == 1
+    assert length(3, 10) == 3  # (never longer than the run)
+    for steps in range(1, 60):
+        for chunk in range(1, 12):
+            n = length(steps, chunk)
+            assert 1 <= n <= min(chunk, steps)
+            assert -steps % n < n  # less than one chunk of padding
+
+
+def test_a_padded_last_chunk_changes_no_bit(nominal):
+    """7 steps (6 generations) in one chunk of 7, seven of 1, four of 2 and two of 4 (the
+    last chunk padded with steps that must change nothing): the same swarm to the bit,
+    and progress reported at the run's own steps."""
+    case = gc.paper_case(t_end=0.03)
+    problem = Problem.build(
+        *gc.uncertainty_batch(case.plant, case.scenario, {"inductance": 0.3}), case.objective
+    )
+    ctrl = gc.get_template("smc_boundary_layer").default(nominal)
+    runs, calls = {}, {}
+    for chunk in (7, 1, 3, 5):
+        calls[chunk] = []
+        runs[chunk] = tune(
+            problem,
+            ctrl,
+            key=jax.random.key(3),
+            population=8,
+            generations=6,
+            chunk=chunk,
+            progress=lambda g, j, c=chunk: calls[c].append((g, j)),
+        )
+    assert {c: r.chunk for c, r in runs.items()} == {7: 7, 1: 1, 3: 2, 5: 4}
+    ref = runs[7]
+    for chunk, r in runs.items():
+        assert r.cost == ref.cost, chunk
+        np.testing.assert_array_equal(r.unit_point, ref.unit_point)
+        np.testing.assert_array_equal(r.best_history, ref.best_history)
+        np.testing.assert_array_equal(r.generation_history, ref.generation_history)
+        assert r.best_history.shape == (6,)
+    assert [g for g, _ in calls[3]] == [1, 3, 5, 6] and [g for g, _ in calls[5]] == [3, 6]
+    # each report is the best J up to that step (the all-time best at the end)
+    assert calls[3][-1][1] == calls[5][-1][1] == ref.cost
+    assert calls[5][0][1] == ref.best_history[2]
+
+
+def test_a_longer_second_swarm_in_the_first_ones_chunks_compiles_nothing_new(
+    nominal_problem, nominal
+):
+    """The design loop's second swarm of a near miss (twice the generations) run in
+    the first swarm's chunks reuses its program: 32 generations (33 steps: chunks of 7,
+    the last padded), then 64 (65 steps, which alone would run in chunks of 5)."""
+    ctrl = gc.get_template("smc_boundary_layer").default(nominal)
+    first = tune(nominal_problem, ctrl, key=jax.random.key(0), population=8, generations=32)
+    traces = pso_mod.TRACE_COUNTS["swarm_cost"]
+    assert pso_mod._chunk_length(65, first.chunk) == 5
+    second = tune(
+        nominal_problem,
+        ctrl,
+        key=jax.random.key(1),
+        seeds=(first.controller,),
+        population=8,
+        generations=64,
+        chunk=first.chunk,
+        exact_chunk=True,
+    )
+    assert first.chunk == second.chunk == 7
+    assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
+    assert second.best_history.shape == (64,) and second.cost <= first.cost
+
+
 def test_new_weights_and_limits_do_not_retrace(nominal_problem, nominal):
     """Weights and limit values are arrays in the pytree: a changed weight or limit
     reuses the compiled swarm cost (and changes J as it should)."""

@@ -252,7 +252,8 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
         extra_evals = 0
         if job.retune_near_miss and _near_miss(ev_batch or ev_nom):
             # the structure nearly meets the spec: a second, longer swarm seeded with the
-            # first one's best (a new key), kept only if it is better
+            # first one's best (a new key), kept only if it is better; in the first one's
+            # chunks, so it runs the first one's compiled program
             res2 = tune(
                 tune_problem,
                 template,
@@ -260,6 +261,8 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
                 seeds=(res.controller,),
                 population=job.population,
                 generations=2 * job.generations,
+                chunk=res.chunk,
+                exact_chunk=True,
                 polish_steps=job.polish_steps,
             )
             emit(
@@ -332,6 +335,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
         programs={
             **program_cache.counts_since(programs_before),
             "compiled_functions": program_cache.compiled_since(programs_before),
+            "loaded_functions": program_cache.loaded_since(programs_before),
         },
     )
     return {

@@ -3,7 +3,9 @@
 One generation = ``ask`` -> clip to the unit cube -> score the whole swarm
 (particles x scenarios) in **one** ``vmap`` -> ``tell``. Generations are fused in
 ``lax.scan``, in chunks of equal length so a caller can show progress between them
-without recompiling; the swarm axis is split over all local devices with
+without recompiling (a run whose step count has no fitting divisor pads its last chunk
+with steps that change nothing, so a second swarm of another length reuses the first
+one's program); the swarm axis is split over all local devices with
 ``shard_map`` (padded to a multiple of the device count with copies of particle 0 whose
 costs are dropped, so the same seed gives the same swarm on any device count). The whole
 thing compiles once per controller structure and problem shape.
@@ -67,6 +69,10 @@ class TuneResult:
     wall_time: float
     gains: dict = field(default_factory=dict)
     polish: PolishResult | None = None
+    #: steps per ``lax.scan`` call the swarm ran: another run of the structure on the
+    #: problem with ``chunk=result.chunk, exact_chunk=True`` (any number of generations)
+    #: runs this one's compiled program
+    chunk: int = 0
 
     @property
     def evaluations(self) -> int:
@@ -125,10 +131,11 @@ def _params(strategy, settings: PSOSettings):
 
 
 @program_cache.jit
-def _placeholder(key, z_first, strategy, params, shape: tuple[int, int]):
+def _placeholder(key, z_first, strategy, params, shape: tuple[int, int], n_steps: int):
     """The initial population, a state of the right structure (no fitness yet) and each
-    chunk's scanned inputs (step keys, first-step flags): one program for everything
-    before the swarm runs (as eager operations each would be compiled on its own)."""
+    chunk's scanned inputs (step keys, first-step flags, and whether the step is one of
+    the run's ``n_steps`` or pads the last chunk): one program for everything before the
+    swarm runs (as eager operations each would be compiled on its own)."""
     k_init, k_run = jax.random.split(key)
     k_pop, k_init = jax.random.split(k_init)
     z_first = jnp.atleast_2d(jnp.asarray(z_first, jnp.result_type(float)))
@@ -137,14 +144,17 @@ def _placeholder(key, z_first, strategy, params, shape: tuple[int, int]):
     state = strategy.init(k_init, pop, jnp.zeros(strategy.population_size, pop.dtype), params)
     # strong types, as the scan returns them (a weak generation counter would retrace)
     state = jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), state)
-    # step 0 initialises (its key is unused), steps 1..G are the generations
+    # step 0 initialises (its key is unused), steps 1..G are the generations; the steps
+    # after them pad the last chunk (their key: the last generation's, unused)
     n_chunks, length = shape
-    generations = n_chunks * length - 1
-    keys = jnp.concatenate([k_run[None], jax.random.split(k_run, generations)])
-    first = jnp.arange(n_chunks * length) == 0
+    keys = jnp.concatenate([k_run[None], jax.random.split(k_run, n_steps - 1)])
+    pad = n_chunks * length - n_steps
+    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)]) if pad else keys
+    index = jnp.arange(n_chunks * length)
     keys = keys.reshape((n_chunks, length, *keys.shape[1:]))
-    first = first.reshape(shape)
-    chunks = tuple((keys[i], first[i]) for i in range(n_chunks))
+    first = (index == 0).reshape(shape)
+    active = (index < n_steps).reshape(shape)
+    chunks = tuple((keys[i], first[i], active[i]) for i in range(n_chunks))
     return pop, k_init, state, chunks
 
 
@@ -153,17 +163,20 @@ def _run_chunk(state, steps, pop0, k_init, strategy, params, fitness_fn, args, r
     """``len(steps)`` PSO steps in one ``lax.scan``. Step 0 of the run scores the
     initial population and initialises the swarm with it, every later one is a
     generation (ask, clip, score, tell): one scoring call in the program, so the swarm
-    cost compiles once for the whole run."""
+    cost compiles once for the whole run. A step that pads the last chunk (not
+    ``active``) leaves the state as it was."""
 
     def step(state, inp):
-        key, first = inp
+        key, first, active = inp
         k_ask, k_tell = jax.random.split(key)
         asked, asked_state = strategy.ask(k_ask, state, params)
         pop = jnp.where(first, pop0, jnp.clip(asked, 0.0, 1.0))
         fit = fitness_fn(pop, args)
         initial = strategy.init(k_init, pop0, fit, params)
         told, _ = strategy.tell(k_tell, pop, fit, asked_state, params)
-        state = jax.tree.map(lambda a, b: jnp.where(first, a, b), initial, told)
+        state = jax.tree.map(
+            lambda a, b, c: jnp.where(first, a, jnp.where(active, b, c)), initial, told, state
+        )
         return state, (state.best_fitness, jnp.min(jnp.where(jnp.isnan(fit), jnp.inf, fit)))
 
     state, hist = jax.lax.scan(step, state, steps)
@@ -174,12 +187,19 @@ def _run_chunk(state, steps, pop0, k_init, strategy, params, fitness_fn, args, r
     return state, hist
 
 
-def _chunk_length(generations: int, chunk: int) -> int:
-    """Largest divisor of ``generations`` not above ``chunk`` (equal chunks: one compile)."""
-    chunk = max(1, min(chunk, generations))
-    while generations % chunk:
-        chunk -= 1
-    return chunk
+def _chunk_length(steps: int, chunk: int) -> int:
+    """Steps per chunk (chunks of equal length: one compile): the largest divisor of
+    ``steps`` not above ``chunk`` when it is at least half of ``chunk`` (no padding);
+    otherwise (a prime count, say) the length from half of ``chunk`` to ``chunk`` that
+    pads the last chunk least (the longer on a tie), not one step per call."""
+    chunk = max(1, min(chunk, steps))
+    divisor = chunk
+    while steps % divisor:
+        divisor -= 1
+    if 2 * divisor >= chunk:
+        return divisor
+    lengths = range((chunk + 1) // 2, chunk + 1)
+    return min(lengths, key=lambda n: (-steps % n, -n))
 
 
 def device_mesh(devices=None) -> Mesh:
@@ -194,6 +214,7 @@ class SwarmResult:
     best_history: np.ndarray
     generation_history: np.ndarray
     population: int
+    chunk: int = 0  # steps per lax.scan call
 
 
 def minimize(
@@ -205,6 +226,7 @@ def minimize(
     population: int = 64,
     generations: int = 40,
     chunk: int = 10,
+    exact_chunk: bool = False,
     settings: PSOSettings = PSOSettings(),
     progress: Callable[[int, float], None] | None = None,
     mesh: Mesh | None = None,
@@ -229,9 +251,9 @@ def minimize(
     strategy = _strategy(population, int(z_first.shape[-1]))
     params = _params(strategy, settings)
     n_steps = generations + 1
-    length = _chunk_length(n_steps, chunk)
-    shape = (n_steps // length, length)
-    pop0, k_pop_init, state, chunks = _placeholder(key, z_first, strategy, params, shape)
+    length = max(1, min(chunk, n_steps)) if exact_chunk else _chunk_length(n_steps, chunk)
+    shape = (-(-n_steps // length), length)
+    pop0, k_pop_init, state, chunks = _placeholder(key, z_first, strategy, params, shape, n_steps)
     replicated = None
     if mesh is not None and mesh.size > 1:
         # replicated over the mesh in and out of every chunk: the first chunk then has
@@ -254,13 +276,15 @@ def minimize(
         best_hist.append(np.asarray(best))  # (on the host: no indexing program)
         gen_hist.append(np.asarray(gen_best))
         if progress is not None:
-            progress((i + 1) * length - 1, float(best_hist[-1][-1]))
+            done = min((i + 1) * length, n_steps)  # steps of the run (not the padding)
+            progress(done - 1, float(best_hist[-1][done - 1 - i * length]))
     return SwarmResult(
         best=np.asarray(state.best_solution),
         cost=float(state.best_fitness),
-        best_history=np.concatenate(best_hist)[1:],
-        generation_history=np.concatenate(gen_hist)[1:],
+        best_history=np.concatenate(best_hist)[1:n_steps],
+        generation_history=np.concatenate(gen_hist)[1:n_steps],
         population=population,
+        chunk=length,
     )
 
 
@@ -277,6 +301,7 @@ def tune(
     population: int = 64,
     generations: int = 40,
     chunk: int = 10,
+    exact_chunk: bool = False,
     settings: PSOSettings = PSOSettings(),
     devices=None,
     polish_steps: int = 0,
@@ -295,7 +320,10 @@ def tune(
     - ``key``: PRNG key (keyword-only; same key, same result).
     - ``population``, ``generations``: swarm size (exactly; the sharded evaluation pads
       it) and number of generations.
-    - ``chunk``: generations per jitted ``lax.scan`` call between ``progress`` calls.
+    - ``chunk``: generations per jitted ``lax.scan`` call between ``progress`` calls (at
+      most; the last chunk is padded when the count has no divisor near it);
+      ``exact_chunk``: exactly ``chunk`` (the last one padded), as a second swarm in an
+      earlier result's ``chunk`` to run its compiled program.
     - ``devices``: devices to shard the swarm over (default: all local devices).
     - ``polish_steps``: Adam steps on ``jax.grad`` of J from the PSO best (same unit-cube
       parameters and bounds); the polished gains are kept only if J drops.
@@ -329,6 +357,7 @@ def tune(
         population=population,
         generations=generations,
         chunk=chunk,
+        exact_chunk=exact_chunk,
         settings=settings,
         progress=progress,
         mesh=mesh,
@@ -359,6 +388,7 @@ def tune(
         wall_time=time.perf_counter() - t0,
         gains=space.describe(best),
         polish=polish,
+        chunk=swarm.chunk,
     )
 
 
