@@ -7,7 +7,7 @@ wall time of each phase, measured from the events the run logs as it goes:
 - worker start + check: from an attempt's proposal to its check (interpreter, JAX,
   problem load when the pool had no warm worker; the candidate's load and first step);
 - tune: the PSO runs (compile included; a near miss's second swarm too), as the worker
-  measured them;
+  measured them; ``second swarms``: the part of it that near misses' second swarms took;
 - verification: the finalist checks (switched model, reference solver, agreement);
 - evaluation: the rest of the attempt (scoring the tuned controller, diagnosis);
 - baselines and report (with ``--report``): ``baselines`` is the wait for the comparison
@@ -74,7 +74,8 @@ RESULTS = Path(__file__).parent / "results"
 def breakdown(events: list[dict]) -> dict:
     t0 = events[0]["time"]
     by_id: dict[int, dict] = {}
-    out = {"check": 0.0, "tune": 0.0, "verification": 0.0, "evaluation": 0.0}
+    out = {"check": 0.0, "tune": 0.0, "second swarms": 0.0, "verification": 0.0}
+    out["evaluation"] = 0.0
     for e in events:
         if "id" in e and e["type"] in ("proposal", "check", "tuned", "verification", "retuned"):
             by_id.setdefault(e["id"], {})[e["type"]] = e
@@ -90,6 +91,7 @@ def breakdown(events: list[dict]) -> dict:
             tune = first + retune.get("tune_s", 0.0)
             verify = a.get("verification", {}).get("seconds", 0.0)
             out["tune"] += tune
+            out["second swarms"] += retune.get("tune_s", 0.0)  # (a part of tune)
             out["verification"] += verify
             out["evaluation"] += a["tuned"]["time"] - a["check"]["time"] - tune - verify
     rounds = [e for e in events if e["type"] == "round_done"]

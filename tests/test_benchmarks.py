@@ -129,7 +129,7 @@ def test_design_time_counts_both_swarms_of_a_retuned_attempt():
         ev(10.0, "round_done"),
     ]
     out = design_time.breakdown(events)
-    assert out["check"] == 1.0 and out["tune"] == 8.0
+    assert out["check"] == 1.0 and out["tune"] == 8.0 and out["second swarms"] == 5.0
     assert out["evaluation"] == pytest.approx(1.0)
     # a log from before first_tune_s: the kept swarm counted twice, as then
     del events[3]["first_tune_s"]
