@@ -178,10 +178,11 @@ def test_run_folder_records_everything_and_reloads(paper_run):
             assert r["first_tune_s"] > 0 and r["tune_s"] > 0
             assert e["tune_s"] == (r["tune_s"] if kept_second else r["first_tune_s"])
         # one swarm program per attempt, a second swarm included (it runs in the first
-        # one's chunks), compiled or loaded from an earlier run's programs
+        # one's chunks), compiled or loaded from an earlier run's programs (where the
+        # workers keep programs: GENCONTROL_COMPILATION_CACHE=off logs none)
         programs = e["programs"]
         ran = programs["compiled_functions"] + programs["loaded_functions"]
-        assert ran.count("_run_chunk") == 1, programs
+        assert ran.count("_run_chunk") == (1 if worker.compilation_cache_dir() else 0), programs
     loaded = load_best(res.run_dir)
     assert type(loaded).__name__ == res.best.class_name
     for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(res.controller)):

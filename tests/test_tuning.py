@@ -282,7 +282,20 @@ def test_a_longer_second_swarm_in_the_first_ones_chunks_compiles_nothing_new(
     )
     assert first.chunk == second.chunk == 7
     assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
-    assert second.best_history.shape == (64,) and second.cost <= first.cost
+    assert second.best_history.shape == (64,)
+    assert second.cost <= first.cost * (1 + 1e-6)  # (its seed: the first one's best)
+    # a shorter run in those chunks too (one chunk of 7, padded): no new program
+    third = tune(
+        nominal_problem,
+        ctrl,
+        key=jax.random.key(2),
+        population=8,
+        generations=3,
+        chunk=first.chunk,
+        exact_chunk=True,
+    )
+    assert third.chunk == 7 and third.best_history.shape == (3,)
+    assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
 
 
 def test_new_weights_and_limits_do_not_retrace(nominal_problem, nominal):

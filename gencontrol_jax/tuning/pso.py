@@ -251,7 +251,7 @@ def minimize(
     strategy = _strategy(population, int(z_first.shape[-1]))
     params = _params(strategy, settings)
     n_steps = generations + 1
-    length = max(1, min(chunk, n_steps)) if exact_chunk else _chunk_length(n_steps, chunk)
+    length = max(1, chunk) if exact_chunk else _chunk_length(n_steps, chunk)
     shape = (-(-n_steps // length), length)
     pop0, k_pop_init, state, chunks = _placeholder(key, z_first, strategy, params, shape, n_steps)
     replicated = None
@@ -322,8 +322,9 @@ def tune(
       it) and number of generations.
     - ``chunk``: generations per jitted ``lax.scan`` call between ``progress`` calls (at
       most; the last chunk is padded when the count has no divisor near it);
-      ``exact_chunk``: exactly ``chunk`` (the last one padded), as a second swarm in an
-      earlier result's ``chunk`` to run its compiled program.
+      ``exact_chunk``: exactly ``chunk`` (the last one padded, a run shorter than it
+      too), as a second swarm in an earlier result's ``chunk`` to run its compiled
+      program.
     - ``devices``: devices to shard the swarm over (default: all local devices).
     - ``polish_steps``: Adam steps on ``jax.grad`` of J from the PSO best (same unit-cube
       parameters and bounds); the polished gains are kept only if J drops.
