@@ -58,8 +58,8 @@ def test_report_is_self_contained(small_run, monkeypatch):
     """The report, from its run folder; its worker is the one the run started as its
     rounds ended (``report_follows``): no worker starts here. The comparison templates
     were tuned beside the rounds, in a thread of their own that began before any round
-    ended. The waveform figures are drawn while the worker still runs the linear
-    analysis."""
+    ended. The convergence plot is drawn while the worker simulates (after the task
+    went out), the waveform figures while it still runs the linear analysis."""
     from gencontrol_jax.report import build
 
     assert TEMPLATES_BEGAN == [("gencontrol-baselines", 0, False)]
@@ -68,19 +68,27 @@ def test_report_is_self_contained(small_run, monkeypatch):
     assert left.proc.poll() is None
     started, order = [], []
     start, request, waveforms = worker.Worker.__init__, worker.Worker.request, build._waveforms
+    convergence = build._convergence
     monkeypatch.setattr(
         worker.Worker, "__init__", lambda w, *a, **kw: started.append(w) or start(w, *a, **kw)
     )
     monkeypatch.setattr(
-        worker.Worker, "request", lambda *a, **kw: (request(*a, **kw), order.append("result"))[0]
+        worker.Worker,
+        "request",
+        lambda *a, **kw: (order.append("task"), request(*a, **kw), order.append("result"))[1],
     )
     monkeypatch.setattr(
         build, "_waveforms", lambda *a, **kw: (order.append("waveforms"), waveforms(*a, **kw))[1]
     )
+    monkeypatch.setattr(
+        build,
+        "_convergence",
+        lambda *a, **kw: (order.append("convergence"), convergence(*a, **kw))[1],
+    )
     paths = build_report(small_run)
     assert not started and not worker._PRESTARTED
     assert left.proc.poll() is not None  # adopted, used and closed by the report
-    assert order == ["waveforms", "result"]
+    assert order == ["task", "convergence", "waveforms", "result"]
     md = paths["markdown"].read_text()
     for section in (
         "## Convergence",
@@ -270,12 +278,15 @@ def test_the_report_takes_the_final_nominal_run_from_its_batch_run(monkeypatch):
     linear = tasks._linear
 
     def analysed(*args):  # the recorded runs went out before the linear analysis
-        assert [kind for kind, _ in sent] == ["report_waveforms"]
+        assert [kind for kind, _ in sent] == ["report_started", "report_waveforms"]
         return linear(*args)
 
     monkeypatch.setattr(tasks, "_linear", analysed)
     rest = tasks.task_report(task, setup, lambda type_, **data: sent.append((type_, data)))
-    ((kind, out),) = sent  # the recorded runs go out first, as one event
+    # the task's start goes out at once (the report draws meanwhile), then the recorded
+    # runs, as one event
+    (started, _), (kind, out) = sent
+    assert started == "report_started"
     assert kind == "report_waveforms" and "linear" in rest and "waveforms" not in rest
     recorded = [c for c in calls if c[1]]
     assert recorded == [(1, True), (batch_problem.batch_size, True)]

@@ -381,13 +381,19 @@ def build_report(run_dir: Path | str) -> dict:
             ref = _array(next(iter(waves["waveforms"].values()))["reference"])
             images["envelope.png"] = _envelope(plant, waves["envelope"], ref)
 
-    # the candidates' code runs in a worker; this process only plots the numbers (the
-    # worker starts first: it imports JAX while the convergence plot is drawn here)
+    def on_event(event: dict) -> None:
+        # the convergence plot is drawn while the worker simulates (its first event,
+        # "report_started", comes before the recorded runs), then the waveforms
+        if "convergence.png" not in images:
+            images["convergence.png"] = _convergence(attempts)
+        draw_waveforms(event)
+
+    # the candidates' code runs in a worker; this process only plots the numbers
+    images: dict[str, bytes] = {}
     pool = WorkerPool({"problems": problems, "nominal": nominal}, spares=False)
     try:
         worker = pool.get()
         try:
-            images = {"convergence.png": _convergence(attempts)}
             data = worker.request(
                 {
                     "task": "report",
@@ -396,12 +402,14 @@ def build_report(run_dir: Path | str) -> dict:
                         (f"final: {best.class_name}", _spec(best)),
                     ],
                 },
-                on_event=draw_waveforms,
+                on_event=on_event,
             )
         finally:
             worker.close()
     finally:
         pool.close()
+    if "convergence.png" not in images:  # (a worker that sent no event)
+        images["convergence.png"] = _convergence(attempts)
     if not data.get("ok"):
         raise ValueError(f"{run_dir}: the report's simulations failed: {data.get('reason')}")
     if not waves:

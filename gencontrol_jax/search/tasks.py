@@ -122,9 +122,11 @@ def task_baseline(task, setup, emit):
 def task_report(task, setup, emit):
     """Recorded runs and the linear analysis of the report's controllers. The recorded
     runs go out first, as a ``report_waveforms`` event (the report draws them while the
-    linear analysis runs here); the result holds the rest."""
+    linear analysis runs here); the result holds the rest. A ``report_started`` event
+    goes out first: the report draws its convergence plot while the runs simulate."""
     from ..tuning import evaluate, evaluate_nominal_and_batch
 
+    emit("report_started")
     problems, nominal = setup["problems"], setup["nominal"]
     out = {"ok": True, "waveforms": {}, "envelope": None, "linear": None}
     implemented = problems["nominal"].implementation is not None
