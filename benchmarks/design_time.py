@@ -74,8 +74,7 @@ RESULTS = Path(__file__).parent / "results"
 def breakdown(events: list[dict]) -> dict:
     t0 = events[0]["time"]
     by_id: dict[int, dict] = {}
-    out = {"check": 0.0, "tune": 0.0, "second swarms": 0.0, "verification": 0.0}
-    out["evaluation"] = 0.0
+    out = dict.fromkeys(("check", "tune", "second swarms", "verification", "evaluation"), 0.0)
     for e in events:
         if "id" in e and e["type"] in ("proposal", "check", "tuned", "verification", "retuned"):
             by_id.setdefault(e["id"], {})[e["type"]] = e

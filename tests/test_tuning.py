@@ -270,30 +270,26 @@ def test_a_longer_second_swarm_in_the_first_ones_chunks_compiles_nothing_new(
     first = tune(nominal_problem, ctrl, key=jax.random.key(0), population=8, generations=32)
     traces = pso_mod.TRACE_COUNTS["swarm_cost"]
     assert pso_mod._chunk_length(65, first.chunk) == 5
-    second = tune(
-        nominal_problem,
-        ctrl,
-        key=jax.random.key(1),
-        seeds=(first.controller,),
-        population=8,
-        generations=64,
-        chunk=first.chunk,
-        exact_chunk=True,
-    )
+
+    def in_first_chunks(generations: int, seed: int, **kw):
+        return tune(
+            nominal_problem,
+            ctrl,
+            key=jax.random.key(seed),
+            population=8,
+            generations=generations,
+            chunk=first.chunk,
+            exact_chunk=True,
+            **kw,
+        )
+
+    second = in_first_chunks(64, 1, seeds=(first.controller,))
     assert first.chunk == second.chunk == 7
     assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
     assert second.best_history.shape == (64,)
     assert second.cost <= first.cost * (1 + 1e-6)  # (its seed: the first one's best)
     # a shorter run in those chunks too (one chunk of 7, padded): no new program
-    third = tune(
-        nominal_problem,
-        ctrl,
-        key=jax.random.key(2),
-        population=8,
-        generations=3,
-        chunk=first.chunk,
-        exact_chunk=True,
-    )
+    third = in_first_chunks(3, 2)
     assert third.chunk == 7 and third.best_history.shape == (3,)
     assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
 

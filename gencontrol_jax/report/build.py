@@ -381,11 +381,14 @@ def build_report(run_dir: Path | str) -> dict:
             ref = _array(next(iter(waves["waveforms"].values()))["reference"])
             images["envelope.png"] = _envelope(plant, waves["envelope"], ref)
 
+    def draw_convergence() -> None:
+        if "convergence.png" not in images:
+            images["convergence.png"] = _convergence(attempts)
+
     def on_event(event: dict) -> None:
         # the convergence plot is drawn while the worker simulates (its first event,
         # "report_started", comes before the recorded runs), then the waveforms
-        if "convergence.png" not in images:
-            images["convergence.png"] = _convergence(attempts)
+        draw_convergence()
         draw_waveforms(event)
 
     # the candidates' code runs in a worker; this process only plots the numbers
@@ -408,8 +411,7 @@ def build_report(run_dir: Path | str) -> dict:
             worker.close()
     finally:
         pool.close()
-    if "convergence.png" not in images:  # (a worker that sent no event)
-        images["convergence.png"] = _convergence(attempts)
+    draw_convergence()  # (a worker that sent no event)
     if not data.get("ok"):
         raise ValueError(f"{run_dir}: the report's simulations failed: {data.get('reason')}")
     if not waves:
