@@ -77,7 +77,7 @@ def cmd_design(args) -> int:
         cfg = load_config(args.config)
         out = Path(args.out or f"runs/design-{time.strftime('%Y%m%d-%H%M%S')}")
         d = dict(cfg.design)
-        keys = ("start", "population", "generations", "max_attempts", "seed", "wall_time")
+        keys = ("start", "population", "generations", "swarms", "max_attempts", "seed", "wall_time")
         for key in (*keys, "workers", "ray_address"):
             if getattr(args, key) is not None:
                 d[key] = getattr(args, key)
@@ -333,6 +333,13 @@ def main(argv=None) -> int:
     )
     d.add_argument("--population", type=int, default=None)
     d.add_argument("--generations", type=int, default=None)
+    d.add_argument(
+        "--swarms",
+        type=int,
+        default=None,
+        help="independent PSO swarms per candidate, run side by side in one program "
+        "(restarts: the best swarm's gains are kept; default 1)",
+    )
     d.add_argument("--max-attempts", type=int, default=None)
     d.add_argument("--wall-time", type=float, default=None, help="seconds")
     d.add_argument("--no-batch", action="store_true", help="tune on the nominal case only")

@@ -9,6 +9,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
 
 import paper_case
+import restarts
 import throughput
 
 
@@ -134,3 +135,24 @@ def test_design_time_counts_both_swarms_of_a_retuned_attempt():
     # a log from before first_tune_s: the kept swarm counted twice, as then
     del events[3]["first_tune_s"]
     assert design_time.breakdown(events)["tune"] == 10.0
+
+
+def test_restarts_script(tmp_path, capsys):
+    """Three schemes per template, J per seed, the restarts never worse than their
+    swarm 0 (the one-swarm run), timings beside the one-swarm baseline."""
+    out = tmp_path / "r.json"
+    report = restarts.main(
+        [
+            *("--templates", "smc", "--seeds", "2", "--swarms", "2", "--population", "4"),
+            *("--generations", "2", "--repeats", "1", "--out", str(out)),
+        ]
+    )
+    row = json.loads(out.read_text())["tune"][0]
+    assert row["template"] == "smc" and row["never_worse"]
+    schemes = row["schemes"]
+    assert list(schemes) == ["one swarm", "2 swarms", "one swarm of 8"]
+    assert schemes["one swarm"]["time_ratio"] == 1.0
+    assert schemes["2 swarms"]["simulations"] == schemes["one swarm of 8"]["simulations"]
+    assert all(len(s["costs"]) == 2 for s in schemes.values())
+    assert report["tune"][0]["schemes"]["2 swarms"]["worst"] <= schemes["one swarm"]["worst"]
+    assert "2 swarms" in capsys.readouterr().out

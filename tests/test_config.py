@@ -43,6 +43,7 @@ def test_every_option_has_a_default():
         ("scenario", "reference", 40.0, "scenario.reference 40 V is not above the input voltage"),
         ("design", "population", 0, "design.population must be >= 1"),
         ("design", "generations", "many", "design.generations must be int"),
+        ("design", "swarms", 0, "design.swarms must be >= 1"),
         ("uncertainty", "inductance", 1.5, "uncertainty.inductance must be a relative"),
         ("weights", "itae", -1.0, "weights.itae must be >= 0"),
         ("llm", "modle", "openai/gpt-4o", "unknown key llm.modle"),

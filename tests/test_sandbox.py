@@ -621,7 +621,7 @@ def test_library_tasks_share_one_worker_with_the_same_numbers(paper, nominal):
     setup["nominal"] = nominal
     tasks = [
         {"task": "baseline", "template": name, "seed": 3, "offset": 10_000 + i}
-        | {"population": 4, "generations": 2}
+        | {"population": 4, "generations": 2, "swarms": 1}
         for i, name in enumerate(("cascaded_pi", "pi_voltage"))
     ]
     alone = WorkerPool(setup, limits=Limits(wall_time=300))

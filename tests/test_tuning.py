@@ -1,5 +1,7 @@
 """PSO engine, parameter space, reproducibility, sharding, compile-once, polish."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -292,6 +294,68 @@ def test_a_longer_second_swarm_in_the_first_ones_chunks_compiles_nothing_new(
     third = in_first_chunks(3, 2)
     assert third.chunk == 7 and third.best_history.shape == (3,)
     assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
+
+
+def test_independent_swarms_are_the_one_swarm_runs_side_by_side(nominal):
+    """``swarms=3`` runs three swarms in one program, every generation scoring their 24
+    particles in one call: swarm i is the one-swarm run with its key (key, then
+    fold_in(key, i)), here in padded chunks of 4 against single runs in one chunk;
+    the result is the best swarm's, its histories the best of any swarm so far; another
+    key traces nothing new."""
+    case = gc.paper_case(t_end=0.03)
+    problem = Problem.build(
+        *gc.uncertainty_batch(case.plant, case.scenario, {"inductance": 0.3}), case.objective
+    )
+    ctrl = gc.get_template("smc_boundary_layer").default(nominal)
+    kw = dict(population=8, generations=6)
+    calls = []
+    key = jax.random.key(3)
+    res = tune(
+        problem, ctrl, key=key, swarms=3, chunk=4, progress=lambda g, j: calls.append((g, j)), **kw
+    )
+    keys = pso_mod.swarm_keys(key, 3)
+    alone = [tune(problem, ctrl, key=keys[i], chunk=7, **kw) for i in range(3)]
+    assert res.chunk == 4 and res.swarms == 3 and res.evaluations == 3 * 8 * 7
+    np.testing.assert_allclose(res.swarm_costs, [r.cost for r in alone], rtol=1e-6)
+    assert len(set(res.swarm_costs)) == 3  # (three different swarms)
+    winner = int(np.argmin(res.swarm_costs))
+    assert res.cost == min(res.swarm_costs)
+    np.testing.assert_allclose(res.unit_point, alone[winner].unit_point, rtol=1e-6)
+    best = np.min([r.best_history for r in alone], axis=0)
+    np.testing.assert_allclose(res.best_history, best, rtol=1e-6)
+    gen = np.min([r.generation_history for r in alone], axis=0)
+    np.testing.assert_allclose(res.generation_history, gen, rtol=1e-6)
+    assert [g for g, _ in calls] == [3, 6] and calls[-1][1] == res.cost
+    assert calls[0][1] == res.best_history[2]
+    # the gains are the winner's, decoded as for one swarm
+    assert res.gains == alone[winner].gains
+    traces = pso_mod.TRACE_COUNTS["swarm_cost"]
+    tune(problem, ctrl, key=jax.random.key(4), swarms=3, chunk=4, **kw)
+    assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="swarms must be an integer >= 1"):
+            tune(problem, ctrl, key=key, swarms=bad, **kw)
+
+
+def test_an_attempt_tunes_with_the_runs_swarms(nominal):
+    """A design's ``swarms`` reaches the candidate's tune: the attempt's evaluations
+    count every swarm, its ``tuned`` event lists each one's J and keeps the best."""
+    from gencontrol_jax.search import DesignSettings
+    from gencontrol_jax.search.attempt import AttemptJob, run_attempt
+
+    case = gc.paper_case(t_end=0.03)
+    problems = {"nominal": Problem.build(case.plant, case.scenario, case.objective), "batch": None}
+    source = gc.template_source("smc_boundary_layer")
+    seen = []
+    job = AttemptJob(source=source, aid=0, seed=0, population=4, generations=2, swarms=2)
+    job = dataclasses.replace(job, retune_near_miss=False)
+    out = run_attempt(job, problems, nominal, lambda kind, **e: seen.append((kind, e)))
+    assert out["ok"], out
+    tuned = next(e for kind, e in seen if kind == "tuned")
+    assert len(tuned["swarm_costs"]) == 2 and tuned["cost"] == min(tuned["swarm_costs"])
+    assert out["summary"]["evaluations"] == 2 * 4 * 3
+    with pytest.raises(ValueError, match="swarms must be >= 1"):
+        DesignSettings(swarms=0)
 
 
 def test_new_weights_and_limits_do_not_retrace(nominal_problem, nominal):

@@ -38,6 +38,7 @@ class AttemptJob:
     seed: int
     population: int
     generations: int
+    swarms: int = 1
     polish_steps: int = 0
     retune_near_miss: bool = True
     parent_gains: dict = field(default_factory=dict)
@@ -241,6 +242,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
             seeds=_seeded(template, job.parent_gains),
             population=job.population,
             generations=job.generations,
+            swarms=job.swarms,
             polish_steps=job.polish_steps,
             progress=lambda g, j: emit(
                 "generation", id=job.aid, generation=g, best=j, of=job.generations
@@ -261,6 +263,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
                 seeds=(res.controller,),
                 population=job.population,
                 generations=2 * job.generations,
+                swarms=job.swarms,
                 chunk=res.chunk,
                 exact_chunk=True,
                 polish_steps=job.polish_steps,
@@ -332,6 +335,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
         gains=res.gains,
         best_history=res.best_history.tolist(),
         tune_s=res.wall_time,
+        swarm_costs=list(res.swarm_costs),  # each swarm's J ([] for one swarm)
         programs={
             **program_cache.counts_since(programs_before),
             "compiled_functions": program_cache.compiled_since(programs_before),

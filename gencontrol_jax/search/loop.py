@@ -204,6 +204,7 @@ class _Runner:
             seed=s.seed,
             population=s.population,
             generations=s.generations,
+            swarms=s.swarms,
             polish_steps=s.polish_steps,
             retune_near_miss=s.retune_near_miss,
             parent_gains=dict(parent.gains) if parent else {},

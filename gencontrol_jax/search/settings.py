@@ -13,6 +13,7 @@ class DesignSettings:
     start: str | None = None  # a template name or controller source; None: the family's first
     population: int = 32
     generations: int = 20
+    swarms: int = 1  # independent PSO swarms per tune, side by side (restarts; see tune)
     polish_steps: int = 0
     max_attempts: int = 8
     extra_rounds: int = 2  # keep improving this many rounds after the spec is met
@@ -41,7 +42,7 @@ class DesignSettings:
             ) from None
         if self.worker_retries < 0:
             raise ValueError("DesignSettings: worker_retries must be >= 0")
-        for name in ("population", "generations", "max_attempts"):
+        for name in ("population", "generations", "swarms", "max_attempts"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DesignSettings: {name} must be >= 1, got {getattr(self, name)}")
         if self.start is not None and "\n" not in self.start and self.start not in TEMPLATES:

@@ -103,6 +103,7 @@ def task_baseline(task, setup, emit):
         key=folded_key(task["seed"], task["offset"]),
         population=task["population"],
         generations=task["generations"],
+        swarms=task["swarms"],
     )
     # as the design loop scores its candidates (the nominal case as the batch's member 0)
     ev_nom, ev_b = evaluate_nominal_and_batch(

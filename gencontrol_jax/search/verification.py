@@ -79,6 +79,7 @@ def tune_baselines(
             "offset": 10_000 + i,
             "population": settings.population,
             "generations": settings.generations,
+            "swarms": settings.swarms,
         }
         for i, name in todo
     ]

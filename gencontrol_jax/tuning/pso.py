@@ -73,10 +73,14 @@ class TuneResult:
     #: problem with ``chunk=result.chunk, exact_chunk=True`` (any number of generations)
     #: runs this one's compiled program
     chunk: int = 0
+    #: independent swarms tuned side by side (``tune(..., swarms=k)``) and each one's
+    #: best J (the result is the best swarm's; ``()`` for one swarm)
+    swarms: int = 1
+    swarm_costs: tuple[float, ...] = ()
 
     @property
     def evaluations(self) -> int:
-        return self.population * (self.generations + 1)
+        return self.swarms * self.population * (self.generations + 1)
 
 
 def _swarm_cost(z_pop, space: ParameterSpace, template, problem: Problem):
@@ -130,27 +134,49 @@ def _params(strategy, settings: PSOSettings):
     )
 
 
-@program_cache.jit
-def _placeholder(key, z_first, strategy, params, shape: tuple[int, int], n_steps: int):
-    """The initial population, a state of the right structure (no fitness yet) and each
-    chunk's scanned inputs (step keys, first-step flags, and whether the step is one of
-    the run's ``n_steps`` or pads the last chunk): one program for everything before the
-    swarm runs (as eager operations each would be compiled on its own)."""
+def _start(key, z_first, strategy, params, total: int, n_steps: int):
+    """One swarm's initial population, state (no fitness yet), initialisation key and
+    ``total`` step keys (step 0's is unused; the steps after ``n_steps`` pad)."""
     k_init, k_run = jax.random.split(key)
     k_pop, k_init = jax.random.split(k_init)
-    z_first = jnp.atleast_2d(jnp.asarray(z_first, jnp.result_type(float)))
     pop = jax.random.uniform(k_pop, (strategy.population_size, z_first.shape[-1]))
     pop = pop.at[: z_first.shape[0]].set(z_first)
     state = strategy.init(k_init, pop, jnp.zeros(strategy.population_size, pop.dtype), params)
     # strong types, as the scan returns them (a weak generation counter would retrace)
     state = jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), state)
+    keys = jnp.concatenate([k_run[None], jax.random.split(k_run, n_steps - 1)])
+    pad = total - n_steps
+    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)]) if pad else keys
+    return pop, k_init, state, keys
+
+
+def swarm_keys(key: jax.Array, swarms: int) -> jax.Array:
+    """The keys of ``swarms`` independent swarms: ``key`` itself, then
+    ``fold_in(key, i)`` for swarm ``i`` (so swarm 0 is the one-swarm run)."""
+    return jnp.stack([key] + [jax.random.fold_in(key, i) for i in range(1, swarms)])
+
+
+@program_cache.jit
+def _placeholder(key, z_first, strategy, params, shape: tuple[int, int], n_steps: int, swarms: int):
+    """The initial population, a state of the right structure (no fitness yet) and each
+    chunk's scanned inputs (step keys, first-step flags, and whether the step is one of
+    the run's ``n_steps`` or pads the last chunk): one program for everything before the
+    swarm runs (as eager operations each would be compiled on its own). With
+    ``swarms > 1`` every array of a swarm gets a leading swarm axis (the step keys a
+    second one, after the step's); every swarm starts from ``z_first``."""
+    z_first = jnp.atleast_2d(jnp.asarray(z_first, jnp.result_type(float)))
     # step 0 initialises (its key is unused), steps 1..G are the generations; the steps
     # after them pad the last chunk (their key: the last generation's, unused)
     n_chunks, length = shape
-    keys = jnp.concatenate([k_run[None], jax.random.split(k_run, n_steps - 1)])
-    pad = n_chunks * length - n_steps
-    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)]) if pad else keys
-    index = jnp.arange(n_chunks * length)
+    total = n_chunks * length
+    if swarms == 1:
+        pop, k_init, state, keys = _start(key, z_first, strategy, params, total, n_steps)
+    else:
+        pop, k_init, state, keys = jax.vmap(
+            lambda k: _start(k, z_first, strategy, params, total, n_steps)
+        )(swarm_keys(key, swarms))
+        keys = jnp.moveaxis(keys, 0, 1)  # (step, swarm)
+    index = jnp.arange(total)
     keys = keys.reshape((n_chunks, length, *keys.shape[1:]))
     first = (index == 0).reshape(shape)
     active = (index < n_steps).reshape(shape)
@@ -159,25 +185,47 @@ def _placeholder(key, z_first, strategy, params, shape: tuple[int, int], n_steps
 
 
 @program_cache.jit
-def _run_chunk(state, steps, pop0, k_init, strategy, params, fitness_fn, args, replicated):
+def _run_chunk(
+    state, steps, pop0, k_init, strategy, params, fitness_fn, args, replicated, swarms: int
+):
     """``len(steps)`` PSO steps in one ``lax.scan``. Step 0 of the run scores the
     initial population and initialises the swarm with it, every later one is a
     generation (ask, clip, score, tell): one scoring call in the program, so the swarm
     cost compiles once for the whole run. A step that pads the last chunk (not
-    ``active``) leaves the state as it was."""
+    ``active``) leaves the state as it was. With ``swarms > 1`` the optimiser's steps
+    are mapped over the swarm axis and every swarm's particles are scored in the one
+    call (a wider lane axis)."""
+    one = swarms == 1
+
+    def over_swarms(fn, *axes):
+        return fn if one else jax.vmap(fn, in_axes=axes)
+
+    ask = over_swarms(strategy.ask, 0, 0, None)
+    init = over_swarms(strategy.init, 0, 0, 0, None)
+    tell = over_swarms(strategy.tell, 0, 0, 0, 0, None)
+
+    def score(pop):
+        if one:
+            return fitness_fn(pop, args)
+        return fitness_fn(pop.reshape(-1, pop.shape[-1]), args).reshape(pop.shape[:2])
 
     def step(state, inp):
         key, first, active = inp
-        k_ask, k_tell = jax.random.split(key)
-        asked, asked_state = strategy.ask(k_ask, state, params)
+        if one:
+            k_ask, k_tell = jax.random.split(key)
+        else:
+            split = jax.vmap(jax.random.split)(key)
+            k_ask, k_tell = split[:, 0], split[:, 1]
+        asked, asked_state = ask(k_ask, state, params)
         pop = jnp.where(first, pop0, jnp.clip(asked, 0.0, 1.0))
-        fit = fitness_fn(pop, args)
-        initial = strategy.init(k_init, pop0, fit, params)
-        told, _ = strategy.tell(k_tell, pop, fit, asked_state, params)
+        fit = score(pop)
+        initial = init(k_init, pop0, fit, params)
+        told, _ = tell(k_tell, pop, fit, asked_state, params)
         state = jax.tree.map(
             lambda a, b, c: jnp.where(first, a, jnp.where(active, b, c)), initial, told, state
         )
-        return state, (state.best_fitness, jnp.min(jnp.where(jnp.isnan(fit), jnp.inf, fit)))
+        gen_best = jnp.min(jnp.where(jnp.isnan(fit), jnp.inf, fit), axis=-1)
+        return state, (state.best_fitness, gen_best)
 
     state, hist = jax.lax.scan(step, state, steps)
     if replicated is not None:
@@ -215,6 +263,11 @@ class SwarmResult:
     generation_history: np.ndarray
     population: int
     chunk: int = 0  # steps per lax.scan call
+    swarms: int = 1
+    #: each swarm's all-time best J (``(swarms,)``) and its best J per generation
+    #: (``(generations, swarms)``); ``best``/``cost``/``best_history`` are the best swarm's
+    swarm_costs: np.ndarray | None = None
+    swarm_histories: np.ndarray | None = None
 
 
 def minimize(
@@ -230,6 +283,7 @@ def minimize(
     settings: PSOSettings = PSOSettings(),
     progress: Callable[[int, float], None] | None = None,
     mesh: Mesh | None = None,
+    swarms: int = 1,
 ) -> SwarmResult:
     """PSO over the unit cube ``[0, 1]^d``: the engine under :func:`tune`.
 
@@ -237,13 +291,19 @@ def minimize(
     (a module-level function, so repeated runs hit the compile cache); ``args`` is a
     pytree (arrays dynamic, everything else static). ``z_first`` (``(d,)`` or ``(k, d)``)
     seeds the first particles; the others are uniform. Positions are clipped into the
-    cube after every ``ask``.
-    Returns the all-time best point, its fitness and the per-generation history.
+    cube after every ``ask``. ``swarms`` independent swarms (keys :func:`swarm_keys`,
+    each seeded with ``z_first``) run side by side, all their particles scored in one
+    ``fitness_fn`` call per generation.
+    Returns the all-time best point, its fitness and the per-generation history (of
+    all swarms: the best of any swarm so far).
     """
     if population < 2 or generations < 1:
         raise ValueError(
             f"PSO: population must be >= 2 and generations >= 1, got {population}, {generations}"
         )
+    if not isinstance(swarms, (int, np.integer)) or isinstance(swarms, bool) or swarms < 1:
+        raise ValueError(f"PSO: swarms must be an integer >= 1, got {swarms!r}")
+    swarms = int(swarms)
     if not isinstance(z_first, jax.Array):
         z_first = np.asarray(z_first, dtype=jnp.result_type(float))
     if z_first.ndim == 2 and z_first.shape[0] > population:
@@ -253,7 +313,9 @@ def minimize(
     n_steps = generations + 1
     length = max(1, chunk) if exact_chunk else _chunk_length(n_steps, chunk)
     shape = (-(-n_steps // length), length)
-    pop0, k_pop_init, state, chunks = _placeholder(key, z_first, strategy, params, shape, n_steps)
+    pop0, k_pop_init, state, chunks = _placeholder(
+        key, z_first, strategy, params, shape, n_steps, swarms
+    )
     replicated = None
     if mesh is not None and mesh.size > 1:
         # replicated over the mesh in and out of every chunk: the first chunk then has
@@ -272,19 +334,37 @@ def minimize(
             fitness_fn,
             args,
             replicated,
+            swarms,
         )
         best_hist.append(np.asarray(best))  # (on the host: no indexing program)
         gen_hist.append(np.asarray(gen_best))
         if progress is not None:
             done = min((i + 1) * length, n_steps)  # steps of the run (not the padding)
-            progress(done - 1, float(best_hist[-1][done - 1 - i * length]))
+            progress(done - 1, float(np.min(best_hist[-1][done - 1 - i * length])))
+    best_hist = np.concatenate(best_hist)[1:n_steps]
+    gen_hist = np.concatenate(gen_hist)[1:n_steps]
+    if swarms == 1:
+        return SwarmResult(
+            best=np.asarray(state.best_solution),
+            cost=float(state.best_fitness),
+            best_history=best_hist,
+            generation_history=gen_hist,
+            population=population,
+            chunk=length,
+        )
+    costs = np.asarray(state.best_fitness)
+    # (a swarm whose every particle failed keeps inf; the first of equal swarms wins)
+    winner = int(np.argmin(np.where(np.isnan(costs), np.inf, costs)))
     return SwarmResult(
-        best=np.asarray(state.best_solution),
-        cost=float(state.best_fitness),
-        best_history=np.concatenate(best_hist)[1:n_steps],
-        generation_history=np.concatenate(gen_hist)[1:n_steps],
+        best=np.asarray(state.best_solution)[winner],
+        cost=float(costs[winner]),
+        best_history=np.min(best_hist, axis=1),
+        generation_history=np.min(gen_hist, axis=1),
         population=population,
         chunk=length,
+        swarms=swarms,
+        swarm_costs=costs,
+        swarm_histories=best_hist,
     )
 
 
@@ -308,6 +388,7 @@ def tune(
     polish_lr: float = 0.02,
     seeds: tuple[AbstractController, ...] = (),
     progress: Callable[[int, float], None] | None = None,
+    swarms: int = 1,
 ) -> TuneResult:
     """Tune ``controller``'s gains on ``problem`` with PSO (then optionally polish).
 
@@ -331,6 +412,13 @@ def tune(
     - ``seeds``: more controllers of the same structure whose gains seed particles
       (for instance the gains a parent structure was tuned to).
     - ``progress``: ``progress(generations_done, best_J)`` after each chunk.
+    - ``swarms``: independent swarms of ``population`` particles each, run side by
+      side in the same program (restarts: swarm 0 is the one-swarm run with ``key``,
+      swarm ``i`` the one-swarm run with ``fold_in(key, i)``); every generation scores
+      all their particles in one call, ``swarms x population x members`` lanes. The
+      result is the best swarm's (``swarm_costs``: each one's J). A different PSO
+      scheme from one swarm: the same key gives another result, and ``swarms`` times
+      the simulations.
 
     Returns a :class:`TuneResult` with the all-time best controller and the J history.
 
@@ -362,6 +450,7 @@ def tune(
         settings=settings,
         progress=progress,
         mesh=mesh,
+        swarms=swarms,
     )
     z_best, cost = jax.device_put(swarm.best), swarm.cost  # (jnp.asarray compiles a copy)
     polish = None
@@ -390,6 +479,8 @@ def tune(
         gains=space.describe(best),
         polish=polish,
         chunk=swarm.chunk,
+        swarms=swarm.swarms,
+        swarm_costs=() if swarm.swarm_costs is None else tuple(float(c) for c in swarm.swarm_costs),
     )
 
 
