@@ -16,8 +16,9 @@ baselines run in the same invocation:
 For each template: J per seed (median, worst, best) of each scheme and the steady-state
 wall time of one tune (the best of ``--repeats`` calls after a first, compiling one;
 the first call's excess over it is printed as the compile) with its ratio to one swarm.
-On a CPU the simulation is compute-bound at these lane counts, so ``k`` swarms cost
-about ``k`` times one; on a GPU the extra lanes are cheap.
+On a CPU the simulation is mostly compute-bound at these lane counts, so ``k`` swarms
+cost several times one (the ratio is printed); where lanes are cheap (a GPU, not
+measured by this repo yet) they would cost less.
 
 ``--design`` also runs the paper design (offline rule policy, no report) with one
 swarm and with ``k`` in this process, each twice (the first run fills the machine's

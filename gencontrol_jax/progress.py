@@ -26,7 +26,11 @@ def describe(e: dict) -> str | None:
         gains = ", ".join(
             f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in e["gains"].items()
         )
-        return f"  tuned: J = {e['cost']:.4f}  [{gains}]  ({e['tune_s']:.1f} s)"
+        line = f"  tuned: J = {e['cost']:.4f}  [{gains}]  ({e['tune_s']:.1f} s)"
+        swarms = e.get("swarm_costs") or []  # (logs from before restarts have none)
+        if swarms:
+            line += f"; best of {len(swarms)} swarms: " + " / ".join(f"{j:.4f}" for j in swarms)
+        return line
     if kind == "attempt":
         a = e["attempt"]
         if a["ok"]:

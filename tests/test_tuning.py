@@ -298,10 +298,11 @@ def test_a_longer_second_swarm_in_the_first_ones_chunks_compiles_nothing_new(
 
 def test_independent_swarms_are_the_one_swarm_runs_side_by_side(nominal):
     """``swarms=3`` runs three swarms in one program, every generation scoring their 24
-    particles in one call: swarm i is the one-swarm run with its key (key, then
-    fold_in(key, i)), here in padded chunks of 4 against single runs in one chunk;
-    the result is the best swarm's, its histories the best of any swarm so far; another
-    key traces nothing new."""
+    particles in one call: swarm 0 is the one-swarm run with the key itself, swarm i
+    the one with ``swarm_keys``' key i, here in padded chunks of 4 against single runs
+    in one chunk; the result is the best swarm's, its histories the best of any swarm
+    so far; another key traces nothing new. No restart's key is ``fold_in(key, 1)``,
+    the design loop's key for a near miss's second swarm."""
     case = gc.paper_case(t_end=0.03)
     problem = Problem.build(
         *gc.uncertainty_batch(case.plant, case.scenario, {"inductance": 0.3}), case.objective
@@ -314,7 +315,10 @@ def test_independent_swarms_are_the_one_swarm_runs_side_by_side(nominal):
         problem, ctrl, key=key, swarms=3, chunk=4, progress=lambda g, j: calls.append((g, j)), **kw
     )
     keys = pso_mod.swarm_keys(key, 3)
-    alone = [tune(problem, ctrl, key=keys[i], chunk=7, **kw) for i in range(3)]
+    alone = [tune(problem, ctrl, key=k, chunk=7, **kw) for k in (key, keys[1], keys[2])]
+    data = [tuple(np.asarray(jax.random.key_data(k)).ravel()) for k in keys]
+    assert len(set(data)) == 3 and data[0] == tuple(np.asarray(jax.random.key_data(key)))
+    assert tuple(np.asarray(jax.random.key_data(jax.random.fold_in(key, 1)))) not in data
     assert res.chunk == 4 and res.swarms == 3 and res.evaluations == 3 * 8 * 7
     np.testing.assert_allclose(res.swarm_costs, [r.cost for r in alone], rtol=1e-6)
     assert len(set(res.swarm_costs)) == 3  # (three different swarms)
@@ -340,6 +344,7 @@ def test_independent_swarms_are_the_one_swarm_runs_side_by_side(nominal):
 def test_an_attempt_tunes_with_the_runs_swarms(nominal):
     """A design's ``swarms`` reaches the candidate's tune: the attempt's evaluations
     count every swarm, its ``tuned`` event lists each one's J and keeps the best."""
+    from gencontrol_jax.progress import describe
     from gencontrol_jax.search import DesignSettings
     from gencontrol_jax.search.attempt import AttemptJob, run_attempt
 
@@ -354,8 +359,13 @@ def test_an_attempt_tunes_with_the_runs_swarms(nominal):
     tuned = next(e for kind, e in seen if kind == "tuned")
     assert len(tuned["swarm_costs"]) == 2 and tuned["cost"] == min(tuned["swarm_costs"])
     assert out["summary"]["evaluations"] == 2 * 4 * 3
+    line = describe({"type": "tuned", **tuned})  # what the command prints
+    assert f"best of 2 swarms: {tuned['swarm_costs'][0]:.4f} / " in line
     with pytest.raises(ValueError, match="swarms must be >= 1"):
         DesignSettings(swarms=0)
+    for bad in (True, 2.0):
+        with pytest.raises(ValueError, match="swarms must be an integer"):
+            DesignSettings(swarms=bad)
 
 
 def test_new_weights_and_limits_do_not_retrace(nominal_problem, nominal):

@@ -1,5 +1,6 @@
 """The settings of a design run: budgets, swarm size, checks, seed, start, workers."""
 
+import numbers
 from dataclasses import dataclass
 
 from ..controllers import TEMPLATES
@@ -43,8 +44,11 @@ class DesignSettings:
         if self.worker_retries < 0:
             raise ValueError("DesignSettings: worker_retries must be >= 0")
         for name in ("population", "generations", "swarms", "max_attempts"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"DesignSettings: {name} must be >= 1, got {getattr(self, name)}")
+            value = getattr(self, name)
+            if not isinstance(value, numbers.Integral) or isinstance(value, bool):
+                raise ValueError(f"DesignSettings: {name} must be an integer, got {value!r}")
+            if value < 1:
+                raise ValueError(f"DesignSettings: {name} must be >= 1, got {value}")
         if self.start is not None and "\n" not in self.start and self.start not in TEMPLATES:
             raise ValueError(
                 f"DesignSettings: start {self.start!r} is neither a template name "

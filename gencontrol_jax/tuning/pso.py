@@ -150,10 +150,17 @@ def _start(key, z_first, strategy, params, total: int, n_steps: int):
     return pop, k_init, state, keys
 
 
+#: the restarts' keys are folded from ``fold_in(key, SWARM_TAG)``, not from ``key``
+#: itself: a caller's own ``fold_in(key, 1)`` (the design loop's second swarm of a near
+#: miss) is then no restart's key
+SWARM_TAG = 0x5357524D
+
+
 def swarm_keys(key: jax.Array, swarms: int) -> jax.Array:
-    """The keys of ``swarms`` independent swarms: ``key`` itself, then
-    ``fold_in(key, i)`` for swarm ``i`` (so swarm 0 is the one-swarm run)."""
-    return jnp.stack([key] + [jax.random.fold_in(key, i) for i in range(1, swarms)])
+    """The keys of ``swarms`` independent swarms: ``key`` itself (swarm 0 is the
+    one-swarm run), then ``fold_in(fold_in(key, SWARM_TAG), i)`` for swarm ``i >= 1``."""
+    base = jax.random.fold_in(key, SWARM_TAG)
+    return jnp.stack([key] + [jax.random.fold_in(base, i) for i in range(1, swarms)])
 
 
 @program_cache.jit
@@ -264,8 +271,9 @@ class SwarmResult:
     population: int
     chunk: int = 0  # steps per lax.scan call
     swarms: int = 1
-    #: each swarm's all-time best J (``(swarms,)``) and its best J per generation
-    #: (``(generations, swarms)``); ``best``/``cost``/``best_history`` are the best swarm's
+    #: each swarm's all-time best J (``(swarms,)``) and its all-time best after each
+    #: generation (``(generations, swarms)``); ``best`` and ``cost`` are the best
+    #: swarm's, ``best_history`` the best of any swarm so far
     swarm_costs: np.ndarray | None = None
     swarm_histories: np.ndarray | None = None
 
@@ -414,7 +422,7 @@ def tune(
     - ``progress``: ``progress(generations_done, best_J)`` after each chunk.
     - ``swarms``: independent swarms of ``population`` particles each, run side by
       side in the same program (restarts: swarm 0 is the one-swarm run with ``key``,
-      swarm ``i`` the one-swarm run with ``fold_in(key, i)``); every generation scores
+      swarm ``i`` the one-swarm run with :func:`swarm_keys`'s key ``i``); every generation scores
       all their particles in one call, ``swarms x population x members`` lanes. The
       result is the best swarm's (``swarm_costs``: each one's J). A different PSO
       scheme from one swarm: the same key gives another result, and ``swarms`` times
