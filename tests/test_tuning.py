@@ -300,15 +300,18 @@ def test_independent_swarms_are_the_one_swarm_runs_side_by_side(nominal):
     """``swarms=3`` runs three swarms in one program, every generation scoring their 24
     particles in one call: swarm 0 is the one-swarm run with the key itself, swarm i
     the one with ``swarm_keys``' key i, here in padded chunks of 4 against single runs
-    in one chunk; the result is the best swarm's, its histories the best of any swarm
-    so far; another key traces nothing new. No restart's key is ``fold_in(key, 1)``,
-    the design loop's key for a near miss's second swarm."""
+    in one chunk, every swarm seeded with the template and one more controller; the
+    result is the best swarm's, its histories the best of any swarm so far; another key
+    traces nothing new. No restart's key is ``fold_in(key, 1)``, the design loop's key
+    for a near miss's second swarm."""
     case = gc.paper_case(t_end=0.03)
     problem = Problem.build(
         *gc.uncertainty_batch(case.plant, case.scenario, {"inductance": 0.3}), case.objective
     )
     ctrl = gc.get_template("smc_boundary_layer").default(nominal)
-    kw = dict(population=8, generations=6)
+    space = ParameterSpace.of(ctrl)
+    seeded = space.decode(jnp.full(space.dim, 0.3), ctrl)
+    kw = dict(population=8, generations=6, seeds=(seeded,))
     calls = []
     key = jax.random.key(3)
     res = tune(
