@@ -179,9 +179,9 @@ def _placeholder(key, z_first, strategy, params, shape: tuple[int, int], n_steps
     if swarms == 1:
         pop, k_init, state, keys = _start(key, z_first, strategy, params, total, n_steps)
     else:
-        pop, k_init, state, keys = jax.vmap(
-            lambda k: _start(k, z_first, strategy, params, total, n_steps)
-        )(swarm_keys(key, swarms))
+        pop, k_init, state, keys = jax.lax.map(  # (a loop: see _run_chunk)
+            lambda k: _start(k, z_first, strategy, params, total, n_steps), swarm_keys(key, swarms)
+        )
         keys = jnp.moveaxis(keys, 0, 1)  # (step, swarm)
     index = jnp.arange(total)
     keys = keys.reshape((n_chunks, length, *keys.shape[1:]))
@@ -200,16 +200,25 @@ def _run_chunk(
     generation (ask, clip, score, tell): one scoring call in the program, so the swarm
     cost compiles once for the whole run. A step that pads the last chunk (not
     ``active``) leaves the state as it was. With ``swarms > 1`` the optimiser's steps
-    are mapped over the swarm axis and every swarm's particles are scored in the one
-    call (a wider lane axis)."""
+    run for each swarm in turn (``lax.map``) and every swarm's particles are scored in
+    the one call (a wider lane axis)."""
     one = swarms == 1
 
-    def over_swarms(fn, *axes):
-        return fn if one else jax.vmap(fn, in_axes=axes)
+    def over_swarms(fn):
+        # (a loop over the swarms, not vmap: the optimiser's steps are small beside the
+        # simulation, and their batched form made the program compile markedly longer)
+        if one:
+            return fn
 
-    ask = over_swarms(strategy.ask, 0, 0, None)
-    init = over_swarms(strategy.init, 0, 0, 0, None)
-    tell = over_swarms(strategy.tell, 0, 0, 0, 0, None)
+        def mapped(*args):  # every argument mapped over but the last (the params)
+            *batched, p = args
+            return jax.lax.map(lambda a: fn(*a, p), tuple(batched))
+
+        return mapped
+
+    ask = over_swarms(strategy.ask)
+    init = over_swarms(strategy.init)
+    tell = over_swarms(strategy.tell)
 
     def score(pop):
         if one:
