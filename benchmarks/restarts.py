@@ -102,7 +102,10 @@ def tune_rows(templates, seeds: int, swarms: int, population: int, generations: 
             row["schemes"][scheme] = {
                 **_stats(costs),
                 **timing,
-                "simulations": kw["swarms"] * kw["population"] * (generations + 1) * 9,
+                "simulations": kw["swarms"]
+                * kw["population"]
+                * (generations + 1)
+                * problem.batch_size,
             }
         one = row["schemes"]["one swarm"]
         restarts = row["schemes"][f"{swarms} swarms"]

@@ -280,11 +280,9 @@ class SwarmResult:
     population: int
     chunk: int = 0  # steps per lax.scan call
     swarms: int = 1
-    #: each swarm's all-time best J (``(swarms,)``) and its all-time best after each
-    #: generation (``(generations, swarms)``); ``best`` and ``cost`` are the best
-    #: swarm's, ``best_history`` the best of any swarm so far
+    #: each swarm's all-time best J (``(swarms,)``; None for one swarm): ``best`` and
+    #: ``cost`` are the best swarm's, ``best_history`` the best of any swarm so far
     swarm_costs: np.ndarray | None = None
-    swarm_histories: np.ndarray | None = None
 
 
 def minimize(
@@ -360,28 +358,23 @@ def minimize(
             progress(done - 1, float(np.min(best_hist[-1][done - 1 - i * length])))
     best_hist = np.concatenate(best_hist)[1:n_steps]
     gen_hist = np.concatenate(gen_hist)[1:n_steps]
-    if swarms == 1:
-        return SwarmResult(
-            best=np.asarray(state.best_solution),
-            cost=float(state.best_fitness),
-            best_history=best_hist,
-            generation_history=gen_hist,
-            population=population,
-            chunk=length,
-        )
-    costs = np.asarray(state.best_fitness)
-    # (a swarm whose every particle failed keeps inf; the first of equal swarms wins)
-    winner = int(np.argmin(np.where(np.isnan(costs), np.inf, costs)))
+    best, cost, costs = np.asarray(state.best_solution), np.asarray(state.best_fitness), None
+    if swarms > 1:
+        # (evosax keeps failed evaluations out of the bests as inf, never NaN; the first
+        # of equal swarms wins)
+        costs = cost
+        winner = int(np.argmin(costs))
+        best, cost = best[winner], costs[winner]
+        best_hist, gen_hist = best_hist.min(axis=1), gen_hist.min(axis=1)
     return SwarmResult(
-        best=np.asarray(state.best_solution)[winner],
-        cost=float(costs[winner]),
-        best_history=np.min(best_hist, axis=1),
-        generation_history=np.min(gen_hist, axis=1),
+        best=best,
+        cost=float(cost),
+        best_history=best_hist,
+        generation_history=gen_hist,
         population=population,
         chunk=length,
         swarms=swarms,
         swarm_costs=costs,
-        swarm_histories=best_hist,
     )
 
 
