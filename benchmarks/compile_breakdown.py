@@ -5,39 +5,62 @@ population 32, 20 generations) twice in this process, with the persistent compil
 cache off, and prints both wall times (the first includes every compilation, the second
 is simulation and the optimiser only) beside JAX's own compile-duration events of the
 first, summed per kind (``/jax/core/compile/...``: jaxpr trace, MLIR lowering, backend
-compile), with the number of programs compiled.
+compile), with the number of programs compiled, and the programs whose backend compile
+took longest, by name.
+
+With ``--setup-baseline N`` it runs that measurement in 2N fresh child processes,
+alternating: the run's set-up programs (``pso._placeholder``, the folded key) compiled
+at XLA's default level, then as the library compiles them (``pso.SETUP_OPTIONS``: LLVM's
+optimisations off), and prints each child's backend compile of those programs and its
+first tune, with the medians' ratio.
 
     python benchmarks/compile_breakdown.py [--template smc_boundary_layer]
+        [--setup-baseline 3]
 """
 
 import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
 import time
 
 import gencontrol_jax as gc
 
 PAPER_BATCH = {"inductance": 0.3, "capacitance": 0.3, "input_voltage": 0.2}
+SETUP_PROGRAMS = ("_placeholder", "_fold")
 
 
-def main() -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--template", default="smc_boundary_layer")
-    args = ap.parse_args()
+def _setup_at_default_level() -> None:
+    """The set-up programs as they were before ``SETUP_OPTIONS``: XLA's default level."""
+    from gencontrol_jax import _program_cache as program_cache
+    from gencontrol_jax.tuning import pso
+
+    pso._placeholder = program_cache.jit(pso._placeholder.__wrapped__)
+    pso._folded_key = program_cache.jit(pso._fold)
+
+
+def measure(template: str) -> dict:
     import jax
     from jax import monitoring
 
     durations: dict[str, list[float]] = {}
+    backend: list[tuple[float, str]] = []
     recording = [True]
 
-    def listener(event, duration, **_):
+    def listener(event, duration, fun_name="?", **_):
         if recording[0] and event.startswith("/jax/core/compile/"):
             durations.setdefault(event, []).append(duration)
+            if event.endswith("backend_compile_duration"):
+                backend.append((duration, str(fun_name)))
 
     monitoring.register_event_duration_secs_listener(listener)
     case = gc.paper_case()
     problem = gc.Problem.build(
         *gc.uncertainty_batch(case.plant, case.scenario, PAPER_BATCH), case.objective
     )
-    ctrl = gc.get_template(args.template).default(case.nominal_values())
+    ctrl = gc.get_template(template).default(case.nominal_values())
     kw = dict(population=32, generations=20)
     t = time.perf_counter()
     gc.tune(problem, ctrl, key=jax.random.key(0), **kw)
@@ -46,11 +69,87 @@ def main() -> dict:
     t = time.perf_counter()
     res = gc.tune(problem, ctrl, key=jax.random.key(1), **kw)
     second = time.perf_counter() - t
-    print(f"{args.template}: first tune {first:.2f} s, second {second:.2f} s (J {res.cost:.4f})")
+    setup = sum(d for d, name in backend if any(f"({p})" in name for p in SETUP_PROGRAMS))
+    return {
+        "first_s": first,
+        "second_s": second,
+        "cost": float(res.cost),
+        "events": durations,
+        "backend_by_program": sorted(backend, reverse=True),
+        "setup_backend_s": setup,
+    }
+
+
+def show(template: str, r: dict) -> None:
+    print(
+        f"{template}: first tune {r['first_s']:.2f} s, second {r['second_s']:.2f} s "
+        f"(J {r['cost']:.4f})"
+    )
     print(f"{'event':48s} {'programs':>8s} {'total s':>8s} {'largest s':>9s}")
-    for event, ds in sorted(durations.items()):
+    for event, ds in sorted(r["events"].items()):
         print(f"{event:48s} {len(ds):8d} {sum(ds):8.2f} {max(ds):9.2f}")
-    return {"first_s": first, "second_s": second, "events": durations}
+    print("longest backend compiles:")
+    for d, name in r["backend_by_program"][:5]:
+        print(f"  {d:6.2f} s  {name}")
+
+
+def setup_baseline(template: str, n: int) -> dict:
+    rows = {"default level": [], "SETUP_OPTIONS": []}
+    for _ in range(n):
+        for variant, flag in (("default level", ["--default-setup"]), ("SETUP_OPTIONS", [])):
+            out = subprocess.run(
+                [sys.executable, __file__, "--template", template, "--json", *flag],
+                check=True,
+                capture_output=True,
+                text=True,
+                env=dict(os.environ),
+            ).stdout
+            r = json.loads(out.strip().splitlines()[-1])
+            rows[variant].append(r)
+            print(
+                f"{variant:14s} set-up programs' backend compile {r['setup_backend_s']:.3f} s,"
+                f" first tune {r['first_s']:.2f} s, J {r['cost']:.6f}",
+                flush=True,
+            )
+    med = {
+        v: {k: statistics.median(r[k] for r in rs) for k in ("setup_backend_s", "first_s")}
+        for v, rs in rows.items()
+    }
+    a, b = med["default level"], med["SETUP_OPTIONS"]
+    print(
+        f"medians: set-up compile {a['setup_backend_s']:.3f} -> {b['setup_backend_s']:.3f} s"
+        f" ({b['setup_backend_s'] / a['setup_backend_s']:.2f}), first tune "
+        f"{a['first_s']:.2f} -> {b['first_s']:.2f} s ({b['first_s'] / a['first_s']:.2f})"
+    )
+    costs = {r["cost"] for rs in rows.values() for r in rs}
+    print(f"J in every child: {sorted(costs)} ({'identical' if len(costs) == 1 else 'DIFFER'})")
+    return {"rows": rows, "medians": med}
+
+
+def main() -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--template", default="smc_boundary_layer")
+    ap.add_argument(
+        "--setup-baseline",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N alternations of child processes: set-up programs at XLA's "
+        "default level, then as the library compiles them",
+    )
+    ap.add_argument("--default-setup", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.setup_baseline:
+        return setup_baseline(args.template, args.setup_baseline)
+    if args.default_setup:
+        _setup_at_default_level()
+    r = measure(args.template)
+    if args.json:
+        print(json.dumps({k: v for k, v in r.items() if k != "events"}))
+    else:
+        show(args.template, r)
+    return r
 
 
 if __name__ == "__main__":

@@ -413,11 +413,13 @@ class _Fingerprint:
             self.put("repr", text)
 
 
-def _key(fn: Callable, static, dyn_leaves, dyn_tree) -> str:
+def _key(fn: Callable, static, dyn_leaves, dyn_tree, options: tuple = ()) -> str:
     fp = _Fingerprint()
     fp.put("gencontrol-program-v1", library_fingerprint())
     fp.h.update(_environment())
     fp.function(fn)
+    if options:  # (XLA's compile options, as the program was compiled with them)
+        fp.put("compiler-options", *(f"{k}={v!r}" for k, v in options))
     static_leaves, static_tree = jax.tree.flatten(static)
     fp.treedef(static_tree)
     for leaf in static_leaves:
@@ -522,10 +524,12 @@ def forget() -> None:
 
 
 class _CachedJit:
-    def __init__(self, fn: Callable):
+    def __init__(self, fn: Callable, compiler_options: dict | None = None):
         functools.update_wrapper(self, fn)
         self._fn = fn
-        self._jit = eqx.filter_jit(fn)
+        self._options = dict(compiler_options or {})
+        jit_options = {"compiler_options": self._options} if self._options else {}
+        self._jit = eqx.filter_jit(fn, **jit_options)
         self._loaded: dict[str, _Entry] = {}
         self._keys: dict[tuple, str] = {}  # _memo_key -> _key
         _INSTANCES.add(self)
@@ -578,13 +582,16 @@ class _CachedJit:
             memo = _memo_key(static, leaves, dyn_tree)
             key = self._keys.get(memo)
         except Exception:  # an unhashable static part, a comparison that fails: no memo
-            return _key(self._fn, static, leaves, dyn_tree)
+            return _key(self._fn, static, leaves, dyn_tree, self._option_items())
         if key is None or key not in self._loaded:
-            key = _key(self._fn, static, leaves, dyn_tree)
+            key = _key(self._fn, static, leaves, dyn_tree, self._option_items())
             if len(self._keys) >= _MEMO_SIZE:
                 self._keys.clear()
             self._keys[memo] = key
         return key
+
+    def _option_items(self) -> tuple:
+        return tuple(sorted(self._options.items()))
 
     @staticmethod
     def _unflatten(entry: "_Entry", leaves):
@@ -626,7 +633,7 @@ class _CachedJit:
             return out_leaves
 
         flat.__name__ = flat.__qualname__ = self._fn.__name__  # the program's name, as before
-        lowered = jax.jit(flat).lower(*leaves)
+        lowered = jax.jit(flat, compiler_options=self._options or None).lower(*leaves)
         with _persistent_cache_off():
             compiled = lowered.compile()
         out_tree, out_static = box["out"]
@@ -685,11 +692,14 @@ _IMPORTED_SOURCES = _stat(_sources())
 _IMPORTED_SOURCE_DIGEST = _digest_sources()
 
 
-def jit(fn: Callable) -> Callable:
+def jit(fn: Callable | None = None, *, compiler_options: dict | None = None) -> Callable:
     """``eqx.filter_jit(fn)``, with its compiled programs kept in the folder
     :func:`enable` names (arguments as ``filter_jit``'s: arrays traced, the rest static;
-    positional only)."""
-    return _CachedJit(fn)
+    positional only). ``compiler_options``: XLA's options for this function's programs
+    (``jax.jit``'s), part of their key; ``jit(compiler_options=...)`` is a decorator."""
+    if fn is None:
+        return functools.partial(jit, compiler_options=compiler_options)
+    return _CachedJit(fn, compiler_options)
 
 
 __all__ = [

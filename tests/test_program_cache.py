@@ -416,3 +416,57 @@ def test_the_reports_linear_analysis_is_loaded_not_traced(paper, nominal, cache)
     assert seen == [] and pc.counts_since(before)["loaded"] == 2
     np.testing.assert_array_equal(loaded.poles_z, plain.poles_z)
     assert loaded.phase_margin == plain.phase_margin
+
+
+def _setup_outputs(placeholder):
+    """Every array a run's set-up program gives for a few shapes, seeds and swarm
+    counts (keys as their data)."""
+    from gencontrol_jax.tuning import pso
+
+    out = []
+    for pop, dim, swarms, seed in [(32, 5, 1, 0), (32, 5, 4, 3), (17, 3, 2, 7)]:
+        strategy = pso._strategy(pop, dim)
+        params = pso._params(strategy, pso.PSOSettings())
+        z = np.random.default_rng(seed).random((2, dim)).astype(np.float32)
+        res = placeholder(jax.random.key(seed), z, strategy, params, (3, 7), 21, swarms)
+        for x in jax.tree.leaves(res):
+            key = jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+            out.append(np.asarray(jax.random.key_data(x) if key else x))
+    return out
+
+
+def test_the_set_up_programs_at_llvm_level_0_give_the_default_levels_bits(cache):
+    """_placeholder and the folded key compile with LLVM's optimisations off (their
+    compile, not their work, was the cost): the same bits as at XLA's default level,
+    whether compiled here or loaded from the folder."""
+    from gencontrol_jax.tuning import pso
+
+    assert pso.SETUP_OPTIONS == {"xla_backend_optimization_level": 0}
+    default = _setup_outputs(eqx.filter_jit(pso._placeholder.__wrapped__))
+    built = _setup_outputs(pso._placeholder)
+    pc.forget()
+    loaded = _setup_outputs(pso._placeholder)
+    for a, b, c in zip(default, built, loaded, strict=True):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
+    key = jax.random.key_data(pso._folded_key(123, (4, 5)))
+    plain = jax.random.key_data(eqx.filter_jit(pso._fold)(123, (4, 5)))
+    np.testing.assert_array_equal(key, plain)
+
+
+def test_compiler_options_are_part_of_a_programs_key(cache):
+    """One function under two sets of XLA options: two programs, each loaded back as
+    stored (a key without the options would give the second the first's program)."""
+    from gencontrol_jax.tuning.pso import _fold
+
+    plain = pc.jit(_fold)
+    level0 = pc.jit(compiler_options={"xla_backend_optimization_level": 0})(_fold)
+    before = dict(pc.stats)
+    a, b = plain(7, (1, 2)), level0(7, (1, 2))
+    assert pc.counts_since(before)["compiled"] == 2
+    assert len(list(cache.glob("*.program"))) == 2
+    pc.forget()
+    c, d = level0(7, (1, 2)), plain(7, (1, 2))
+    assert pc.counts_since(before) == {"loaded": 2, "compiled": 2, "uncached": 0}
+    for k in (b, c, d):
+        np.testing.assert_array_equal(jax.random.key_data(k), jax.random.key_data(a))

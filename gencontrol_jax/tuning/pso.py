@@ -163,7 +163,16 @@ def swarm_keys(key: jax.Array, swarms: int) -> jax.Array:
     return jnp.stack([key] + [jax.random.fold_in(base, i) for i in range(1, swarms)])
 
 
-@program_cache.jit
+#: XLA's options for the programs that only set a run up (keys, the initial population,
+#: the optimiser's first state): LLVM's optimisations off. Their work is integer
+#: arithmetic (threefry) and exact float steps, so the bits are those of the default
+#: level (tests/test_tuning.py), and at the default level their random numbers took
+#: most of a first tune's set-up compile (a (32, 5) uniform ~0.4 s) for microseconds
+#: of work.
+SETUP_OPTIONS = {"xla_backend_optimization_level": 0}
+
+
+@program_cache.jit(compiler_options=SETUP_OPTIONS)
 def _placeholder(key, z_first, strategy, params, shape: tuple[int, int], n_steps: int, swarms: int):
     """The initial population, a state of the right structure (no fitness yet) and each
     chunk's scanned inputs (step keys, first-step flags, and whether the step is one of
@@ -501,7 +510,7 @@ def _fold(seed, data):
     return key
 
 
-_folded_key = program_cache.jit(_fold)
+_folded_key = program_cache.jit(_fold, compiler_options=SETUP_OPTIONS)
 
 
 def folded_key(seed: int, *data: int) -> jax.Array:
