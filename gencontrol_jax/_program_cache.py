@@ -38,6 +38,7 @@ import pickle
 import platform
 import struct
 import sys
+import threading
 import types
 import weakref
 from collections.abc import Callable
@@ -497,22 +498,36 @@ class _Entry:
 _INSTANCES: "weakref.WeakSet[_CachedJit]" = weakref.WeakSet()
 
 
+_CACHE_OFF_LOCK = threading.Lock()
+_cache_off_depth = 0
+_cache_off_was = False
+
+
 @contextlib.contextmanager
 def _persistent_cache_off():
     """Compile, not load from JAX's persistent cache: an XLA:CPU executable loaded from
     there serialises without some of its kernels ("Function ... not found" when the
     stored copy runs). JAX decides once per process whether it uses that cache, so the
-    decision is reset on the way in and out."""
+    decision is reset on the way in and out. Threads that compile at once share one
+    switch: the first in turns the cache off, the last out restores it (a thread that
+    restored it while another compiled would let that one load from it)."""
     from jax._src import compilation_cache
 
-    was = jax.config.jax_enable_compilation_cache
-    jax.config.update("jax_enable_compilation_cache", False)
-    compilation_cache.reset_cache()
+    global _cache_off_depth, _cache_off_was
+    with _CACHE_OFF_LOCK:
+        if _cache_off_depth == 0:
+            _cache_off_was = jax.config.jax_enable_compilation_cache
+            jax.config.update("jax_enable_compilation_cache", False)
+            compilation_cache.reset_cache()
+        _cache_off_depth += 1
     try:
         yield
     finally:
-        jax.config.update("jax_enable_compilation_cache", was)
-        compilation_cache.reset_cache()
+        with _CACHE_OFF_LOCK:
+            _cache_off_depth -= 1
+            if _cache_off_depth == 0:
+                jax.config.update("jax_enable_compilation_cache", _cache_off_was)
+                compilation_cache.reset_cache()
 
 
 def forget() -> None:

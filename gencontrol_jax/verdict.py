@@ -18,6 +18,7 @@ names the check that failed and by how much::
 :func:`verify` runs the finalist checks on a controller.
 """
 
+import concurrent.futures
 import enum
 from dataclasses import asdict, dataclass, field
 
@@ -304,14 +305,22 @@ def verify(
     checks = []
     target = batch_problem or nominal_problem
     twin = _switched_twin(target.plants)
-    if twin is not None:
-        ev = evaluate(
-            target.replace(plants=twin, integrator=RK4(substeps=switched_substeps)), controller
-        )
-        checks.append(check_of(CheckKind.SWITCHED, ev))
-    fast = fast_nominal or evaluate(nominal_problem, controller)
     ref_int = reference or Diffrax(rtol=1e-6, atol=1e-6)
-    ev_ref = evaluate(nominal_problem.replace(integrator=ref_int), controller)
+    # The switched model and the reference solve are independent programs: traced,
+    # compiled and run in two threads (on a first run their compile is most of the
+    # check; XLA compiles and runs outside the interpreter's lock).
+    with concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="verify") as pool:
+        switched = None
+        if twin is not None:
+            switched_problem = target.replace(
+                plants=twin, integrator=RK4(substeps=switched_substeps)
+            )
+            switched = pool.submit(evaluate, switched_problem, controller)
+        ref = pool.submit(evaluate, nominal_problem.replace(integrator=ref_int), controller)
+        fast = fast_nominal or evaluate(nominal_problem, controller)
+        if switched is not None:
+            checks.append(check_of(CheckKind.SWITCHED, switched.result()))
+        ev_ref = ref.result()
     checks.append(check_of(CheckKind.REFERENCE_SOLVER, ev_ref))
     rel = abs(ev_ref.cost - fast.cost) / max(abs(fast.cost), 1e-9)
     same = ev_ref.passed == fast.passed

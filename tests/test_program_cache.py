@@ -470,3 +470,33 @@ def test_compiler_options_are_part_of_a_programs_key(cache):
     assert pc.counts_since(before) == {"loaded": 2, "compiled": 2, "uncached": 0}
     for k in (b, c, d):
         np.testing.assert_array_equal(jax.random.key_data(k), jax.random.key_data(a))
+
+
+def test_threads_that_compile_at_once_share_the_persistent_cache_switch():
+    """The first thread in turns JAX's persistent cache off, the last out turns it back
+    on: the first to finish does not turn it on under one still compiling, and the last
+    does not leave it off."""
+    import threading
+
+    was = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", True)
+    try:
+        first_in, second_in, first_out = threading.Event(), threading.Event(), threading.Event()
+
+        def first():
+            with pc._persistent_cache_off():
+                first_in.set()
+                second_in.wait(10)
+            first_out.set()
+
+        t = threading.Thread(target=first)
+        t.start()
+        assert first_in.wait(10)
+        with pc._persistent_cache_off():
+            second_in.set()
+            assert first_out.wait(10)
+            assert jax.config.jax_enable_compilation_cache is False  # still compiling here
+        t.join(10)
+        assert jax.config.jax_enable_compilation_cache is True
+    finally:
+        jax.config.update("jax_enable_compilation_cache", was)

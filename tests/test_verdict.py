@@ -108,6 +108,21 @@ def test_a_good_design_passes_every_check(constant_load_case, nominal):
     assert verdict.passed and verdict.text().startswith("spec met (checked on nominal case")
 
 
+def test_the_checks_run_in_threads_give_the_serial_evaluations(constant_load_case, nominal):
+    """verify() runs the switched model and the reference solve in two threads: each
+    check's J is the bits of the same evaluation run alone, in this thread."""
+    from gencontrol_jax.integrators import RK4
+
+    plant, scenario = constant_load_case
+    problem = gc.Problem.build(plant, scenario)
+    ctrl = gc.get_template("cascaded_pi").default(gc.nominal_values(plant, scenario))
+    by_kind = {c.kind: c for c in verify(problem, ctrl)}
+    switched = problem.replace(plants=problem.plants.switched(), integrator=RK4(substeps=2))
+    reference = problem.replace(integrator=Diffrax(rtol=1e-6, atol=1e-6))
+    assert by_kind[CheckKind.SWITCHED].cost == gc.evaluate(switched, ctrl).cost
+    assert by_kind[CheckKind.REFERENCE_SOLVER].cost == gc.evaluate(reference, ctrl).cost
+
+
 def test_a_failed_reference_solve_fails_the_check():
     plant = SecondOrder(omega=10.0, zeta=0.5)
     sc = gc.Scenario.build(t_end=1.0, control_period=1e-2, reference=1.0, exogenous={})
