@@ -684,7 +684,8 @@ class _CachedJit:
             stats["unstored"] += 1
             return
         path = _DIR / f"{key}.program"
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        # one temporary name per process and thread: threads may store the same program
+        tmp = path.with_suffix(f".{os.getpid()}.{threading.get_ident()}.tmp")
         try:
             tmp.write_bytes(blob)
             os.replace(tmp, path)
