@@ -81,6 +81,17 @@ compiled_log: list[str] = []
 loaded_log: list[str] = []
 
 
+_COUNT_LOCK = threading.Lock()
+
+
+def _count(kind: str, log: list[str], name: str) -> None:
+    """One more program of ``kind``, with its name in ``log`` (together: threads compile
+    at once, and :func:`compiled_since` slices the log by the count)."""
+    with _COUNT_LOCK:
+        stats[kind] += 1
+        log.append(name)
+
+
 def counts_since(before: dict) -> dict:
     """How many programs were loaded, compiled or left uncached since ``before`` (a copy
     of :data:`stats`)."""
@@ -575,12 +586,10 @@ class _CachedJit:
                     (_DIR / f"{key}.program").unlink(missing_ok=True)
                     entry = None
                 else:
-                    stats["loaded"] += 1
-                    loaded_log.append(self._fn.__name__)
+                    _count("loaded", loaded_log, self._fn.__name__)
                     self._loaded[key] = entry
                     return self._unflatten(entry, out)
-            stats["compiled"] += 1
-            compiled_log.append(self._fn.__name__)
+            _count("compiled", compiled_log, self._fn.__name__)
             entry = self._loaded[key] = self._build(key, static, leaves, dyn_tree)
         return self._unflatten(entry, entry.call(*leaves))
 

@@ -442,16 +442,41 @@ def test_the_set_up_programs_at_llvm_level_0_give_the_default_levels_bits(cache)
     from gencontrol_jax.tuning import pso
 
     assert pso.SETUP_OPTIONS == {"xla_backend_optimization_level": 0}
+    assert pso._placeholder._options == pso._folded_key._options == pso.SETUP_OPTIONS
     default = _setup_outputs(eqx.filter_jit(pso._placeholder.__wrapped__))
+    plain_key = jax.random.key_data(eqx.filter_jit(pso._fold)(123, (4, 5)))
+    before = dict(pc.stats)
     built = _setup_outputs(pso._placeholder)
+    built_key = jax.random.key_data(pso._folded_key(123, (4, 5)))
+    assert pc.counts_since(before) == {"loaded": 0, "compiled": 4, "uncached": 0}
     pc.forget()
+    before = dict(pc.stats)
     loaded = _setup_outputs(pso._placeholder)
+    loaded_key = jax.random.key_data(pso._folded_key(123, (4, 5)))
+    assert pc.counts_since(before) == {"loaded": 4, "compiled": 0, "uncached": 0}
     for a, b, c in zip(default, built, loaded, strict=True):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
-    key = jax.random.key_data(pso._folded_key(123, (4, 5)))
-    plain = jax.random.key_data(eqx.filter_jit(pso._fold)(123, (4, 5)))
-    np.testing.assert_array_equal(key, plain)
+    np.testing.assert_array_equal(built_key, plain_key)
+    np.testing.assert_array_equal(loaded_key, plain_key)
+
+
+@pytest.mark.parametrize("stored", [True, False], ids=["program-cache", "filter-jit"])
+def test_compiler_options_reach_xla(tmp_path, stored):
+    """The options are XLA's, compiled with, in the stored path and in the plain one: a
+    value XLA cannot read is its error (a program compiled at the default level under a
+    key that says otherwise would not raise)."""
+    from gencontrol_jax.tuning.pso import _fold
+
+    pc.enable(tmp_path / "programs" if stored else None)
+    pc.forget()
+    try:
+        bogus = pc.jit(compiler_options={"xla_backend_optimization_level": "bogus"})(_fold)
+        with pytest.raises(jax.errors.JaxRuntimeError, match="xla_backend_optimization_level"):
+            bogus(7, (1, 2))
+    finally:
+        pc.enable(None)
+        pc.forget()
 
 
 def test_compiler_options_are_part_of_a_programs_key(cache):

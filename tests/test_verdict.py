@@ -123,6 +123,30 @@ def test_the_checks_run_in_threads_give_the_serial_evaluations(constant_load_cas
     assert by_kind[CheckKind.REFERENCE_SOLVER].cost == gc.evaluate(reference, ctrl).cost
 
 
+def test_verify_in_threads_keeps_the_callers_float64(constant_load_case):
+    """Inside ``jax.enable_x64`` (a setting of the calling thread only) the threaded
+    checks run in float64 too: each J is the serial float64 evaluation's."""
+    import jax
+
+    from gencontrol_jax.integrators import RK4
+    from gencontrol_jax.verdict import to_float64
+
+    plant, scenario = constant_load_case
+    problem = gc.Problem.build(plant, scenario)
+    ctrl = gc.get_template("cascaded_pi").default(gc.nominal_values(plant, scenario))
+    with jax.enable_x64(True):
+        p64, c64 = to_float64((problem, ctrl))
+        by_kind = {c.kind: c for c in verify(p64, c64)}
+        switched = p64.replace(plants=p64.plants.switched(), integrator=RK4(substeps=2))
+        reference = p64.replace(integrator=Diffrax(rtol=1e-6, atol=1e-6))
+        assert by_kind[CheckKind.SWITCHED].cost == gc.evaluate(switched, c64).cost
+        assert by_kind[CheckKind.REFERENCE_SOLVER].cost == gc.evaluate(reference, c64).cost
+    assert (
+        by_kind[CheckKind.REFERENCE_SOLVER].cost
+        != gc.evaluate(problem.replace(integrator=Diffrax(rtol=1e-6, atol=1e-6)), ctrl).cost
+    )  # float64 is not float32 here: the comparison above can tell them apart
+
+
 def test_a_failed_reference_solve_fails_the_check():
     plant = SecondOrder(omega=10.0, zeta=0.5)
     sc = gc.Scenario.build(t_end=1.0, control_period=1e-2, reference=1.0, exogenous={})
