@@ -20,7 +20,6 @@ first tune, with the medians' ratio.
 
 import argparse
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -99,12 +98,12 @@ def setup_baseline(template: str, n: int) -> dict:
         for variant, flag in (("default level", ["--default-setup"]), ("SETUP_OPTIONS", [])):
             out = subprocess.run(
                 [sys.executable, __file__, "--template", template, "--json", *flag],
-                check=True,
                 capture_output=True,
                 text=True,
-                env=dict(os.environ),
-            ).stdout
-            r = json.loads(out.strip().splitlines()[-1])
+            )
+            if out.returncode != 0:
+                raise SystemExit(f"the {variant} child failed:\n{out.stderr[-3000:]}")
+            r = json.loads(out.stdout.strip().splitlines()[-1])
             rows[variant].append(r)
             print(
                 f"{variant:14s} set-up programs' backend compile {r['setup_backend_s']:.3f} s,"

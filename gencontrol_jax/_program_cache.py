@@ -554,6 +554,7 @@ class _CachedJit:
         functools.update_wrapper(self, fn)
         self._fn = fn
         self._options = dict(compiler_options or {})
+        self._option_items = tuple(sorted(self._options.items()))  # (part of the key)
         jit_options = {"compiler_options": self._options} if self._options else {}
         self._jit = eqx.filter_jit(fn, **jit_options)
         self._loaded: dict[str, _Entry] = {}
@@ -606,16 +607,13 @@ class _CachedJit:
             memo = _memo_key(static, leaves, dyn_tree)
             key = self._keys.get(memo)
         except Exception:  # an unhashable static part, a comparison that fails: no memo
-            return _key(self._fn, static, leaves, dyn_tree, self._option_items())
+            return _key(self._fn, static, leaves, dyn_tree, self._option_items)
         if key is None or key not in self._loaded:
-            key = _key(self._fn, static, leaves, dyn_tree, self._option_items())
+            key = _key(self._fn, static, leaves, dyn_tree, self._option_items)
             if len(self._keys) >= _MEMO_SIZE:
                 self._keys.clear()
             self._keys[memo] = key
         return key
-
-    def _option_items(self) -> tuple:
-        return tuple(sorted(self._options.items()))
 
     @staticmethod
     def _unflatten(entry: "_Entry", leaves):

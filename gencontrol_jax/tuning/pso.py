@@ -166,9 +166,9 @@ def swarm_keys(key: jax.Array, swarms: int) -> jax.Array:
 #: XLA's options for the programs that only set a run up (keys, the initial population,
 #: the optimiser's first state): LLVM's optimisations off. Their work is integer
 #: arithmetic (threefry) and exact float steps, so the bits are those of the default
-#: level (tests/test_program_cache.py), and at the default level their random numbers took
-#: most of a first tune's set-up compile (a (32, 5) uniform ~0.4 s) for microseconds
-#: of work.
+#: level (tests/test_program_cache.py), and at the default level their compile cost far
+#: more than their microseconds of work (benchmarks/compile_breakdown.py
+#: --setup-baseline measures both levels).
 SETUP_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
