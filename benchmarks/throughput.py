@@ -3,7 +3,8 @@
 Measures, in one run on this machine:
 
 - the JAX swarm cost (the tuner's hot path: one jitted ``vmap`` over the swarm,
-  sharded over all local devices) for swarms of 16 ... 4096 particles, with the
+  sharded over all local devices, each particle's J with its metrics and terms, as
+  the tuner scores a generation) for swarms of 16 ... 4096 particles, with the
   compile time reported separately from the steady-state run time;
 - the same for the switched (PWM) model;
 - a per-particle numpy RK4 loop and a per-particle ``scipy.integrate.solve_ivp``
@@ -15,7 +16,8 @@ Measures, in one run on this machine:
   L and C +-30 %, V_in 40-60 V corners and the nominal case), each beside a numba
   ``prange`` loop of the same closed loop over the same lanes and gains
   (``benchmarks/numba_baseline.py``, float32 and float64; skipped without numba, the
-  optional ``bench`` extra) with the ratio JAX / numba;
+  optional ``bench`` extra) with the ratio JAX / numba, and the same swarm scored for
+  J alone (``J alone/s``: the price of the metrics the tuner keeps, beside);
 - compile time per structure at the design shape for a few templates
   (``--compile-templates``: the first call minus the steady-state call);
 - with ``--loop-overhead``: the time of one control period on one device for a scan
@@ -86,9 +88,11 @@ def swarm(template, n, mesh):
     return space, jax.random.uniform(jax.random.key(n), (n_pad, space.dim))
 
 
-def jax_throughput(problem, template, sizes, repeats, mesh):
-    """The swarm cost of ``n`` particles x every member of ``problem``, per size."""
-    f = eqx.filter_jit(lambda z, sp, c, pr: swarm_cost(z, sp, c, pr, mesh))
+def jax_throughput(problem, template, sizes, repeats, mesh, details=True):
+    """The swarm cost of ``n`` particles x every member of ``problem``, per size, as the
+    tuner scores a generation (``details``: every particle's metrics and terms with its
+    J, from which the tuned controller's evaluation comes; ``False``: J alone)."""
+    f = eqx.filter_jit(lambda z, sp, c, pr: swarm_cost(z, sp, c, pr, mesh, details=details))
     rows = []
     for n in sizes:
         space, z = swarm(template, n, mesh)
@@ -148,6 +152,13 @@ def design_shapes(plant, scenario, template, shapes, repeats, mesh, numba):
     rows = []
     for particles, members in shapes:
         (row,) = jax_throughput(problems[members], template, [particles], repeats, mesh)
+        # the same swarm scored for J alone (what the tuner computed before it kept
+        # every particle's evaluation): the cost of the details, beside
+        (alone,) = jax_throughput(
+            problems[members], template, [particles], repeats, mesh, details=False
+        )
+        row["cost_only_sims_per_s"] = alone["sims_per_s"]
+        row["over_cost_only"] = row["sims_per_s"] / alone["sims_per_s"]
         if numba:
             rates = numba_throughput(problems[members], template, particles, mesh, repeats)
             row["numba_float32_sims_per_s"] = rates["float32"]
@@ -484,12 +495,14 @@ def main(argv=None):
     if design:
         dtype = np.dtype(jnp.result_type(float)).name
         print(
-            f"\ndesign shape (particles x batch members), JAX {dtype} swarm cost beside "
-            "numba prange over the same lanes and gains"
+            f"\ndesign shape (particles x batch members), JAX {dtype} swarm cost as the "
+            "tuner scores a generation (J with every particle's metrics) beside numba "
+            "prange over the same lanes and gains, and the swarm scored for J alone"
         )
         print(
             f"{'shape':>8s} {'lanes':>6s} {'JAX sims/s':>11s} {'numba f32':>10s} "
-            f"{'JAX/numba':>10s} {'numba f64':>10s} {'JAX/numba':>10s} {'compile s':>10s}"
+            f"{'JAX/numba':>10s} {'numba f64':>10s} {'JAX/numba':>10s} {'compile s':>10s} "
+            f"{'J alone/s':>10s} {'ratio':>6s}"
         )
         for r in design:
             shape = f"{r['particles']}x{r['members']}"
@@ -501,7 +514,8 @@ def main(argv=None):
             )
             print(
                 f"{shape:>8s} {r['lanes']:6d} {r['sims_per_s']:11.0f} {numba_cols} "
-                f"{r['compile_s']:10.2f}"
+                f"{r['compile_s']:10.2f} {r['cost_only_sims_per_s']:10.0f} "
+                f"{r['over_cost_only']:5.2f}x"
             )
         if baseline:
             print("\nthe same shapes with XLA's defaults (loop kernels one by one, -O3)")

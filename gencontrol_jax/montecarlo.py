@@ -332,7 +332,7 @@ def verify_run(
     if not tuned:
         raise ValueError(f"{run_dir}: no tuned design to verify yet")
     best = min(tuned, key=rank)
-    spec = {"source": best.candidate.source, "unit_point": list(best.unit_point)}
+    spec = best.controller_spec()
     pool = WorkerPool(
         {"problems": store.problem(), "nominal": store.config["nominal"]},
         limits=Limits(wall_time=3600.0),

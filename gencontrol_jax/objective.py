@@ -678,8 +678,13 @@ class Objective(eqx.Module):
 
     def cost(self, m: Metrics, figures=None):
         """J for one run, always finite (non-finite -> ``2 * weights.divergence + 1``)."""
-        j = sum(self.terms(m, figures).values())
-        return jnp.where(jnp.isfinite(j), j, 2.0 * self.weights.divergence + 1.0)
+        return self.cost_and_terms(m, figures)[0]
+
+    def cost_and_terms(self, m: Metrics, figures=None) -> tuple:
+        """``(J, terms)``: :meth:`cost` and the :meth:`terms` it sums, from one trace."""
+        terms = self.terms(m, figures)
+        j = sum(terms.values())
+        return jnp.where(jnp.isfinite(j), j, 2.0 * self.weights.divergence + 1.0), terms
 
     def combine(self, costs):
         """Aggregate per-scenario J over the batch axis (last axis)."""

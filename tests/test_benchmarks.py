@@ -45,6 +45,9 @@ def test_throughput_script(tmp_path):
     assert report["averaged"][1]["speedup_vs_numpy"] > 1
     design = data["design_shapes"]
     assert [(r["particles"], r["members"], r["lanes"]) for r in design] == [(4, 1, 4), (2, 9, 18)]
+    for r in design:  # the tuner's scoring beside J alone
+        assert r["cost_only_sims_per_s"] > 0
+        assert r["over_cost_only"] == pytest.approx(r["sims_per_s"] / r["cost_only_sims_per_s"])
     if throughput.numba_baseline is not None:  # the optional 'bench' extra
         assert all(r["numba_float32_sims_per_s"] > 0 for r in design)
         assert design[1]["jax_over_numba_float32"] == pytest.approx(

@@ -170,6 +170,8 @@ def test_run_folder_records_everything_and_reloads(paper_run):
     # kept only if better: its curve is then 40 generations long
     retuned = {e["id"]: e for e in evs if e["type"] == "retuned"}
     assert retuned  # the paper run's SuperTwisting is a near miss
+    verified = {e["id"] for e in evs if e["type"] == "verification"}
+    assert verified and len(verified) < len(tuned)
     for e in tuned:
         r = retuned.get(e["id"])
         kept_second = r is not None and r["second"] < r["first"]
@@ -183,6 +185,10 @@ def test_run_folder_records_everything_and_reloads(paper_run):
         programs = e["programs"]
         ran = programs["compiled_functions"] + programs["loaded_functions"]
         assert ran.count("_run_chunk") == (1 if worker.compilation_cache_dir() else 0), programs
+        # scored by the swarm's own simulations: no evaluation program (the finalists'
+        # checks run theirs: the switched model, the reference solver)
+        if e["id"] not in verified:
+            assert "_evaluate" not in ran, programs
     loaded = load_best(res.run_dir)
     assert type(loaded).__name__ == res.best.class_name
     for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(res.controller)):

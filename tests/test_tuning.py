@@ -1,6 +1,7 @@
 """PSO engine, parameter space, reproducibility, sharding, compile-once, polish."""
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -393,6 +394,69 @@ def test_new_weights_and_limits_do_not_retrace(nominal_problem, nominal):
     assert pso_mod.TRACE_COUNTS["swarm_cost"] > traces
 
 
+def test_the_tuned_controller_is_the_one_scored_and_the_swarm_evaluates_it(nominal):
+    """``tune``'s controller has the gains the swarm simulated its best particle with
+    (as its program decoded them), and ``res.evaluation`` comes from those simulations:
+    its J is exactly the optimiser's best, and :func:`evaluate` of the controller (a
+    program of its own, one lane per member) reports the same per-member J to the bit,
+    and the same metrics, terms and verdict. (An eager decode of the unit point rounds
+    some gains differently in their last bit: with three swarms here, J of those gains
+    differs from the optimiser's in its last bits.) One swarm and three, in padded
+    chunks, on a batch."""
+    case = gc.paper_case(t_end=0.03)
+    problem = Problem.build(
+        *gc.uncertainty_batch(case.plant, case.scenario, {"inductance": 0.3}), case.objective
+    )
+    ctrl = gc.get_template("adaptive_smc").default(nominal)
+    space = ParameterSpace.of(ctrl)
+    for swarms in (1, 3):
+        res = tune(
+            problem,
+            ctrl,
+            key=jax.random.key(5),
+            population=8,
+            generations=5,
+            chunk=4,
+            swarms=swarms,
+        )
+        ev = res.evaluation
+        assert ev is not None and ev.cost == res.cost
+        assert ev.member_costs.shape == (problem.batch_size,)
+        assert float(problem.objective.combine(jnp.asarray(ev.member_costs))) == res.cost
+        fresh = evaluate(problem, res.controller)
+        assert fresh.cost == res.cost
+        np.testing.assert_array_equal(fresh.member_costs, ev.member_costs)
+        for a, b in zip(jax.tree.leaves(fresh.metrics), jax.tree.leaves(ev.metrics)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-12)
+        assert fresh.terms.keys() == ev.terms.keys()
+        np.testing.assert_allclose(list(fresh.terms.values()), list(ev.terms.values()), rtol=1e-5)
+        assert fresh.passed == ev.passed and fresh.nominal_passed == ev.nominal_passed
+        assert [c["passed"] for c in fresh.spec.values()] == [c["passed"] for c in ev.spec.values()]
+        # the gains: the unit point's, up to the decode's last bit; the described gains
+        # are the controller's
+        decoded = space.decode(jnp.asarray(res.unit_point), ctrl)
+        for n in space.names:
+            np.testing.assert_allclose(getattr(res.controller, n), getattr(decoded, n), rtol=1e-6)
+            assert res.gains[n] == np.asarray(getattr(res.controller, n)).tolist()
+        # rebuilt from its described gains, the controller is the same to the bit
+        rebuilt = space.assign(ctrl, json.loads(json.dumps(res.gains)))
+        for a, b in zip(jax.tree.leaves(rebuilt), jax.tree.leaves(res.controller)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+            assert np.asarray(a).dtype == np.asarray(b).dtype
+
+
+def test_a_plain_fitness_has_no_details():
+    res = pso_mod.minimize(
+        shifted_rastrigin,
+        None,
+        jnp.full(3, 0.5),
+        key=jax.random.key(0),
+        population=8,
+        generations=2,
+    )
+    assert res.details is None
+
+
 def test_polish_only_kept_when_it_helps(nominal_problem, nominal):
     ctrl = gc.get_template("cascaded_pi").default(nominal)
     res = tune(
@@ -409,3 +473,5 @@ def test_polish_only_kept_when_it_helps(nominal_problem, nominal):
     assert p.cost_after <= p.cost_before
     assert res.cost == pytest.approx(p.cost_after)
     assert (p.gain > 0) == p.accepted
+    # the swarm's evaluation is of the swarm's best: gone when polish moved the gains
+    assert (res.evaluation is None) == p.accepted

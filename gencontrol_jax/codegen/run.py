@@ -44,7 +44,7 @@ def export_run_c(
     if not tuned:
         raise ValueError(f"{run_dir}: no tuned design to export yet")
     best = min(tuned, key=rank)
-    spec = {"source": best.candidate.source, "unit_point": list(best.unit_point)}
+    spec = best.controller_spec()
     pool = WorkerPool(
         {"problems": store.problem(), "nominal": store.config["nominal"]}, spares=False
     )

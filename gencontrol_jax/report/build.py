@@ -29,7 +29,7 @@ from ..search.worker import WAVEFORM_KEYS, WorkerPool
 
 def _spec(attempt: Attempt) -> dict:
     """How a worker rebuilds an attempt's controller: its source and tuned point."""
-    return {"source": attempt.candidate.source, "unit_point": list(attempt.unit_point)}
+    return attempt.controller_spec()
 
 
 def _array(b64: str) -> np.ndarray:

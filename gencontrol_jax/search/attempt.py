@@ -248,8 +248,9 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
                 "generation", id=job.aid, generation=g, best=j, of=job.generations
             ),
         )
+        # (the swarm's own evaluation of it: no new simulation, no new program)
         ev_nom, ev_batch = evaluate_nominal_and_batch(
-            nominal_problem, batch_problem, res.controller
+            nominal_problem, batch_problem, res.controller, scored=res.evaluation
         )
         extra_evals = 0
         if job.retune_near_miss and _near_miss(ev_batch or ev_nom):
@@ -281,7 +282,7 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
                 extra_evals = res.evaluations
                 res = res2
                 ev_nom, ev_batch = evaluate_nominal_and_batch(
-                    nominal_problem, batch_problem, res.controller
+                    nominal_problem, batch_problem, res.controller, scored=res.evaluation
                 )
         space = ParameterSpace.of(template)
         diag = diagnose(
@@ -410,8 +411,22 @@ def verification_checks(job, problems: dict, controller, ev_nom, emit) -> list:
     return checks
 
 
-def controller_from(source: str, nominal: dict, unit_point) -> AbstractController:
-    """Rebuild a tuned controller from its source and unit-cube point (in a worker)."""
+def controller_from(
+    source: str, nominal: dict, unit_point, gains: dict | None = None
+) -> AbstractController:
+    """Rebuild a tuned controller from its source and its gains (in a worker), or,
+    without gains for every tuned name (a record from before they were kept), from its
+    unit-cube point."""
     cls = load_controller_class(source)
     template = cls.default(nominal)
-    return ParameterSpace.of(template).decode(np.asarray(unit_point, dtype=float), template)
+    return rebuilt(template, unit_point, gains)
+
+
+def rebuilt(template: AbstractController, unit_point, gains: dict | None) -> AbstractController:
+    """``template`` with its tuned gains: ``gains`` exactly (the values the tuner
+    simulated and scored; see :meth:`ParameterSpace.assign`) when they name every tuned
+    gain, else decoded from ``unit_point``."""
+    space = ParameterSpace.of(template)
+    if gains and all(n in gains for n in space.names):
+        return space.assign(template, gains)
+    return space.decode(np.asarray(unit_point, dtype=float), template)

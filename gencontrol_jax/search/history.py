@@ -41,6 +41,15 @@ class Attempt:
         d["diagnosis"] = self.diagnosis.to_dict() if self.diagnosis else None
         return d
 
+    def controller_spec(self) -> dict:
+        """How a worker rebuilds this attempt's controller: its source, its tuned gains
+        (exactly the values scored) and its unit-cube point."""
+        return {
+            "source": self.candidate.source,
+            "unit_point": list(self.unit_point),
+            "gains": dict(self.gains),
+        }
+
     @classmethod
     def from_dict(cls, d: dict) -> "Attempt":
         d = dict(d)

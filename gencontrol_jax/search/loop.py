@@ -251,7 +251,7 @@ class _Runner:
         here from the numbers), for a model that takes images."""
         from ..report.build import _waveforms
 
-        spec = {"source": a.candidate.source, "unit_point": list(a.unit_point)}
+        spec = a.controller_spec()
         data = self.pool.run({"task": "waveforms", "controller": spec})
         if not data.get("ok"):
             raise RuntimeError(data.get("reason", "no waveforms"))
@@ -274,7 +274,7 @@ class _Runner:
     def leaves_of(self, a: Attempt) -> str:
         """The serialised gains of an attempt (from its worker, or rebuilt in one)."""
         if a.id not in self.leaves:
-            spec = {"source": a.candidate.source, "unit_point": list(a.unit_point)}
+            spec = a.controller_spec()
             self.leaves[a.id] = self.pool.run({"task": "leaves", "controller": spec})["leaves"]
         return self.leaves[a.id]
 

@@ -10,7 +10,14 @@ import io
 
 import numpy as np
 
-from .attempt import AttemptJob, controller_bytes, controller_from, run_attempt, smoke
+from .attempt import (
+    AttemptJob,
+    controller_bytes,
+    controller_from,
+    rebuilt,
+    run_attempt,
+    smoke,
+)
 from .errors import describe_error
 from .restricted import SandboxError, check_source, load_controller_class
 from .worker import WAVEFORM_KEYS
@@ -23,17 +30,16 @@ def _npy(array) -> str:
 
 
 def _controller(spec: dict, nominal: dict):
-    """A controller from ``{"template": name}`` or ``{"source", "unit_point"}``."""
+    """A controller from ``{"template": name}`` or ``{"source", "unit_point"}``, each
+    with its tuned ``"gains"`` where the spec has them (:func:`.attempt.rebuilt`)."""
     if "template" in spec:
         from ..controllers import get_template
 
         template = get_template(spec["template"]).default(nominal)
-        if "unit_point" not in spec:
+        if "unit_point" not in spec and not spec.get("gains"):
             return template
-        from ..tuning.space import ParameterSpace
-
-        return ParameterSpace.of(template).decode(np.asarray(spec["unit_point"]), template)
-    return controller_from(spec["source"], nominal, spec["unit_point"])
+        return rebuilt(template, spec.get("unit_point", ()), spec.get("gains"))
+    return controller_from(spec["source"], nominal, spec["unit_point"], spec.get("gains"))
 
 
 def task_attempt(task, setup, emit):
@@ -107,7 +113,7 @@ def task_baseline(task, setup, emit):
     )
     # as the design loop scores its candidates (the nominal case as the batch's member 0)
     ev_nom, ev_b = evaluate_nominal_and_batch(
-        problems["nominal"], problems["batch"], res.controller
+        problems["nominal"], problems["batch"], res.controller, scored=res.evaluation
     )
     return {
         "ok": True,

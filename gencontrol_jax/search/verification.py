@@ -37,7 +37,7 @@ def verify_late(
         precision=s.precision,
         agreement_tolerance=s.agreement_tolerance,
     )
-    spec = {"source": best.candidate.source, "unit_point": list(best.unit_point)}
+    spec = best.controller_spec()
     try:
         res = pool.run(
             {"task": "verify", "controller": spec, "job": asdict(job)},

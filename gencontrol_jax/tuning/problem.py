@@ -176,14 +176,17 @@ class Problem(eqx.Module):
             zeros=self.zeros,
         )
         fig = self.figures(plant, controller, scenario, res)
-        return self.objective.cost(res.metrics, fig), res.metrics, fig, res.trajectory
+        j, terms = self.objective.cost_and_terms(res.metrics, fig)
+        return j, res.metrics, fig, res.trajectory, terms
 
     def costs(self, controller: AbstractController, record: bool = False):
         """Per-member J (shape ``(batch,)``), metrics, linear figures (or ``None``) and
         the trajectories (``None`` unless ``record``), from one simulation per member."""
-        return jax.vmap(
-            lambda p, s, i: self._scored(p, controller, s, record, self._member_implementation(i))
-        )(self.plants, self.scenarios, self._ids())
+
+        def member(p, s, i):
+            return self._scored(p, controller, s, record, self._member_implementation(i))[:4]
+
+        return jax.vmap(member)(self.plants, self.scenarios, self._ids())
 
     def _ids(self):
         return np.arange(self.batch_size) if self.member_ids is None else self.member_ids
@@ -192,6 +195,15 @@ class Problem(eqx.Module):
         """J of a swarm (controllers with a leading particle axis) on every member.
 
         Returns shape ``(batch, particles)``.
+        """
+        return self.member_swarm_scores(controllers)[0]
+
+    def member_swarm_scores(self, controllers: AbstractController, details: bool = False):
+        """``(costs, details)``: J of a swarm (controllers with a leading particle axis)
+        on every member, shape ``(batch, particles)``, and with ``details`` what
+        :func:`evaluate` reports of each particle from the same simulations (``None``
+        without): ``{"member_costs", "metrics", "figures", "terms"}``, every leaf with
+        leading axes ``(particles, batch)``.
         """
         n_members = self.batch_size
         n_particles = jax.tree.leaves(controllers)[0].shape[0]
@@ -213,10 +225,21 @@ class Problem(eqx.Module):
         def lane(plant, scenario, index, ctrl):
             # one noise key per member, shared by its particles: common random numbers
             impl = self._member_implementation(index)
-            return self._scored(plant, ctrl, scenario, impl=impl)[0]
+            j, m, fig, _, terms = self._scored(plant, ctrl, scenario, impl=impl)
+            if not details:
+                return j, None
+            return j, {"metrics": m, "figures": fig, "terms": terms}
 
-        costs = jax.vmap(lane)(plants, scenarios, ids, jax.tree.map(per_particle, controllers))
-        return costs.reshape(n_members, n_particles)
+        costs, out = jax.vmap(lane)(plants, scenarios, ids, jax.tree.map(per_particle, controllers))
+        costs = costs.reshape(n_members, n_particles)
+        if details:
+            # (lane = member * particles + particle) -> (particle, member, ...)
+            out = jax.tree.map(
+                lambda a: jnp.swapaxes(a.reshape(n_members, n_particles, *a.shape[1:]), 0, 1),
+                out,
+            )
+            out["member_costs"] = costs.T
+        return costs, out
 
     def cost(self, controller: AbstractController) -> jax.Array:
         """Aggregated J over the batch (the PSO fitness)."""
@@ -369,6 +392,13 @@ def evaluate(problem: Problem, controller: AbstractController, *, record: bool =
     and with ``record`` the trajectories (from the same simulations)."""
     problem = problem.with_current_zeros()
     j, js, m, terms, traj, fig = _evaluate(problem, controller, record)
+    return _evaluation(problem, float(j), js, m, terms, fig, traj if record else None)
+
+
+def _evaluation(problem: Problem, cost: float, js, m, terms, fig, traj=None) -> "Evaluation":
+    """The :class:`Evaluation` of one controller from its simulations' outputs (every
+    leaf with the batch axis first): J, per-member J, metrics, terms, linear figures
+    (or ``None``) and trajectories (or ``None``)."""
     m_host = jax.tree.map(np.asarray, m)
     fig = jax.tree.map(np.asarray, fig) if fig is not None else None
     spec = problem.objective.spec
@@ -382,7 +412,7 @@ def evaluate(problem: Problem, controller: AbstractController, *, record: bool =
     else:
         agg = {k: float(np.mean(v)) for k, v in member_terms.items()}
     return Evaluation(
-        cost=float(j),
+        cost=cost,
         member_costs=js,
         metrics=m_host,
         spec=spec.check(m_host, fig),
@@ -391,7 +421,7 @@ def evaluate(problem: Problem, controller: AbstractController, *, record: bool =
         terms=agg,
         member_terms=member_terms,
         objective=problem.objective,
-        trajectory=jax.tree.map(np.asarray, traj) if record else None,
+        trajectory=jax.tree.map(np.asarray, traj) if traj is not None else None,
         figures=fig,
         implementation=(
             problem.implementation.describe() if problem.implementation is not None else ""
@@ -399,18 +429,54 @@ def evaluate(problem: Problem, controller: AbstractController, *, record: bool =
     )
 
 
+def evaluation_from_swarm(problem: Problem, cost: float, details: dict) -> "Evaluation":
+    """The :class:`Evaluation` of a swarm's particle from what the swarm program computed
+    for it (:meth:`Problem.member_swarm_scores` with ``details``, the particle's slice):
+    the simulations its J came from, no new ones."""
+    return _evaluation(
+        problem,
+        cost,
+        details["member_costs"],
+        details["metrics"],
+        details["terms"],
+        details["figures"],
+    )
+
+
 def evaluate_nominal_and_batch(
-    nominal: Problem, batch: Problem | None, controller: AbstractController, *, record=False
+    nominal: Problem,
+    batch: Problem | None,
+    controller: AbstractController,
+    *,
+    record=False,
+    scored: "Evaluation | None" = None,
 ) -> tuple[Evaluation, Evaluation | None]:
     """``(nominal evaluation, batch evaluation or None)``. When the batch starts with the
     nominal case (:meth:`Problem.leads`), the nominal evaluation is the batch's member 0:
-    one simulation and one compile, and the nominal figures are those the batch has."""
+    one simulation and one compile, and the nominal figures are those the batch has.
+
+    ``scored``: ``controller``'s evaluation on the batch (the nominal problem without
+    one) that its tuning computed (:attr:`TuneResult.evaluation`), used instead of a new
+    simulation where it covers what is asked (not with ``record``)."""
+    if scored is not None and not record:
+        if batch is None:
+            return scored, None
+        if batch.leads(nominal):
+            return scored.member(0), scored
     if batch is None:
         return evaluate(nominal, controller, record=record), None
-    ev_batch = evaluate(batch, controller, record=record)
+    ev_batch = (
+        scored if scored is not None and not record else evaluate(batch, controller, record=record)
+    )
     if batch.leads(nominal):
         return ev_batch.member(0), ev_batch
     return evaluate(nominal, controller, record=record), ev_batch
 
 
-__all__ = ["Evaluation", "Problem", "evaluate", "evaluate_nominal_and_batch"]
+__all__ = [
+    "Evaluation",
+    "Problem",
+    "evaluate",
+    "evaluate_nominal_and_batch",
+    "evaluation_from_swarm",
+]

@@ -24,7 +24,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .. import _program_cache as program_cache
 from ..controllers import AbstractController
-from .problem import Problem
+from .problem import Evaluation, Problem, evaluation_from_swarm
 from .space import ParameterSpace
 
 TRACE_COUNTS = {"swarm_cost": 0}
@@ -77,29 +77,42 @@ class TuneResult:
     #: best J (the result is the best swarm's; ``()`` for one swarm)
     swarms: int = 1
     swarm_costs: tuple[float, ...] = ()
+    #: ``controller`` on ``problem`` as :func:`evaluate` reports it, from the simulations
+    #: the swarm scored it with (``None`` after an accepted polish: :func:`evaluate` it)
+    evaluation: Evaluation | None = None
 
     @property
     def evaluations(self) -> int:
         return self.swarms * self.population * (self.generations + 1)
 
 
-def _swarm_cost(z_pop, space: ParameterSpace, template, problem: Problem):
+def _swarm_cost(z_pop, space: ParameterSpace, template, problem: Problem, details: bool = False):
     TRACE_COUNTS["swarm_cost"] += 1
-    # Members x particles as one flat lane axis (Problem.member_swarm_costs): XLA's loops
+    # Members x particles as one flat lane axis (Problem.member_swarm_scores): XLA's loops
     # vectorise over all of them at once.
-    costs = problem.member_swarm_costs(jax.vmap(lambda z: space.decode(z, template))(z_pop))
-    return problem.objective.combine(costs.T)
+    controllers = jax.vmap(lambda z: space.decode(z, template))(z_pop)
+    costs, out = problem.member_swarm_scores(controllers, details)
+    j = problem.objective.combine(costs.T)
+    if not details:
+        return j
+    # the gains each particle was simulated with, as this program decoded them
+    out["gains"] = [getattr(controllers, n) for n in space.names]
+    return j, out
 
 
-def swarm_cost(z_pop, space, template, problem, mesh: Mesh | None):
-    """J of every particle ``z_pop[i]`` (sharded over ``mesh`` when it has >1 device)."""
+def swarm_cost(z_pop, space, template, problem, mesh: Mesh | None, details: bool = False):
+    """J of every particle ``z_pop[i]`` (sharded over ``mesh`` when it has >1 device);
+    with ``details``, ``(J, details)``: every particle's evaluation from the same
+    simulations and the gains it was simulated with
+    (:meth:`Problem.member_swarm_scores`; ``"gains"``: each gain, in the
+    :class:`ParameterSpace`'s order), with the particle axis first."""
     if mesh is None or mesh.size == 1:
-        return _swarm_cost(z_pop, space, template, problem)
+        return _swarm_cost(z_pop, space, template, problem, details)
     dyn, stat = eqx.partition((space, template, problem), eqx.is_array)
 
     def local(z, dyn):
         sp, tm, pr = eqx.combine(dyn, stat)
-        return _swarm_cost(z, sp, tm, pr)
+        return _swarm_cost(z, sp, tm, pr, details)
 
     # the swarm is padded to a multiple of the device count with copies of particle 0
     # (their costs are dropped): the optimiser sees exactly the population it asked for,
@@ -107,14 +120,14 @@ def swarm_cost(z_pop, space, template, problem, mesh: Mesh | None):
     n = z_pop.shape[0]
     pad = -n % mesh.size
     z_all = jnp.concatenate([z_pop, jnp.repeat(z_pop[:1], pad, axis=0)]) if pad else z_pop
-    costs = jax.shard_map(
+    out = jax.shard_map(
         local,
         mesh=mesh,
         in_specs=(PartitionSpec("swarm"), PartitionSpec()),
         out_specs=PartitionSpec("swarm"),
         check_vma=False,
     )(z_all, dyn)
-    return costs[:n]
+    return jax.tree.map(lambda a: a[:n], out)
 
 
 @functools.lru_cache(maxsize=64)
@@ -230,9 +243,14 @@ def _run_chunk(
     tell = over_swarms(strategy.tell)
 
     def score(pop):
+        # -> (J, details or None): a fitness may return ``(J, details)``, a pytree with
+        # the particle axis first (swarm_cost(..., details=True))
         if one:
-            return fitness_fn(pop, args)
-        return fitness_fn(pop.reshape(-1, pop.shape[-1]), args).reshape(pop.shape[:2])
+            out = fitness_fn(pop, args)
+        else:
+            out = fitness_fn(pop.reshape(-1, pop.shape[-1]), args)
+            out = jax.tree.map(lambda a: a.reshape(pop.shape[:2] + a.shape[1:]), out)
+        return out if isinstance(out, tuple) else (out, None)
 
     def step(state, inp):
         key, first, active = inp
@@ -243,14 +261,17 @@ def _run_chunk(
             k_ask, k_tell = split[:, 0], split[:, 1]
         asked, asked_state = ask(k_ask, state, params)
         pop = jnp.where(first, pop0, jnp.clip(asked, 0.0, 1.0))
-        fit = score(pop)
+        fit, details = score(pop)
         initial = init(k_init, pop0, fit, params)
         told, _ = tell(k_tell, pop, fit, asked_state, params)
         state = jax.tree.map(
             lambda a, b, c: jnp.where(first, a, jnp.where(active, b, c)), initial, told, state
         )
         gen_best = jnp.min(jnp.where(jnp.isnan(fit), jnp.inf, fit), axis=-1)
-        return state, (state.best_fitness, gen_best)
+        # every particle's details, as the fitness left them (sharded like the swarm:
+        # picking the best one here cost a gather across the devices every step)
+        scored = None if details is None else (fit, details)
+        return state, (state.best_fitness, gen_best, scored)
 
     state, hist = jax.lax.scan(step, state, steps)
     if replicated is not None:
@@ -292,6 +313,9 @@ class SwarmResult:
     #: each swarm's all-time best J (``(swarms,)``; None for one swarm): ``best`` and
     #: ``cost`` are the best swarm's, ``best_history`` the best of any swarm so far
     swarm_costs: np.ndarray | None = None
+    #: with a fitness that returns ``(J, details)``: ``best``'s details, from the
+    #: program that scored it (host arrays; None otherwise)
+    details: object = None
 
 
 def minimize(
@@ -346,9 +370,9 @@ def minimize(
         # the inputs of every later one (no second compile)
         replicated = NamedSharding(mesh, PartitionSpec())
         pop0, k_pop_init, state = jax.device_put((pop0, k_pop_init, state), replicated)
-    best_hist, gen_hist = [], []
+    best_hist, gen_hist, picks = [], [], []
     for i in range(shape[0]):
-        state, (best, gen_best) = _run_chunk(
+        state, (best, gen_best, scored) = _run_chunk(
             state,
             chunks[i],
             pop0,
@@ -362,12 +386,15 @@ def minimize(
         )
         best_hist.append(np.asarray(best))  # (on the host: no indexing program)
         gen_hist.append(np.asarray(gen_best))
+        picks.append(jax.tree.map(np.asarray, scored))
         if progress is not None:
             done = min((i + 1) * length, n_steps)  # steps of the run (not the padding)
             progress(done - 1, float(np.min(best_hist[-1][done - 1 - i * length])))
+    gen_all = np.concatenate(gen_hist)[:n_steps]  # (step 0: the initial population)
     best_hist = np.concatenate(best_hist)[1:n_steps]
-    gen_hist = np.concatenate(gen_hist)[1:n_steps]
+    gen_hist = gen_all[1:]
     best, cost, costs = np.asarray(state.best_solution), np.asarray(state.best_fitness), None
+    winner = 0
     if swarms > 1:
         # (evosax keeps failed evaluations out of the bests as inf, never NaN; the first
         # of equal swarms wins)
@@ -375,6 +402,10 @@ def minimize(
         winner = int(np.argmin(costs))
         best, cost = best[winner], costs[winner]
         best_hist, gen_hist = best_hist.min(axis=1), gen_hist.min(axis=1)
+    details = None
+    if picks[0] is not None:
+        steps_picked = jax.tree.map(lambda *a: np.concatenate(a), *picks)
+        details = _best_details(gen_all, steps_picked, float(cost), winner, swarms)
     return SwarmResult(
         best=best,
         cost=float(cost),
@@ -384,12 +415,35 @@ def minimize(
         chunk=length,
         swarms=swarms,
         swarm_costs=costs,
+        details=details,
     )
+
+
+def _best_details(gen_best: np.ndarray, scored, cost: float, winner: int, swarms: int):
+    """The all-time best particle's details (of swarm ``winner``) from every step's
+    ``(fitness, details)`` (``scored``: a leading step axis, then [swarm,] particle): the
+    step where evosax's rule took its best (step 0 always, a later one when its best
+    is strictly lower; NaN counts as inf), its lowest particle (the first of equals,
+    as ``argmin``), checked against the optimiser's own best J (``None`` if they
+    disagree)."""
+    fit, details = scored
+    g = gen_best if swarms == 1 else gen_best[:, winner]
+    chosen, best = 0, g[0]
+    for t in range(1, len(g)):
+        if g[t] < best:
+            chosen, best = t, g[t]
+    row = fit[chosen] if swarms == 1 else fit[chosen, winner]
+    i = int(np.argmin(np.where(np.isnan(row), np.inf, row)))
+    if not (row[i] == np.float32(cost) or (np.isinf(row[i]) and np.isinf(cost))):
+        return None
+    if swarms == 1:
+        return jax.tree.map(lambda a: a[chosen, i], details)
+    return jax.tree.map(lambda a: a[chosen, winner, i], details)
 
 
 def _controller_fitness(z_pop, args):
     space, template, problem, mesh = args
-    return swarm_cost(z_pop, space, template, problem, mesh)
+    return swarm_cost(z_pop, space, template, problem, mesh, details=True)
 
 
 def tune(
@@ -482,9 +536,16 @@ def tune(
         )
         if accepted:
             z_best, cost = z_pol, j_pol
-    # eager, as every other rebuild from a unit point is (controller_from, the report):
-    # a fused decode may round a gain differently in its last bit
-    best = space.decode(z_best, controller)
+    evaluation = None
+    if swarm.details is not None and (polish is None or not polish.accepted):
+        # the gains the swarm simulated the best particle with, as its program decoded
+        # them (an eager decode of the unit point may round a gain differently in its
+        # last bit), and their evaluation from the same simulations: J is exactly theirs
+        gains = [jax.device_put(np.asarray(g)) for g in swarm.details["gains"]]
+        best = eqx.tree_at(lambda c: [getattr(c, n) for n in space.names], controller, gains)
+        evaluation = evaluation_from_swarm(problem, cost, swarm.details)
+    else:
+        best = space.decode(z_best, controller)
     return TuneResult(
         controller=best,
         cost=cost,
@@ -500,6 +561,7 @@ def tune(
         chunk=swarm.chunk,
         swarms=swarm.swarms,
         swarm_costs=() if swarm.swarm_costs is None else tuple(float(c) for c in swarm.swarm_costs),
+        evaluation=evaluation,
     )
 
 

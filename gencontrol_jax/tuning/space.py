@@ -83,6 +83,20 @@ class ParameterSpace(eqx.Module):
         new = unravel(self.values(z).astype(tree[0].dtype))
         return eqx.tree_at(lambda c: [getattr(c, n) for n in self.names], template, new)
 
+    def assign(self, template: AbstractController, gains: dict) -> AbstractController:
+        """``template`` with ``gains`` (as :meth:`describe` gives them: host numbers or
+        nested lists, by name), each in its gain's dtype and shape: the same bits as
+        the gains described (a float32 gain's Python float is its value)."""
+        values = [
+            jax.device_put(
+                np.asarray(gains[n], getattr(template, n).dtype).reshape(
+                    np.shape(getattr(template, n))
+                )
+            )
+            for n in self.names
+        ]
+        return eqx.tree_at(lambda c: [getattr(c, n) for n in self.names], template, values)
+
     def describe(self, controller: AbstractController) -> dict[str, float | list]:
         """Gains as host numbers (for logs and reports)."""
         return {n: np.asarray(getattr(controller, n)).tolist() for n in self.names}
