@@ -26,7 +26,8 @@ Measures, in one run on this machine:
 - with ``--against REV``: the design shapes from git revision ``REV`` (a temporary
   worktree, the environment this script was launched with) and from this tree, each
   in a child process, alternating ``--rounds`` times (best of each), and the ratio: a
-  speed claim against its baseline measured in the same run.
+  speed claim against its baseline measured in the same run (each tree's swarm cost as
+  its own tuner scores a generation: J alone before a7b5271).
 
 Prints tables and writes ``benchmarks/results/throughput.json``.
 
@@ -530,7 +531,8 @@ def main(argv=None):
     if against:
         print(
             f"\nthe design shapes against {args.against} (child processes, alternating, "
-            f"best of {args.rounds} each)"
+            f"best of {args.rounds} each; each tree's swarm cost as its tuner scores a "
+            "generation: J alone before a7b5271, with every particle's metrics since)"
         )
         print(
             f"{'shape':>8s} {args.against[:12]:>12s} {'this tree':>10s} {'ratio':>7s}"

@@ -33,16 +33,17 @@ def test_the_loop_option_joins_the_xla_flags_without_overriding_the_users():
 
 
 def swarm_program(template: str, t_end: float, n: int, seed: int):
-    """The swarm cost of ``n`` random particles on the paper case: ``(costs, one_kernel)``,
-    where ``one_kernel`` says whether XLA compiled the simulation loop as a single kernel."""
+    """The swarm cost of ``n`` random particles on the paper case, as the tuner scores
+    a generation (with every particle's metrics): ``(costs, one_kernel)``, where
+    ``one_kernel`` says whether XLA compiled the simulation loop as a single kernel."""
     case = gc.paper_case(t_end=t_end)
     problem = Problem.build(*case)
     ctrl = gc.get_template(template).default(case.nominal_values())
     space = ParameterSpace.of(ctrl)
     z = jax.random.uniform(jax.random.key(seed), (n, space.dim))
-    f = eqx.filter_jit(lambda z, sp, c, pr: swarm_cost(z, sp, c, pr, None))
+    f = eqx.filter_jit(lambda z, sp, c, pr: swarm_cost(z, sp, c, pr, None, details=True))
     text = f.lower(z, space, ctrl, problem).compile().compiled.as_text()
-    return [float(c) for c in f(z, space, ctrl, problem)], "xla_cpu_small_call" in text
+    return [float(c) for c in f(z, space, ctrl, problem)[0]], "xla_cpu_small_call" in text
 
 
 # the child: the same function in a fresh process with its own XLA flags

@@ -93,10 +93,12 @@ def test_the_initial_carry_is_batched_with_its_inputs_and_keeps_its_values():
         jax.vmap(lambda g: batched_like(carry[:3], (g,)), out_axes=None)(gains)
 
 
-def test_a_swarm_batches_the_simulation_loop_body_once_per_vmap_level(nominal):
+@pytest.mark.parametrize("details", [False, True], ids=["J", "as-the-tuner"])
+def test_a_swarm_batches_the_simulation_loop_body_once_per_vmap_level(nominal, details):
     """vmap of the scan re-batches its body until the carry's batching is stable; with
     the initial carry batched (``batched_like``) the swarm program (particles inside
-    batch members) batches it once per level plus its nested loops, not 11 times."""
+    batch members) batches it once per level plus its nested loops, not 11 times; J
+    alone and as the tuner scores a swarm (with every particle's metrics)."""
     import jax
     import jax.numpy as jnp
     from jax._src.interpreters import batching
@@ -121,7 +123,9 @@ def test_a_swarm_batches_the_simulation_loop_body_once_per_vmap_level(nominal):
 
     loops.batching.batch_jaxpr = counted
     try:
-        jax.make_jaxpr(lambda z: _swarm_cost(z, space, ctrl, problem))(jnp.zeros((4, space.dim)))
+        jax.make_jaxpr(lambda z: _swarm_cost(z, space, ctrl, problem, details))(
+            jnp.zeros((4, space.dim))
+        )
     finally:
         loops.batching.batch_jaxpr = original
     assert batching.batch_jaxpr is original

@@ -402,7 +402,8 @@ def test_the_tuned_controller_is_the_one_scored_and_the_swarm_evaluates_it(nomin
     and the same metrics, terms and verdict. (An eager decode of the unit point rounds
     some gains differently in their last bit: with three swarms here, J of those gains
     differs from the optimiser's in its last bits.) One swarm and three, in padded
-    chunks, on a batch."""
+    chunks (7 steps in chunks of 4), on a batch. (Per-member J to the bit between the
+    two programs holds on this CPU, one lane per member in each; elsewhere to 1e-6.)"""
     case = gc.paper_case(t_end=0.03)
     problem = Problem.build(
         *gc.uncertainty_batch(case.plant, case.scenario, {"inductance": 0.3}), case.objective
@@ -415,17 +416,20 @@ def test_the_tuned_controller_is_the_one_scored_and_the_swarm_evaluates_it(nomin
             ctrl,
             key=jax.random.key(5),
             population=8,
-            generations=5,
+            generations=6,
             chunk=4,
             swarms=swarms,
         )
+        assert res.chunk == 4  # 7 steps: a padded last chunk
         ev = res.evaluation
         assert ev is not None and ev.cost == res.cost
         assert ev.member_costs.shape == (problem.batch_size,)
         assert float(problem.objective.combine(jnp.asarray(ev.member_costs))) == res.cost
         fresh = evaluate(problem, res.controller)
-        assert fresh.cost == res.cost
-        np.testing.assert_array_equal(fresh.member_costs, ev.member_costs)
+        if jax.default_backend() == "cpu":
+            assert fresh.cost == res.cost
+            np.testing.assert_array_equal(fresh.member_costs, ev.member_costs)
+        np.testing.assert_allclose(fresh.member_costs, ev.member_costs, rtol=1e-6)
         for a, b in zip(jax.tree.leaves(fresh.metrics), jax.tree.leaves(ev.metrics)):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-12)
         assert fresh.terms.keys() == ev.terms.keys()
@@ -443,6 +447,54 @@ def test_the_tuned_controller_is_the_one_scored_and_the_swarm_evaluates_it(nomin
         for a, b in zip(jax.tree.leaves(rebuilt), jax.tree.leaves(res.controller)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
             assert np.asarray(a).dtype == np.asarray(b).dtype
+
+
+def test_the_best_particles_details_follow_evosaxs_rule():
+    """``_best_details`` on made-up steps: the first step's lowest always counts, a later
+    step's only when strictly lower (a tie keeps the earlier one), NaN is inf, the
+    first of equal particles wins; several swarms take the winner's; a best J or point
+    that is not the optimiser's gives no details."""
+    nan, inf = np.nan, np.inf
+    fit = np.array(
+        [[inf, inf, inf], [3.0, nan, 2.0], [2.0, 5.0, 2.0], [nan, 1.5, 1.5], [1.5, 9, 9]],
+        np.float32,
+    )
+    pop = np.arange(5 * 3 * 2, dtype=np.float32).reshape(5, 3, 2)
+    details = {"tag": np.arange(15).reshape(5, 3) * 10, "pair": pop * 2}
+    gen = np.where(np.isnan(fit), inf, fit).min(axis=1)
+    got = pso_mod._best_details(gen, (fit, pop, details), pop[3, 1], 1.5, None)
+    assert got["tag"] == 3 * 30 + 10  # step 3 (1.5), particle 1; step 4's tie is later
+    np.testing.assert_array_equal(got["pair"], pop[3, 1] * 2)
+    assert not np.shares_memory(got["pair"], details["pair"])  # (a copy)
+    assert pso_mod._best_details(gen, (fit, pop, details), pop[3, 2], 1.5, None) is None
+    assert pso_mod._best_details(gen, (fit, pop, details), pop[3, 1], 2.0, None) is None
+    # all-inf steps only: step 0, particle 0
+    allinf = np.full((2, 3), inf, np.float32)
+    got = pso_mod._best_details(
+        allinf.min(axis=1), (allinf, pop[:2], details), pop[0, 0], inf, None
+    )
+    assert got["tag"] == 0
+    # two swarms (step, swarm, particle): the winner's own history decides
+    fit2 = np.stack([fit, fit[::-1]], axis=1)
+    pop2 = np.stack([pop, pop + 100], axis=1)
+    det2 = {"tag": np.stack([details["tag"], details["tag"] + 1000], axis=1)}
+    gen2 = np.where(np.isnan(fit2), inf, fit2).min(axis=2)
+    got = pso_mod._best_details(gen2, (fit2, pop2, det2), pop2[0, 1, 0], 1.5, 1)
+    assert got["tag"] == 1000  # swarm 1: fit[::-1] has 1.5 at its step 0, particle 0
+
+
+def test_a_float64_tune_keeps_its_swarms_evaluation(nominal):
+    """In float64 the swarm's evaluation is kept too (its J check is not a float32 one)."""
+    from gencontrol_jax.verdict import to_float64
+
+    case = gc.paper_case(t_end=0.01)
+    with jax.enable_x64(True):
+        problem, ctrl = to_float64(
+            (Problem.build(case.plant, case.scenario), gc.get_template("smc").default(nominal))
+        )
+        res = tune(problem, ctrl, key=jax.random.key(0), population=4, generations=2)
+        assert res.evaluation is not None and res.evaluation.cost == res.cost
+        assert np.asarray(res.controller.kv).dtype == np.float64
 
 
 def test_a_plain_fitness_has_no_details():

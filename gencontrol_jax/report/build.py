@@ -28,7 +28,7 @@ from ..search.worker import WAVEFORM_KEYS, WorkerPool
 
 
 def _spec(attempt: Attempt) -> dict:
-    """How a worker rebuilds an attempt's controller: its source and tuned point."""
+    """How a worker rebuilds an attempt's controller: its source and tuned gains."""
     return attempt.controller_spec()
 
 

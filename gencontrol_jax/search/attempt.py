@@ -415,8 +415,7 @@ def controller_from(
     source: str, nominal: dict, unit_point, gains: dict | None = None
 ) -> AbstractController:
     """Rebuild a tuned controller from its source and its gains (in a worker), or,
-    without gains for every tuned name (a record from before they were kept), from its
-    unit-cube point."""
+    from a spec without gains for every tuned name, from its unit-cube point."""
     cls = load_controller_class(source)
     template = cls.default(nominal)
     return rebuilt(template, unit_point, gains)
@@ -429,4 +428,10 @@ def rebuilt(template: AbstractController, unit_point, gains: dict | None) -> Abs
     space = ParameterSpace.of(template)
     if gains and all(n in gains for n in space.names):
         return space.assign(template, gains)
+    if len(unit_point) != space.dim:
+        missing = [n for n in space.names if n not in (gains or {})]
+        raise ValueError(
+            f"{type(template).__name__}: no tuned gains for {', '.join(missing)} and a unit "
+            f"point of {len(unit_point)} coordinates, not {space.dim}"
+        )
     return space.decode(np.asarray(unit_point, dtype=float), template)

@@ -458,6 +458,13 @@ def evaluate_nominal_and_batch(
     ``scored``: ``controller``'s evaluation on the batch (the nominal problem without
     one) that its tuning computed (:attr:`TuneResult.evaluation`), used instead of a new
     simulation where it covers what is asked (not with ``record``)."""
+    if scored is not None:
+        want = (batch or nominal).batch_size
+        if len(scored.member_costs) != want:
+            raise ValueError(
+                f"evaluate_nominal_and_batch: the scored evaluation has "
+                f"{len(scored.member_costs)} members, the problem it stands for {want}"
+            )
     if scored is not None and not record:
         if batch is None:
             return scored, None

@@ -270,7 +270,7 @@ def _run_chunk(
         gen_best = jnp.min(jnp.where(jnp.isnan(fit), jnp.inf, fit), axis=-1)
         # every particle's details, as the fitness left them (sharded like the swarm:
         # picking the best one here cost a gather across the devices every step)
-        scored = None if details is None else (fit, details)
+        scored = None if details is None else (fit, pop, details)
         return state, (state.best_fitness, gen_best, scored)
 
     state, hist = jax.lax.scan(step, state, steps)
@@ -335,7 +335,9 @@ def minimize(
 ) -> SwarmResult:
     """PSO over the unit cube ``[0, 1]^d``: the engine under :func:`tune`.
 
-    ``fitness_fn(population, args) -> (population,)`` scores a whole swarm in one call
+    ``fitness_fn(population, args) -> (population,)`` (or ``-> (J, details)``,
+    ``details`` a pytree with the particle axis first: ``SwarmResult.details`` is then
+    the best particle's, from the step that found it) scores a whole swarm in one call
     (a module-level function, so repeated runs hit the compile cache); ``args`` is a
     pytree (arrays dynamic, everything else static). ``z_first`` (``(d,)`` or ``(k, d)``)
     seeds the first particles; the others are uniform. Positions are clipped into the
@@ -404,8 +406,9 @@ def minimize(
         best_hist, gen_hist = best_hist.min(axis=1), gen_hist.min(axis=1)
     details = None
     if picks[0] is not None:
-        steps_picked = jax.tree.map(lambda *a: np.concatenate(a), *picks)
-        details = _best_details(gen_all, steps_picked, float(cost), winner, swarms)
+        steps = jax.tree.map(lambda *a: np.concatenate(a), *picks)
+        del picks
+        details = _best_details(gen_all, steps, best, float(cost), None if swarms == 1 else winner)
     return SwarmResult(
         best=best,
         cost=float(cost),
@@ -419,26 +422,26 @@ def minimize(
     )
 
 
-def _best_details(gen_best: np.ndarray, scored, cost: float, winner: int, swarms: int):
-    """The all-time best particle's details (of swarm ``winner``) from every step's
-    ``(fitness, details)`` (``scored``: a leading step axis, then [swarm,] particle): the
-    step where evosax's rule took its best (step 0 always, a later one when its best
-    is strictly lower; NaN counts as inf), its lowest particle (the first of equals,
-    as ``argmin``), checked against the optimiser's own best J (``None`` if they
-    disagree)."""
-    fit, details = scored
-    g = gen_best if swarms == 1 else gen_best[:, winner]
-    chosen, best = 0, g[0]
+def _best_details(gen_best: np.ndarray, scored, best: np.ndarray, cost: float, winner: int):
+    """The all-time best particle's details (of swarm ``winner``; ``None`` for one
+    swarm) from every step's ``(fitness, positions, details)`` (``scored``: a leading
+    step axis, then [swarm,] particle): the step where evosax's rule took its best
+    (step 0 always, a later one when its best is strictly lower; NaN counts as inf) and
+    its lowest particle (the first of equals, as ``argmin``). Checked against the
+    optimiser's own best, its point ``best`` to the bit and its J ``cost``: ``None``
+    if they disagree. The details are copies (not views of every step's)."""
+    fit, pop, details = scored
+    at = (lambda a, t: a[t]) if winner is None else (lambda a, t: a[t, winner])
+    g = gen_best if winner is None else gen_best[:, winner]
+    chosen, low = 0, g[0]
     for t in range(1, len(g)):
-        if g[t] < best:
-            chosen, best = t, g[t]
-    row = fit[chosen] if swarms == 1 else fit[chosen, winner]
+        if g[t] < low:
+            chosen, low = t, g[t]
+    row = at(fit, chosen)
     i = int(np.argmin(np.where(np.isnan(row), np.inf, row)))
-    if not (row[i] == np.float32(cost) or (np.isinf(row[i]) and np.isinf(cost))):
+    if not (row[i] == cost and np.array_equal(at(pop, chosen)[i], best)):
         return None
-    if swarms == 1:
-        return jax.tree.map(lambda a: a[chosen, i], details)
-    return jax.tree.map(lambda a: a[chosen, winner, i], details)
+    return jax.tree.map(lambda a: np.array(at(a, chosen)[i]), details)
 
 
 def _controller_fitness(z_pop, args):
