@@ -33,6 +33,7 @@ def test_pso_finds_known_minimum():
     np.testing.assert_allclose(res.best, np.asarray(OPTIMUM), atol=1e-2)
     assert res.cost < 1e-3
     assert np.all(np.diff(res.best_history) <= 0)  # all-time best never gets worse
+    assert res.details is None  # (a plain fitness: no details to keep)
     assert np.all(res.best_history <= res.generation_history + 1e-12)
 
 
@@ -495,18 +496,6 @@ def test_a_float64_tune_keeps_its_swarms_evaluation(nominal):
         res = tune(problem, ctrl, key=jax.random.key(0), population=4, generations=2)
         assert res.evaluation is not None and res.evaluation.cost == res.cost
         assert np.asarray(res.controller.kv).dtype == np.float64
-
-
-def test_a_plain_fitness_has_no_details():
-    res = pso_mod.minimize(
-        shifted_rastrigin,
-        None,
-        jnp.full(3, 0.5),
-        key=jax.random.key(0),
-        population=8,
-        generations=2,
-    )
-    assert res.details is None
 
 
 def test_polish_only_kept_when_it_helps(nominal_problem, nominal):

@@ -465,19 +465,15 @@ def evaluate_nominal_and_batch(
                 f"evaluate_nominal_and_batch: the scored evaluation has "
                 f"{len(scored.member_costs)} members, the problem it stands for {want}"
             )
-    if scored is not None and not record:
-        if batch is None:
-            return scored, None
-        if batch.leads(nominal):
-            return scored.member(0), scored
+        if record:  # (trajectories: a new simulation)
+            scored = None
+    first = batch if batch is not None else nominal
+    ev_first = scored if scored is not None else evaluate(first, controller, record=record)
     if batch is None:
-        return evaluate(nominal, controller, record=record), None
-    ev_batch = (
-        scored if scored is not None and not record else evaluate(batch, controller, record=record)
-    )
+        return ev_first, None
     if batch.leads(nominal):
-        return ev_batch.member(0), ev_batch
-    return evaluate(nominal, controller, record=record), ev_batch
+        return ev_first.member(0), ev_first
+    return evaluate(nominal, controller, record=record), ev_first
 
 
 __all__ = [

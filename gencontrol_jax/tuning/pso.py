@@ -396,7 +396,7 @@ def minimize(
     best_hist = np.concatenate(best_hist)[1:n_steps]
     gen_hist = gen_all[1:]
     best, cost, costs = np.asarray(state.best_solution), np.asarray(state.best_fitness), None
-    winner = 0
+    winner = None
     if swarms > 1:
         # (evosax keeps failed evaluations out of the bests as inf, never NaN; the first
         # of equal swarms wins)
@@ -408,7 +408,7 @@ def minimize(
     if picks[0] is not None:
         steps = jax.tree.map(lambda *a: np.concatenate(a), *picks)
         del picks
-        details = _best_details(gen_all, steps, best, float(cost), None if swarms == 1 else winner)
+        details = _best_details(gen_all, steps, best, float(cost), winner)
     return SwarmResult(
         best=best,
         cost=float(cost),
@@ -422,7 +422,7 @@ def minimize(
     )
 
 
-def _best_details(gen_best: np.ndarray, scored, best: np.ndarray, cost: float, winner: int):
+def _best_details(gen_best: np.ndarray, scored, best: np.ndarray, cost: float, winner):
     """The all-time best particle's details (of swarm ``winner``; ``None`` for one
     swarm) from every step's ``(fitness, positions, details)`` (``scored``: a leading
     step axis, then [swarm,] particle): the step where evosax's rule took its best
@@ -433,10 +433,8 @@ def _best_details(gen_best: np.ndarray, scored, best: np.ndarray, cost: float, w
     fit, pop, details = scored
     at = (lambda a, t: a[t]) if winner is None else (lambda a, t: a[t, winner])
     g = gen_best if winner is None else gen_best[:, winner]
-    chosen, low = 0, g[0]
-    for t in range(1, len(g)):
-        if g[t] < low:
-            chosen, low = t, g[t]
+    # the rule keeps the first step with the lowest best (``gen_best`` has NaN as inf)
+    chosen = int(np.argmin(g))
     row = at(fit, chosen)
     i = int(np.argmin(np.where(np.isnan(row), np.inf, row)))
     if not (row[i] == cost and np.array_equal(at(pop, chosen)[i], best)):
@@ -544,8 +542,7 @@ def tune(
         # the gains the swarm simulated the best particle with, as its program decoded
         # them (an eager decode of the unit point may round a gain differently in its
         # last bit), and their evaluation from the same simulations: J is exactly theirs
-        gains = [jax.device_put(np.asarray(g)) for g in swarm.details["gains"]]
-        best = eqx.tree_at(lambda c: [getattr(c, n) for n in space.names], controller, gains)
+        best = space.assign(controller, dict(zip(space.names, swarm.details["gains"])))
         evaluation = evaluation_from_swarm(problem, cost, swarm.details)
     else:
         best = space.decode(z_best, controller)
