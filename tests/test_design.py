@@ -179,12 +179,15 @@ def test_run_folder_records_everything_and_reloads(paper_run):
         if r is not None:  # both swarms' times are logged (the benchmark sums them)
             assert r["first_tune_s"] > 0 and r["tune_s"] > 0
             assert e["tune_s"] == (r["tune_s"] if kept_second else r["first_tune_s"])
-        # one swarm program per attempt, a second swarm included (it runs in the first
-        # one's chunks), compiled or loaded from an earlier run's programs (where the
-        # workers keep programs: GENCONTROL_COMPILATION_CACHE=off logs none)
+        # one scoring program per attempt, a second swarm included (it runs the first
+        # one's programs), compiled or loaded from an earlier run's programs (where the
+        # workers keep programs: GENCONTROL_COMPILATION_CACHE=off logs none); the
+        # optimiser's own programs at most once each (those of an earlier structure of
+        # the same dimension are the worker's already)
         programs = e["programs"]
         ran = programs["compiled_functions"] + programs["loaded_functions"]
-        assert ran.count("_run_chunk") == (1 if worker.compilation_cache_dir() else 0), programs
+        assert ran.count("_score") == (1 if worker.compilation_cache_dir() else 0), programs
+        assert all(ran.count(f) <= 1 for f in ("_init", "_ask", "_tell")), programs
         # scored by the swarm's own simulations: no evaluation program (the finalists'
         # checks run theirs: the switched model, the reference solver)
         if e["id"] not in verified:

@@ -426,9 +426,8 @@ def _setup_outputs(placeholder):
     out = []
     for pop, dim, swarms, seed in [(32, 5, 1, 0), (32, 5, 4, 3), (17, 3, 2, 7)]:
         strategy = pso._strategy(pop, dim)
-        params = pso._params(strategy, pso.PSOSettings())
         z = np.random.default_rng(seed).random((2, dim)).astype(np.float32)
-        res = placeholder(jax.random.key(seed), z, strategy, params, (3, 7), 21, swarms)
+        res = placeholder(jax.random.key(seed), z, strategy, 21, swarms)
         for x in jax.tree.leaves(res):
             key = jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
             out.append(np.asarray(jax.random.key_data(x) if key else x))

@@ -215,24 +215,10 @@ def test_swarm_cost_compiles_once_per_structure(nominal_problem, nominal):
     assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
 
 
-def test_chunk_lengths_pad_a_prime_step_count_and_never_exceed_the_chunk():
-    length = pso_mod._chunk_length
-    assert length(21, 10) == 7  # a divisor near the chunk: no padding
-    assert length(41, 10) == 7  # prime: 6 chunks of 7 (one step of padding), not 41 of 1
-    assert length(41, 7) == 7  # a longer second swarm in the first one's chunks
-    assert length(7, 3) == 2 and length(7, 5) == 4 and length(7, 1) == 1
-    assert length(3, 10) == 3  # (never longer than the run)
-    for steps in range(1, 60):
-        for chunk in range(1, 12):
-            n = length(steps, chunk)
-            assert 1 <= n <= min(chunk, steps)
-            assert -steps % n < n  # less than one chunk of padding
-
-
-def test_a_padded_last_chunk_changes_no_bit(nominal):
-    """7 steps (6 generations) in one chunk of 7, seven of 1, four of 2 and two of 4 (the
-    last chunk padded with steps that must change nothing): the same swarm to the bit,
-    and progress reported at the run's own steps."""
+def test_the_progress_interval_changes_no_bit(nominal):
+    """7 steps (6 generations) reported every 7, 1, 3 and 5 steps: the same swarm to the
+    bit, and progress reported every ``chunk`` steps and at the last, each report the
+    best J up to that step (the all-time best at the end)."""
     case = gc.paper_case(t_end=0.03)
     problem = Problem.build(
         *gc.uncertainty_batch(case.plant, case.scenario, {"inductance": 0.3}), case.objective
@@ -250,7 +236,6 @@ def test_a_padded_last_chunk_changes_no_bit(nominal):
             chunk=chunk,
             progress=lambda g, j, c=chunk: calls[c].append((g, j)),
         )
-    assert {c: r.chunk for c, r in runs.items()} == {7: 7, 1: 1, 3: 2, 5: 4}
     ref = runs[7]
     for chunk, r in runs.items():
         assert r.cost == ref.cost, chunk
@@ -258,51 +243,49 @@ def test_a_padded_last_chunk_changes_no_bit(nominal):
         np.testing.assert_array_equal(r.best_history, ref.best_history)
         np.testing.assert_array_equal(r.generation_history, ref.generation_history)
         assert r.best_history.shape == (6,)
-    assert [g for g, _ in calls[3]] == [1, 3, 5, 6] and [g for g, _ in calls[5]] == [3, 6]
-    # each report is the best J up to that step (the all-time best at the end)
-    assert calls[3][-1][1] == calls[5][-1][1] == ref.cost
-    assert calls[5][0][1] == ref.best_history[2]
+    assert [g for g, _ in calls[1]] == list(range(7))
+    assert [g for g, _ in calls[3]] == [2, 5, 6] and [g for g, _ in calls[5]] == [4, 6]
+    assert calls[3][-1][1] == calls[5][-1][1] == calls[7][-1][1] == ref.cost
+    assert calls[5][0][1] == ref.best_history[3]
+    assert [j for _, j in calls[1][1:]] == list(ref.best_history)
 
 
-def test_a_longer_second_swarm_in_the_first_ones_chunks_compiles_nothing_new(
-    nominal_problem, nominal
-):
-    """The design loop's second swarm of a near miss (twice the generations) run in
-    the first swarm's chunks reuses its program: 32 generations (33 steps: chunks of 7,
-    the last padded), then 64 (65 steps, which alone would run in chunks of 5)."""
+def test_a_second_swarm_of_any_length_compiles_nothing_new(nominal):
+    """The design loop's second swarm of a near miss (twice the generations) runs the
+    first swarm's programs, as a shorter run does: the scoring program is traced once
+    for the structure, the optimiser's programs once for its population and
+    dimension (another structure of that dimension traces only its scoring). (A
+    problem and a population of its own: no other test has traced these programs.)"""
+    nominal_problem = Problem.build(*gc.paper_case(t_end=0.02))
     ctrl = gc.get_template("smc_boundary_layer").default(nominal)
-    first = tune(nominal_problem, ctrl, key=jax.random.key(0), population=8, generations=32)
-    traces = pso_mod.TRACE_COUNTS["swarm_cost"]
-    assert pso_mod._chunk_length(65, first.chunk) == 5
-
-    def in_first_chunks(generations: int, seed: int, **kw):
-        return tune(
-            nominal_problem,
-            ctrl,
-            key=jax.random.key(seed),
-            population=8,
-            generations=generations,
-            chunk=first.chunk,
-            exact_chunk=True,
-            **kw,
-        )
-
-    second = in_first_chunks(64, 1, seeds=(first.controller,))
-    assert first.chunk == second.chunk == 7
-    assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
-    assert second.best_history.shape == (64,)
+    first = tune(nominal_problem, ctrl, key=jax.random.key(0), population=6, generations=9)
+    traces = dict(pso_mod.TRACE_COUNTS)
+    second = tune(
+        nominal_problem,
+        ctrl,
+        key=jax.random.key(1),
+        population=6,
+        generations=18,
+        seeds=(first.controller,),
+    )
+    assert second.best_history.shape == (18,)
     assert second.cost <= first.cost * (1 + 1e-6)  # (its seed: the first one's best)
-    # a shorter run in those chunks too (one chunk of 7, padded): no new program
-    third = in_first_chunks(3, 2)
-    assert third.chunk == 7 and third.best_history.shape == (3,)
-    assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
+    third = tune(nominal_problem, ctrl, key=jax.random.key(2), population=6, generations=2)
+    assert third.best_history.shape == (2,)
+    assert pso_mod.TRACE_COUNTS == traces
+    # another structure of three gains: its scoring program only
+    other = gc.get_template("super_twisting").default(nominal)
+    assert ParameterSpace.of(other).dim == ParameterSpace.of(ctrl).dim
+    tune(nominal_problem, other, key=jax.random.key(0), population=6, generations=2)
+    assert pso_mod.TRACE_COUNTS["score"] == traces["score"] + 1
+    assert pso_mod.TRACE_COUNTS["optimiser"] == traces["optimiser"]
 
 
 def test_independent_swarms_are_the_one_swarm_runs_side_by_side(nominal):
     """``swarms=3`` runs three swarms in one program, every generation scoring their 24
     particles in one call: swarm 0 is the one-swarm run with the key itself, swarm i
-    the one with ``swarm_keys``' key i, here in padded chunks of 4 against single runs
-    in one chunk, every swarm seeded with the template and one more controller; the
+    the one with ``swarm_keys``' key i, here reported every 4 steps against single runs
+    reported at the end, every swarm seeded with the template and one more controller; the
     result is the best swarm's, its histories the best of any swarm so far; another key
     traces nothing new. No restart's key is ``fold_in(key, 1)``, the design loop's key
     for a near miss's second swarm."""
@@ -324,7 +307,7 @@ def test_independent_swarms_are_the_one_swarm_runs_side_by_side(nominal):
     data = [tuple(np.asarray(jax.random.key_data(k)).ravel()) for k in keys]
     assert len(set(data)) == 3 and data[0] == tuple(np.asarray(jax.random.key_data(key)))
     assert tuple(np.asarray(jax.random.key_data(jax.random.fold_in(key, 1)))) not in data
-    assert res.chunk == 4 and res.swarms == 3 and res.evaluations == 3 * 8 * 7
+    assert res.swarms == 3 and res.evaluations == 3 * 8 * 7
     np.testing.assert_allclose(res.swarm_costs, [r.cost for r in alone], rtol=1e-6)
     assert len(set(res.swarm_costs)) == 3  # (three different swarms)
     winner = int(np.argmin(res.swarm_costs))
@@ -402,8 +385,8 @@ def test_the_tuned_controller_is_the_one_scored_and_the_swarm_evaluates_it(nomin
     program of its own, one lane per member) reports the same per-member J to the bit,
     and the same metrics, terms and verdict. (An eager decode of the unit point rounds
     some gains differently in their last bit: with three swarms here, J of those gains
-    differs from the optimiser's in its last bits.) One swarm and three, in padded
-    chunks (7 steps in chunks of 4), on a batch. (Per-member J to the bit between the
+    differs from the optimiser's in its last bits.) One swarm and three, on a
+    batch. (Per-member J to the bit between the
     two programs holds on this CPU, one lane per member in each; elsewhere to 1e-6.)"""
     case = gc.paper_case(t_end=0.03)
     problem = Problem.build(
@@ -421,7 +404,6 @@ def test_the_tuned_controller_is_the_one_scored_and_the_swarm_evaluates_it(nomin
             chunk=4,
             swarms=swarms,
         )
-        assert res.chunk == 4  # 7 steps: a padded last chunk
         ev = res.evaluation
         assert ev is not None and ev.cost == res.cost
         assert ev.member_costs.shape == (problem.batch_size,)

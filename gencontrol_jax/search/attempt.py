@@ -255,8 +255,8 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
         extra_evals = 0
         if job.retune_near_miss and _near_miss(ev_batch or ev_nom):
             # the structure nearly meets the spec: a second, longer swarm seeded with the
-            # first one's best (a new key), kept only if it is better; in the first one's
-            # chunks, so it runs the first one's compiled program
+            # first one's best (a new key), kept only if it is better; it runs the first
+            # one's compiled programs (any number of generations does)
             res2 = tune(
                 tune_problem,
                 template,
@@ -265,8 +265,6 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
                 population=job.population,
                 generations=2 * job.generations,
                 swarms=job.swarms,
-                chunk=res.chunk,
-                exact_chunk=True,
                 polish_steps=job.polish_steps,
             )
             emit(

@@ -1,14 +1,14 @@
 """The lower level: evosax PSO over a controller's gains, then an optional gradient polish.
 
 One generation = ``ask`` -> clip to the unit cube -> score the whole swarm
-(particles x scenarios) in **one** ``vmap`` -> ``tell``. Generations are fused in
-``lax.scan``, in chunks of equal length so a caller can show progress between them
-without recompiling (a run whose step count has no fitting divisor pads its last chunk
-with steps that change nothing, so a second swarm of another length reuses the first
-one's program); the swarm axis is split over all local devices with
-``shard_map`` (padded to a multiple of the device count with copies of particle 0 whose
-costs are dropped, so the same seed gives the same swarm on any device count). The whole
-thing compiles once per controller structure and problem shape.
+(particles x scenarios) in **one** ``vmap`` -> ``tell``. The scoring is one jitted
+program per controller structure and problem shape (every generation of every run of
+that structure calls it, whatever the number of generations); the optimiser's own steps
+are programs of their own, the same for every structure of a population and dimension,
+compiled with LLVM's optimisations off (their work is microseconds). The swarm axis is
+split over all local devices with ``shard_map`` (padded to a multiple of the device
+count with copies of particle 0 whose costs are dropped, so the same seed gives the same
+swarm on any device count).
 """
 
 import functools
@@ -27,8 +27,9 @@ from ..controllers import AbstractController
 from .problem import Evaluation, Problem, evaluation_from_swarm
 from .space import ParameterSpace
 
-TRACE_COUNTS = {"swarm_cost": 0}
-"""How many times the swarm cost has been traced (tests assert it does not grow)."""
+TRACE_COUNTS = {"swarm_cost": 0, "score": 0, "optimiser": 0}
+"""How many times the swarm cost, the scoring program and the optimiser's programs
+have been traced (tests assert they do not grow)."""
 
 
 @dataclass(frozen=True)
@@ -69,10 +70,6 @@ class TuneResult:
     wall_time: float
     gains: dict = field(default_factory=dict)
     polish: PolishResult | None = None
-    #: steps per ``lax.scan`` call the swarm ran: another run of the structure on the
-    #: problem with ``chunk=result.chunk, exact_chunk=True`` (any number of generations)
-    #: runs this one's compiled program
-    chunk: int = 0
     #: independent swarms tuned side by side (``tune(..., swarms=k)``) and each one's
     #: best J (the result is the best swarm's; ``()`` for one swarm)
     swarms: int = 1
@@ -147,20 +144,15 @@ def _params(strategy, settings: PSOSettings):
     )
 
 
-def _start(key, z_first, strategy, params, total: int, n_steps: int):
-    """One swarm's initial population, state (no fitness yet), initialisation key and
-    ``total`` step keys (step 0's is unused; the steps after ``n_steps`` pad)."""
+def _start(key, z_first, population: int, n_steps: int):
+    """One swarm's initial population, initialisation key and ``n_steps`` step keys
+    (step 0's is unused)."""
     k_init, k_run = jax.random.split(key)
     k_pop, k_init = jax.random.split(k_init)
-    pop = jax.random.uniform(k_pop, (strategy.population_size, z_first.shape[-1]))
+    pop = jax.random.uniform(k_pop, (population, z_first.shape[-1]))
     pop = pop.at[: z_first.shape[0]].set(z_first)
-    state = strategy.init(k_init, pop, jnp.zeros(strategy.population_size, pop.dtype), params)
-    # strong types, as the scan returns them (a weak generation counter would retrace)
-    state = jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), state)
     keys = jnp.concatenate([k_run[None], jax.random.split(k_run, n_steps - 1)])
-    pad = total - n_steps
-    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)]) if pad else keys
-    return pop, k_init, state, keys
+    return pop, k_init, keys
 
 
 #: the restarts' keys are folded from ``fold_in(key, SWARM_TAG)``, not from ``key``
@@ -176,124 +168,99 @@ def swarm_keys(key: jax.Array, swarms: int) -> jax.Array:
     return jnp.stack([key] + [jax.random.fold_in(base, i) for i in range(1, swarms)])
 
 
-#: XLA's options for the programs that only set a run up (keys, the initial population,
-#: the optimiser's first state): LLVM's optimisations off. Their work is integer
-#: arithmetic (threefry) and exact float steps, so the bits are those of the default
-#: level (tests/test_program_cache.py), and at the default level their compile cost far
-#: more than their microseconds of work (benchmarks/compile_breakdown.py
-#: --setup-baseline measures both levels).
+#: XLA's options for the programs of the optimiser itself (keys, the initial
+#: population, ``init``, ``ask`` and ``tell``): LLVM's optimisations off. Their work is
+#: integer arithmetic (threefry), exact float steps and a few dozen multiply-adds per
+#: particle, so the bits are those of the default level (tests/test_program_cache.py),
+#: and at the default level their compile cost far more than their microseconds of work
+#: (benchmarks/compile_breakdown.py --setup-baseline measures both levels).
 SETUP_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
+def _strong(tree):
+    # strong types: a weak one in a returned state would key the next call anew
+    return jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), tree)
+
+
 @program_cache.jit(compiler_options=SETUP_OPTIONS)
-def _placeholder(key, z_first, strategy, params, shape: tuple[int, int], n_steps: int, swarms: int):
-    """The initial population, a state of the right structure (no fitness yet) and each
-    chunk's scanned inputs (step keys, first-step flags, and whether the step is one of
-    the run's ``n_steps`` or pads the last chunk): one program for everything before the
-    swarm runs (as eager operations each would be compiled on its own). With
-    ``swarms > 1`` every array of a swarm gets a leading swarm axis (the step keys a
-    second one, after the step's); every swarm starts from ``z_first``."""
+def _placeholder(key, z_first, strategy, n_steps: int, swarms: int):
+    """The initial population, the initialisation key and each step's key (step 0's is
+    unused: it scores the initial population; steps 1..G are the generations): one
+    program for everything before the swarm runs (as eager operations each would be
+    compiled on its own). With ``swarms > 1`` every array gets a leading swarm axis;
+    every swarm starts from ``z_first``."""
     z_first = jnp.atleast_2d(jnp.asarray(z_first, jnp.result_type(float)))
-    # step 0 initialises (its key is unused), steps 1..G are the generations; the steps
-    # after them pad the last chunk (their key: the last generation's, unused)
-    n_chunks, length = shape
-    total = n_chunks * length
+    n = strategy.population_size
     if swarms == 1:
-        pop, k_init, state, keys = _start(key, z_first, strategy, params, total, n_steps)
+        pop, k_init, keys = _start(key, z_first, n, n_steps)
     else:
-        pop, k_init, state, keys = jax.lax.map(  # (a loop: see _run_chunk)
-            lambda k: _start(k, z_first, strategy, params, total, n_steps), swarm_keys(key, swarms)
+        pop, k_init, keys = jax.lax.map(  # (a loop: see _over_swarms)
+            lambda k: _start(k, z_first, n, n_steps), swarm_keys(key, swarms)
         )
         keys = jnp.moveaxis(keys, 0, 1)  # (step, swarm)
-    index = jnp.arange(total)
-    keys = keys.reshape((n_chunks, length, *keys.shape[1:]))
-    first = (index == 0).reshape(shape)
-    active = (index < n_steps).reshape(shape)
-    chunks = tuple((keys[i], first[i], active[i]) for i in range(n_chunks))
-    return pop, k_init, state, chunks
+    return pop, k_init, tuple(keys[i] for i in range(n_steps))
+
+
+def _over_swarms(fn, swarms: int):
+    """``fn`` for each swarm in turn (``lax.map`` over every argument but the last, the
+    params) when there are several: a loop, not vmap (the optimiser's steps are small
+    beside the simulation, and their batched form compiled markedly longer)."""
+    if swarms == 1:
+        return fn
+
+    def mapped(*args):
+        *batched, p = args
+        return jax.lax.map(lambda a: fn(*a, p), tuple(batched))
+
+    return mapped
 
 
 @program_cache.jit
-def _run_chunk(
-    state, steps, pop0, k_init, strategy, params, fitness_fn, args, replicated, swarms: int
-):
-    """``len(steps)`` PSO steps in one ``lax.scan``. Step 0 of the run scores the
-    initial population and initialises the swarm with it, every later one is a
-    generation (ask, clip, score, tell): one scoring call in the program, so the swarm
-    cost compiles once for the whole run. A step that pads the last chunk (not
-    ``active``) leaves the state as it was. With ``swarms > 1`` the optimiser's steps
-    run for each swarm in turn (``lax.map``) and every swarm's particles are scored in
-    the one call (a wider lane axis)."""
-    one = swarms == 1
+def _init(k_init, pop0, fit, strategy, params, swarms: int):
+    """Step 0: the optimiser's state from the initial population and its fitness."""
+    TRACE_COUNTS["optimiser"] += 1
+    return _strong(_over_swarms(strategy.init, swarms)(k_init, pop0, fit, params))
 
-    def over_swarms(fn):
-        # (a loop over the swarms, not vmap: the optimiser's steps are small beside the
-        # simulation, and their batched form made the program compile markedly longer)
-        if one:
-            return fn
 
-        def mapped(*args):  # every argument mapped over but the last (the params)
-            *batched, p = args
-            return jax.lax.map(lambda a: fn(*a, p), tuple(batched))
+@program_cache.jit
+def _ask(state, key, strategy, params, swarms: int):
+    """A generation's positions (clipped into the unit cube), the state ``tell`` takes
+    and its key, from the step's key."""
+    TRACE_COUNTS["optimiser"] += 1
+    if swarms == 1:
+        k_ask, k_tell = jax.random.split(key)
+    else:
+        split = jax.vmap(jax.random.split)(key)
+        k_ask, k_tell = split[:, 0], split[:, 1]
+    asked, asked_state = _over_swarms(strategy.ask, swarms)(k_ask, state, params)
+    return jnp.clip(asked, 0.0, 1.0), _strong(asked_state), k_tell
 
-        return mapped
 
-    ask = over_swarms(strategy.ask)
-    init = over_swarms(strategy.init)
-    tell = over_swarms(strategy.tell)
+@program_cache.jit
+def _tell(k_tell, pop, fit, asked_state, strategy, params, swarms: int):
+    """The state after a generation scored ``fit`` at ``pop``."""
+    TRACE_COUNTS["optimiser"] += 1
+    told, _ = _over_swarms(strategy.tell, swarms)(k_tell, pop, fit, asked_state, params)
+    return _strong(told)
 
-    def score(pop):
-        # -> (J, details or None): a fitness may return ``(J, details)``, a pytree with
-        # the particle axis first (swarm_cost(..., details=True))
-        if one:
-            out = fitness_fn(pop, args)
-        else:
-            out = fitness_fn(pop.reshape(-1, pop.shape[-1]), args)
-            out = jax.tree.map(lambda a: a.reshape(pop.shape[:2] + a.shape[1:]), out)
-        return out if isinstance(out, tuple) else (out, None)
 
-    def step(state, inp):
-        key, first, active = inp
-        if one:
-            k_ask, k_tell = jax.random.split(key)
-        else:
-            split = jax.vmap(jax.random.split)(key)
-            k_ask, k_tell = split[:, 0], split[:, 1]
-        asked, asked_state = ask(k_ask, state, params)
-        pop = jnp.where(first, pop0, jnp.clip(asked, 0.0, 1.0))
-        fit, details = score(pop)
-        initial = init(k_init, pop0, fit, params)
-        told, _ = tell(k_tell, pop, fit, asked_state, params)
-        state = jax.tree.map(
-            lambda a, b, c: jnp.where(first, a, jnp.where(active, b, c)), initial, told, state
-        )
-        gen_best = jnp.min(jnp.where(jnp.isnan(fit), jnp.inf, fit), axis=-1)
-        # every particle's details, as the fitness left them (sharded like the swarm:
-        # picking the best one here cost a gather across the devices every step)
-        scored = None if details is None else (fit, pop, details)
-        return state, (state.best_fitness, gen_best, scored)
-
-    state, hist = jax.lax.scan(step, state, steps)
+@program_cache.jit
+def _score(pop, fitness_fn, args, swarms: int, replicated):
+    """Every particle of every swarm scored in one ``fitness_fn`` call (a wider lane
+    axis for several swarms): ``(J, details or None)``. A fitness may return ``(J,
+    details)``, a pytree with the particle axis first (``swarm_cost(..., details=True)``);
+    the details stay sharded like the swarm, J is replicated (``replicated``: the
+    mesh's; the optimiser's programs then see the same input sharding every step)."""
+    TRACE_COUNTS["score"] += 1
+    if swarms == 1:
+        out = fitness_fn(pop, args)
+    else:
+        out = fitness_fn(pop.reshape(-1, pop.shape[-1]), args)
+        out = jax.tree.map(lambda a: a.reshape(pop.shape[:2] + a.shape[1:]), out)
+    fit, details = out if isinstance(out, tuple) else (out, None)
     if replicated is not None:
-        # the state leaves as they came in (replicated), whatever sharding XLA propagated
-        # from the sharded swarm cost: the next chunk's inputs are this one's (one compile)
-        state = jax.lax.with_sharding_constraint(state, replicated)
-    return state, hist
-
-
-def _chunk_length(steps: int, chunk: int) -> int:
-    """Steps per chunk (chunks of equal length: one compile): the largest divisor of
-    ``steps`` not above ``chunk`` when it is at least half of ``chunk`` (no padding);
-    otherwise (a prime count, say) the length from half of ``chunk`` to ``chunk`` that
-    pads the last chunk least (the longer on a tie), not one step per call."""
-    chunk = max(1, min(chunk, steps))
-    divisor = chunk
-    while steps % divisor:
-        divisor -= 1
-    if 2 * divisor >= chunk:
-        return divisor
-    lengths = range((chunk + 1) // 2, chunk + 1)
-    return min(lengths, key=lambda n: (-steps % n, -n))
+        fit = jax.lax.with_sharding_constraint(fit, replicated)
+    return fit, details
 
 
 def device_mesh(devices=None) -> Mesh:
@@ -308,7 +275,6 @@ class SwarmResult:
     best_history: np.ndarray
     generation_history: np.ndarray
     population: int
-    chunk: int = 0  # steps per lax.scan call
     swarms: int = 1
     #: each swarm's all-time best J (``(swarms,)``; None for one swarm): ``best`` and
     #: ``cost`` are the best swarm's, ``best_history`` the best of any swarm so far
@@ -327,7 +293,6 @@ def minimize(
     population: int = 64,
     generations: int = 40,
     chunk: int = 10,
-    exact_chunk: bool = False,
     settings: PSOSettings = PSOSettings(),
     progress: Callable[[int, float], None] | None = None,
     mesh: Mesh | None = None,
@@ -343,7 +308,8 @@ def minimize(
     seeds the first particles; the others are uniform. Positions are clipped into the
     cube after every ``ask``. ``swarms`` independent swarms (keys :func:`swarm_keys`,
     each seeded with ``z_first``) run side by side, all their particles scored in one
-    ``fitness_fn`` call per generation.
+    ``fitness_fn`` call per generation. ``progress(step, best_J)`` every ``chunk``
+    steps and after the last.
     Returns the all-time best point, its fitness and the per-generation history (of
     all swarms: the best of any swarm so far).
     """
@@ -361,39 +327,39 @@ def minimize(
     strategy = _strategy(population, int(z_first.shape[-1]))
     params = _params(strategy, settings)
     n_steps = generations + 1
-    length = max(1, chunk) if exact_chunk else _chunk_length(n_steps, chunk)
-    shape = (-(-n_steps // length), length)
-    pop0, k_pop_init, state, chunks = _placeholder(
-        key, z_first, strategy, params, shape, n_steps, swarms
-    )
+    every = max(1, int(chunk))
+    pop0, k_init, keys = _placeholder(key, z_first, strategy, n_steps, swarms)
     replicated = None
     if mesh is not None and mesh.size > 1:
-        # replicated over the mesh in and out of every chunk: the first chunk then has
-        # the inputs of every later one (no second compile)
+        # the optimiser's arrays replicated over the mesh, in and out of every program:
+        # each program then sees the same input shardings every step (one compile)
         replicated = NamedSharding(mesh, PartitionSpec())
-        pop0, k_pop_init, state = jax.device_put((pop0, k_pop_init, state), replicated)
-    best_hist, gen_hist, picks = [], [], []
-    for i in range(shape[0]):
-        state, (best, gen_best, scored) = _run_chunk(
-            state,
-            chunks[i],
-            pop0,
-            k_pop_init,
-            strategy,
-            params,
-            fitness_fn,
-            args,
-            replicated,
-            swarms,
-        )
-        best_hist.append(np.asarray(best))  # (on the host: no indexing program)
-        gen_hist.append(np.asarray(gen_best))
-        picks.append(jax.tree.map(np.asarray, scored))
-        if progress is not None:
-            done = min((i + 1) * length, n_steps)  # steps of the run (not the padding)
-            progress(done - 1, float(np.min(best_hist[-1][done - 1 - i * length])))
-    gen_all = np.concatenate(gen_hist)[:n_steps]  # (step 0: the initial population)
-    best_hist = np.concatenate(best_hist)[1:n_steps]
+        pop0, k_init, keys = jax.device_put((pop0, k_init, keys), replicated)
+    # Step 0 scores the initial population and initialises the optimiser with it; every
+    # later step is a generation (ask, clip, score, tell). Only the scoring program
+    # depends on the structure: the optimiser's are the same for every structure of
+    # this population and dimension. The steps are dispatched without waiting for
+    # them; the host reads their results at the progress reports and at the end.
+    fits, bests, picks = [], [], []
+    state = None
+    for step in range(n_steps):
+        if step == 0:
+            pop = pop0
+        else:
+            pop, asked_state, k_tell = _ask(state, keys[step], strategy, params, swarms)
+        fit, details = _score(pop, fitness_fn, args, swarms, replicated)
+        if step == 0:
+            state = _init(k_init, pop0, fit, strategy, params, swarms)
+        else:
+            state = _tell(k_tell, pop, fit, asked_state, strategy, params, swarms)
+        fits.append(fit)
+        bests.append(state.best_fitness)
+        picks.append(None if details is None else (pop, details))
+        if progress is not None and ((step + 1) % every == 0 or step == n_steps - 1):
+            progress(step, float(np.min(np.asarray(state.best_fitness))))
+    fits = np.stack([np.asarray(f) for f in fits])  # (step, [swarm,] particle)
+    gen_all = np.min(np.where(np.isnan(fits), np.inf, fits), axis=-1)  # (step 0 included)
+    best_hist = np.stack([np.asarray(b) for b in bests])[1:]
     gen_hist = gen_all[1:]
     best, cost, costs = np.asarray(state.best_solution), np.asarray(state.best_fitness), None
     winner = None
@@ -406,16 +372,15 @@ def minimize(
         best_hist, gen_hist = best_hist.min(axis=1), gen_hist.min(axis=1)
     details = None
     if picks[0] is not None:
-        steps = jax.tree.map(lambda *a: np.concatenate(a), *picks)
+        steps = jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *picks)
         del picks
-        details = _best_details(gen_all, steps, best, float(cost), winner)
+        details = _best_details(gen_all, (fits, *steps), best, float(cost), winner)
     return SwarmResult(
         best=best,
         cost=float(cost),
         best_history=best_hist,
         generation_history=gen_hist,
         population=population,
-        chunk=length,
         swarms=swarms,
         swarm_costs=costs,
         details=details,
@@ -455,7 +420,6 @@ def tune(
     population: int = 64,
     generations: int = 40,
     chunk: int = 10,
-    exact_chunk: bool = False,
     settings: PSOSettings = PSOSettings(),
     devices=None,
     polish_steps: int = 0,
@@ -475,17 +439,14 @@ def tune(
     - ``key``: PRNG key (keyword-only; same key, same result).
     - ``population``, ``generations``: swarm size (exactly; the sharded evaluation pads
       it) and number of generations.
-    - ``chunk``: generations per jitted ``lax.scan`` call between ``progress`` calls (at
-      most; the last chunk is padded when the count has no divisor near it);
-      ``exact_chunk``: exactly ``chunk`` (the last one padded, a run shorter than it
-      too), as a second swarm in an earlier result's ``chunk`` to run its compiled
-      program.
+    - ``chunk``: steps between ``progress`` calls (the last step is always reported);
+      it changes no result and no program.
     - ``devices``: devices to shard the swarm over (default: all local devices).
     - ``polish_steps``: Adam steps on ``jax.grad`` of J from the PSO best (same unit-cube
       parameters and bounds); the polished gains are kept only if J drops.
     - ``seeds``: more controllers of the same structure whose gains seed particles
       (for instance the gains a parent structure was tuned to).
-    - ``progress``: ``progress(generations_done, best_J)`` after each chunk.
+    - ``progress``: ``progress(generations_done, best_J)`` every ``chunk`` steps.
     - ``swarms``: independent swarms of ``population`` particles each, run side by
       side in the same program (restarts: swarm 0 is the one-swarm run with ``key``,
       swarm ``i`` the one-swarm run with :func:`swarm_keys`'s key ``i``); every generation scores
@@ -520,7 +481,6 @@ def tune(
         population=population,
         generations=generations,
         chunk=chunk,
-        exact_chunk=exact_chunk,
         settings=settings,
         progress=progress,
         mesh=mesh,
@@ -558,7 +518,6 @@ def tune(
         wall_time=time.perf_counter() - t0,
         gains=space.describe(best),
         polish=polish,
-        chunk=swarm.chunk,
         swarms=swarm.swarms,
         swarm_costs=() if swarm.swarm_costs is None else tuple(float(c) for c in swarm.swarm_costs),
         evaluation=evaluation,
