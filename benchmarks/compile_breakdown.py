@@ -8,14 +8,21 @@ first, summed per kind (``/jax/core/compile/...``: jaxpr trace, MLIR lowering, b
 compile), with the number of programs compiled, and the programs whose backend compile
 took longest, by name.
 
-With ``--setup-baseline N`` it runs that measurement in 2N fresh child processes,
+With ``--one-member-baseline N`` it measures, in 2N fresh child processes alternating,
+the first evaluation of the paper case's nominal problem with the finalist check's
+reference solver (diffrax Tsit5, rtol = atol = 1e-6) and with the fixed step, each a
+one-member problem: simulated through a ``vmap`` of one (as before), then as the
+library simulates it now (the member itself, the axis added after); it prints each
+program's trace, lowering and backend compile, the first call's wall time and J's bits.
+
+With ``--setup-baseline N`` it runs the first measurement in 2N fresh child processes,
 alternating: the run's set-up programs (``pso._placeholder``, the folded key) compiled
 at XLA's default level, then as the library compiles them (``pso.SETUP_OPTIONS``: LLVM's
 optimisations off), and prints each child's backend compile of those programs and its
 first tune, with the medians' ratio.
 
     python benchmarks/compile_breakdown.py [--template smc_boundary_layer]
-        [--setup-baseline 3]
+        [--setup-baseline 3] [--one-member-baseline 3]
 """
 
 import argparse
@@ -79,6 +86,84 @@ def measure(template: str) -> dict:
     }
 
 
+def _vmap_of_one() -> None:
+    """Problem.costs as before: every problem through ``jax.vmap``, a one-member one too."""
+    from gencontrol_jax.tuning.problem import Problem
+
+    def costs(self, controller, record=False):
+        def member(p, s, i):
+            return self._scored(p, controller, s, record, self._member_implementation(i))[:4]
+
+        return jax.vmap(member)(self.plants, self.scenarios, self._ids())
+
+    import jax
+
+    Problem.costs = costs
+
+
+def measure_one_member(template: str) -> dict:
+    """The first evaluation of the nominal problem with the reference solver and with
+    the fixed step: wall time, trace / lowering / backend compile, J (as hex)."""
+    import jax
+    from jax import monitoring
+
+    from gencontrol_jax.integrators import Diffrax
+
+    events: list[tuple[str, float]] = []
+
+    def listener(event, duration, fun_name="?", **_):
+        if event.startswith("/jax/core/compile/") and "_evaluate" in str(fun_name):
+            events.append((event.rsplit("/", 1)[-1], duration))
+
+    monitoring.register_event_duration_secs_listener(listener)
+    case = gc.paper_case()
+    nominal = gc.Problem.build(case.plant, case.scenario, case.objective)
+    ctrl = gc.get_template(template).default(case.nominal_values())
+    out = {}
+    for label, problem in (
+        ("reference solver", nominal.replace(integrator=Diffrax(rtol=1e-6, atol=1e-6))),
+        ("fixed step", nominal),
+    ):
+        events.clear()
+        t = time.perf_counter()
+        ev = gc.evaluate(problem, ctrl)
+        wall = time.perf_counter() - t
+        kinds = {k: sum(d for e, d in events if e == k) for k in {e for e, _ in events}}
+        out[label] = {"first_s": wall, "J": float(ev.cost).hex(), **kinds}
+    del jax
+    return out
+
+
+def one_member_baseline(template: str, n: int) -> dict:
+    rows = {"vmap of one": [], "the member itself": []}
+    for _ in range(n):
+        for variant, flag in (("vmap of one", ["--vmap-of-one"]), ("the member itself", [])):
+            out = subprocess.run(
+                [sys.executable, __file__, "--template", template, "--json", "--one-member", *flag],
+                capture_output=True,
+                text=True,
+            )
+            if out.returncode != 0:
+                raise SystemExit(f"the {variant} child failed:\n{out.stderr[-3000:]}")
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            rows[variant].append(r)
+            for label, x in r.items():
+                print(
+                    f"{variant:17s} {label:16s} first call {x['first_s']:5.2f} s: trace "
+                    f"{x.get('jaxpr_trace_duration', 0):.2f}, lower "
+                    f"{x.get('jaxpr_to_mlir_module_duration', 0):.2f}, backend "
+                    f"{x.get('backend_compile_duration', 0):.2f} s; J {x['J']}",
+                    flush=True,
+                )
+    for label in rows["vmap of one"][0]:
+        a = statistics.median(r[label]["first_s"] for r in rows["vmap of one"])
+        b = statistics.median(r[label]["first_s"] for r in rows["the member itself"])
+        bits = {r[label]["J"] for rs in rows.values() for r in rs}
+        same = "identical" if len(bits) == 1 else "DIFFER"
+        print(f"{label}: median first call {a:.2f} -> {b:.2f} s ({b / a:.2f}); J {same}")
+    return rows
+
+
 def show(template: str, r: dict) -> None:
     print(
         f"{template}: first tune {r['first_s']:.2f} s, second {r['second_s']:.2f} s "
@@ -136,11 +221,29 @@ def main() -> dict:
         help="N alternations of child processes: set-up programs at XLA's "
         "default level, then as the library compiles them",
     )
+    ap.add_argument(
+        "--one-member-baseline",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N alternations of child processes: the nominal problem's first evaluation "
+        "(reference solver, fixed step) through a vmap of one, then as the library runs it",
+    )
+    ap.add_argument("--one-member", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--vmap-of-one", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--default-setup", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.setup_baseline:
         return setup_baseline(args.template, args.setup_baseline)
+    if args.one_member_baseline:
+        return one_member_baseline(args.template, args.one_member_baseline)
+    if args.one_member:
+        if args.vmap_of_one:
+            _vmap_of_one()
+        r = measure_one_member(args.template)
+        print(json.dumps(r))
+        return r
     if args.default_setup:
         _setup_at_default_level()
     r = measure(args.template)

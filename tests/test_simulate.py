@@ -241,3 +241,58 @@ def test_the_first_period_sees_the_initial_state_as_given():
     state = np.asarray(res.trajectory["state"])
     np.testing.assert_array_equal(state[0], np.asarray(x0))  # not latched to the rest input
     assert state[1][-1] == np.float32(0.25)  # period 0's held input, latched after its step
+
+
+def test_a_one_member_problem_is_simulated_without_a_vmap_to_the_same_bits(nominal):
+    """A one-member problem (the nominal case, a reference solve) is simulated as the
+    member itself, the member axis added after: no loop of the simulation is batched
+    (a diffrax solve's while loops and the scan are traced once; the batching pass is
+    counted) and every output equals the ``vmap`` of one it replaced, to the bit: J,
+    metrics and trajectories, with a sensor chain's per-member noise key and with the
+    reference solver."""
+    import jax
+    import jax.numpy as jnp
+    from jax._src.lax.control_flow import loops
+
+    from gencontrol_jax.implementation import Implementation, Sensor
+    from gencontrol_jax.integrators import Diffrax
+
+    case = gc.paper_case(t_end=0.02)
+    plain = gc.Problem.build(case.plant, case.scenario, case.objective)
+    sensor = Sensor(noise_rms=jnp.asarray(0.05), filter_tau=jnp.asarray(2e-4))
+    impl = Implementation.build(case.plant, {"v_out": sensor})
+    ctrl = gc.get_template("adaptive_smc").default(nominal)
+
+    def vmap_of_one(problem, record):
+        def member(p, s, i):
+            return problem._scored(p, ctrl, s, record, problem._member_implementation(i))[:4]
+
+        return jax.vmap(member)(problem.plants, problem.scenarios, problem._ids())
+
+    calls = []
+    original = loops.batching.batch_jaxpr
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    for problem in (
+        plain,
+        plain.replace(implementation=impl),
+        plain.replace(integrator=Diffrax(rtol=1e-6, atol=1e-6)),
+    ):
+        assert problem.batch_size == 1
+        for record in (False, True):
+            loops.batching.batch_jaxpr = counted
+            try:
+                jax.make_jaxpr(lambda c, p=problem, r=record: p.costs(c, r))(ctrl)
+            finally:
+                loops.batching.batch_jaxpr = original
+            assert calls == [], problem.integrator
+            got = jax.jit(lambda c, p=problem, r=record: p.costs(c, r))(ctrl)
+            want = jax.jit(lambda p=problem, r=record: vmap_of_one(p, r))()
+            assert jax.tree.structure(got) == jax.tree.structure(want)
+            for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+                assert a.shape == b.shape and a.dtype == b.dtype
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+            assert np.asarray(got[0]).shape == (1,)

@@ -186,6 +186,16 @@ class Problem(eqx.Module):
         def member(p, s, i):
             return self._scored(p, controller, s, record, self._member_implementation(i))[:4]
 
+        if self.batch_size == 1:
+            # one member (the nominal case, a reference solve): simulated as it is, the
+            # member axis added after. A vmap of one batches every loop of the
+            # simulation (a diffrax solve's while loops became loops over a batch with
+            # a select at every step) and traces the scan body a second time: the
+            # reference solve's program traced and compiled in about half the time
+            # without it, to the same bits (benchmarks/compile_breakdown.py --nominal)
+            p, s = jax.tree.map(lambda a: a[0], (self.plants, self.scenarios))
+            out = member(p, s, self._ids()[0])
+            return jax.tree.map(lambda a: jnp.expand_dims(a, 0), out)
         return jax.vmap(member)(self.plants, self.scenarios, self._ids())
 
     def _ids(self):
