@@ -337,7 +337,7 @@ def main(argv=None) -> int:
         "--swarms",
         type=int,
         default=None,
-        help="independent PSO swarms per candidate, run side by side in one program "
+        help="independent PSO swarms per candidate, run side by side in the same programs "
         "(restarts: the best swarm's gains are kept; default 1)",
     )
     d.add_argument("--max-attempts", type=int, default=None)

@@ -248,8 +248,8 @@ def test_a_one_member_problem_is_simulated_without_a_vmap_to_the_same_bits(nomin
     member itself, the member axis added after: no loop of the simulation is batched
     (a diffrax solve's while loops and the scan are traced once; the batching pass is
     counted) and every output equals the ``vmap`` of one it replaced, to the bit: J,
-    metrics and trajectories, with a sensor chain's per-member noise key and with the
-    reference solver."""
+    metrics and trajectories, with a sensor chain's per-member noise key (a member's
+    own index too) and with the reference solver."""
     import jax
     import jax.numpy as jnp
     from jax._src.lax.control_flow import loops
@@ -279,6 +279,8 @@ def test_a_one_member_problem_is_simulated_without_a_vmap_to_the_same_bits(nomin
     for problem in (
         plain,
         plain.replace(implementation=impl),
+        # a member that was another batch's fifth: its own noise key
+        plain.replace(implementation=impl, member_ids=np.asarray([5])),
         plain.replace(integrator=Diffrax(rtol=1e-6, atol=1e-6)),
     ):
         assert problem.batch_size == 1

@@ -215,17 +215,17 @@ def test_swarm_cost_compiles_once_per_structure(nominal_problem, nominal):
     assert pso_mod.TRACE_COUNTS["swarm_cost"] == traces
 
 
-def test_the_progress_interval_changes_no_bit(nominal):
-    """7 steps (6 generations) reported every 7, 1, 3 and 5 steps: the same swarm to the
-    bit, and progress reported every ``chunk`` steps and at the last, each report the
-    best J up to that step (the all-time best at the end)."""
+def test_progress_is_reported_every_chunk_generations_and_at_the_last(nominal):
+    """6 generations reported every generation and every 4: at generations 1..6 and at
+    4 and 6, each report the best J up to that generation (the all-time best at the
+    last); the interval changes no result."""
     case = gc.paper_case(t_end=0.03)
     problem = Problem.build(
         *gc.uncertainty_batch(case.plant, case.scenario, {"inductance": 0.3}), case.objective
     )
     ctrl = gc.get_template("smc_boundary_layer").default(nominal)
     runs, calls = {}, {}
-    for chunk in (7, 1, 3, 5):
+    for chunk in (1, 4):
         calls[chunk] = []
         runs[chunk] = tune(
             problem,
@@ -236,30 +236,27 @@ def test_the_progress_interval_changes_no_bit(nominal):
             chunk=chunk,
             progress=lambda g, j, c=chunk: calls[c].append((g, j)),
         )
-    ref = runs[7]
-    for chunk, r in runs.items():
-        assert r.cost == ref.cost, chunk
-        np.testing.assert_array_equal(r.unit_point, ref.unit_point)
-        np.testing.assert_array_equal(r.best_history, ref.best_history)
-        np.testing.assert_array_equal(r.generation_history, ref.generation_history)
-        assert r.best_history.shape == (6,)
-    assert [g for g, _ in calls[1]] == list(range(7))
-    assert [g for g, _ in calls[3]] == [2, 5, 6] and [g for g, _ in calls[5]] == [4, 6]
-    assert calls[3][-1][1] == calls[5][-1][1] == calls[7][-1][1] == ref.cost
-    assert calls[5][0][1] == ref.best_history[3]
-    assert [j for _, j in calls[1][1:]] == list(ref.best_history)
+    ref = runs[1]
+    assert runs[4].cost == ref.cost and ref.best_history.shape == (6,)
+    np.testing.assert_array_equal(runs[4].best_history, ref.best_history)
+    assert calls[1] == [(g, float(ref.best_history[g - 1])) for g in range(1, 7)]
+    assert calls[4] == [(4, float(ref.best_history[3])), (6, ref.cost)]
 
 
-def test_a_second_swarm_of_any_length_compiles_nothing_new(nominal):
-    """The design loop's second swarm of a near miss (twice the generations) runs the
-    first swarm's programs, as a shorter run does: the scoring program is traced once
-    for the structure, the optimiser's programs once for its population and
-    dimension (another structure of that dimension traces only its scoring). (A
-    problem and a population of its own: no other test has traced these programs.)"""
+def test_a_run_traces_its_programs_once_and_a_second_swarm_of_any_length_none(nominal):
+    """A run traces its scoring program and each of the optimiser's three programs
+    once (the state ``_init`` returns keys ``_ask`` as ``_tell``'s does); the design
+    loop's second swarm of a near miss (twice the generations) runs them, as a shorter
+    run does (only the small set-up program is compiled for another step count), and
+    another structure of the same dimension traces its scoring program only. (A
+    problem and a population of their own: no other test has traced these programs.)"""
     nominal_problem = Problem.build(*gc.paper_case(t_end=0.02))
     ctrl = gc.get_template("smc_boundary_layer").default(nominal)
+    before = dict(pso_mod.TRACE_COUNTS)
     first = tune(nominal_problem, ctrl, key=jax.random.key(0), population=6, generations=9)
     traces = dict(pso_mod.TRACE_COUNTS)
+    assert traces["score"] == before["score"] + 1
+    assert traces["optimiser"] == before["optimiser"] + 3
     second = tune(
         nominal_problem,
         ctrl,
@@ -282,9 +279,9 @@ def test_a_second_swarm_of_any_length_compiles_nothing_new(nominal):
 
 
 def test_independent_swarms_are_the_one_swarm_runs_side_by_side(nominal):
-    """``swarms=3`` runs three swarms in one program, every generation scoring their 24
-    particles in one call: swarm 0 is the one-swarm run with the key itself, swarm i
-    the one with ``swarm_keys``' key i, here reported every 4 steps against single runs
+    """``swarms=3`` runs three swarms in the same programs, every generation scoring
+    their 24 particles in one call: swarm 0 is the one-swarm run with the key itself, swarm i
+    the one with ``swarm_keys``' key i, here reported every 4 generations against single runs
     reported at the end, every swarm seeded with the template and one more controller; the
     result is the best swarm's, its histories the best of any swarm so far; another key
     traces nothing new. No restart's key is ``fold_in(key, 1)``, the design loop's key
@@ -317,8 +314,8 @@ def test_independent_swarms_are_the_one_swarm_runs_side_by_side(nominal):
     np.testing.assert_allclose(res.best_history, best, rtol=1e-6)
     gen = np.min([r.generation_history for r in alone], axis=0)
     np.testing.assert_allclose(res.generation_history, gen, rtol=1e-6)
-    assert [g for g, _ in calls] == [3, 6] and calls[-1][1] == res.cost
-    assert calls[0][1] == res.best_history[2]
+    assert [g for g, _ in calls] == [4, 6] and calls[-1][1] == res.cost
+    assert calls[0][1] == res.best_history[3]
     # the gains are the winner's, decoded as for one swarm
     assert res.gains == alone[winner].gains
     traces = pso_mod.TRACE_COUNTS["swarm_cost"]

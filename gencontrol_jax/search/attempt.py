@@ -256,7 +256,8 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
         if job.retune_near_miss and _near_miss(ev_batch or ev_nom):
             # the structure nearly meets the spec: a second, longer swarm seeded with the
             # first one's best (a new key), kept only if it is better; it runs the first
-            # one's compiled programs (any number of generations does)
+            # one's scoring and optimiser programs (any number of generations does; only
+            # the small set-up programs are compiled for its step and seed counts)
             res2 = tune(
                 tune_problem,
                 template,

@@ -2,8 +2,8 @@
 
 The batch axis is always present (a single nominal case has batch size 1), so one
 code path scores a controller on the nominal case or on an uncertainty batch:
-``vmap`` over the batch for one controller, and for a swarm one ``vmap`` over every
-(member, particle) pair.
+``vmap`` over the batch for one controller (a one-member batch: the member itself,
+the axis added after), and for a swarm one ``vmap`` over every (member, particle) pair.
 """
 
 from dataclasses import dataclass
@@ -190,9 +190,10 @@ class Problem(eqx.Module):
             # one member (the nominal case, a reference solve): simulated as it is, the
             # member axis added after. A vmap of one batches every loop of the
             # simulation (a diffrax solve's while loops became loops over a batch with
-            # a select at every step) and traces the scan body a second time: the
-            # reference solve's program traced and compiled in about half the time
-            # without it, to the same bits (benchmarks/compile_breakdown.py --nominal)
+            # a select at every step) and traced the scan body a second time; without
+            # it, to the same bits, the reference solve's first evaluation took 0.79 of
+            # the time and the fixed step's 0.74 (benchmarks/compile_breakdown.py
+            # --one-member-baseline)
             p, s = jax.tree.map(lambda a: a[0], (self.plants, self.scenarios))
             out = member(p, s, self._ids()[0])
             return jax.tree.map(lambda a: jnp.expand_dims(a, 0), out)

@@ -4,8 +4,9 @@ One generation = ``ask`` -> clip to the unit cube -> score the whole swarm
 (particles x scenarios) in **one** ``vmap`` -> ``tell``. The scoring is one jitted
 program per controller structure and problem shape (every generation of every run of
 that structure calls it, whatever the number of generations); the optimiser's own steps
-are programs of their own, the same for every structure of a population and dimension,
-compiled with LLVM's optimisations off (their work is microseconds). The swarm axis is
+are programs of their own, the same for every structure of a population, dimension and
+swarm count (at XLA's default level, as the scoring: at LLVM -O0 their multiply-adds
+round differently). The swarm axis is
 split over all local devices with ``shard_map`` (padded to a multiple of the device
 count with copies of particle 0 whose costs are dropped, so the same seed gives the same
 swarm on any device count).
@@ -168,12 +169,14 @@ def swarm_keys(key: jax.Array, swarms: int) -> jax.Array:
     return jnp.stack([key] + [jax.random.fold_in(base, i) for i in range(1, swarms)])
 
 
-#: XLA's options for the programs of the optimiser itself (keys, the initial
-#: population, ``init``, ``ask`` and ``tell``): LLVM's optimisations off. Their work is
-#: integer arithmetic (threefry), exact float steps and a few dozen multiply-adds per
-#: particle, so the bits are those of the default level (tests/test_program_cache.py),
-#: and at the default level their compile cost far more than their microseconds of work
-#: (benchmarks/compile_breakdown.py --setup-baseline measures both levels).
+#: XLA's options for the programs that only set a run up (the initial population and
+#: every step's key, ``_placeholder``, and the folded attempt key): LLVM's optimisations
+#: off. Their work is integer arithmetic (threefry) and exact float steps, so the bits
+#: are those of the default level (tests/test_program_cache.py), and at the default
+#: level their compile cost far more than their microseconds of work
+#: (benchmarks/compile_breakdown.py --setup-baseline measures both levels). Not for
+#: ``init``, ``ask`` and ``tell``: at -O0 their multiply-adds round differently (no
+#: fused multiply-adds), and the swarm's J moved.
 SETUP_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
@@ -308,8 +311,8 @@ def minimize(
     seeds the first particles; the others are uniform. Positions are clipped into the
     cube after every ``ask``. ``swarms`` independent swarms (keys :func:`swarm_keys`,
     each seeded with ``z_first``) run side by side, all their particles scored in one
-    ``fitness_fn`` call per generation. ``progress(step, best_J)`` every ``chunk``
-    steps and after the last.
+    ``fitness_fn`` call per generation. ``progress(step, best_J)`` at every ``chunk``-th
+    step and at the last.
     Returns the all-time best point, its fitness and the per-generation history (of
     all swarms: the best of any swarm so far).
     """
@@ -335,6 +338,10 @@ def minimize(
         # each program then sees the same input shardings every step (one compile)
         replicated = NamedSharding(mesh, PartitionSpec())
         pop0, k_init, keys = jax.device_put((pop0, k_init, keys), replicated)
+        # (the problem's and the optimiser's parameters too, once: as single-device
+        # arrays they were copied to every device at every call)
+        dyn, static = eqx.partition((args, params), eqx.is_array)
+        args, params = eqx.combine(jax.device_put(dyn, replicated), static)
     # Step 0 scores the initial population and initialises the optimiser with it; every
     # later step is a generation (ask, clip, score, tell). Only the scoring program
     # depends on the structure: the optimiser's are the same for every structure of
@@ -355,11 +362,12 @@ def minimize(
         fits.append(fit)
         bests.append(state.best_fitness)
         picks.append(None if details is None else (pop, details))
-        if progress is not None and ((step + 1) % every == 0 or step == n_steps - 1):
+        if progress is not None and ((step > 0 and step % every == 0) or step == n_steps - 1):
             progress(step, float(np.min(np.asarray(state.best_fitness))))
-    fits = np.stack([np.asarray(f) for f in fits])  # (step, [swarm,] particle)
+    fits, bests, picks = jax.device_get((fits, bests, picks))  # (all copies at once)
+    fits = np.stack(fits)  # (step, [swarm,] particle)
     gen_all = np.min(np.where(np.isnan(fits), np.inf, fits), axis=-1)  # (step 0 included)
-    best_hist = np.stack([np.asarray(b) for b in bests])[1:]
+    best_hist = np.stack(bests)[1:]
     gen_hist = gen_all[1:]
     best, cost, costs = np.asarray(state.best_solution), np.asarray(state.best_fitness), None
     winner = None
@@ -372,7 +380,7 @@ def minimize(
         best_hist, gen_hist = best_hist.min(axis=1), gen_hist.min(axis=1)
     details = None
     if picks[0] is not None:
-        steps = jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *picks)
+        steps = jax.tree.map(lambda *a: np.stack(a), *picks)
         del picks
         details = _best_details(gen_all, (fits, *steps), best, float(cost), winner)
     return SwarmResult(
@@ -439,16 +447,17 @@ def tune(
     - ``key``: PRNG key (keyword-only; same key, same result).
     - ``population``, ``generations``: swarm size (exactly; the sharded evaluation pads
       it) and number of generations.
-    - ``chunk``: steps between ``progress`` calls (the last step is always reported);
+    - ``chunk``: generations between ``progress`` calls (the last is always reported);
       it changes no result and no program.
     - ``devices``: devices to shard the swarm over (default: all local devices).
     - ``polish_steps``: Adam steps on ``jax.grad`` of J from the PSO best (same unit-cube
       parameters and bounds); the polished gains are kept only if J drops.
     - ``seeds``: more controllers of the same structure whose gains seed particles
       (for instance the gains a parent structure was tuned to).
-    - ``progress``: ``progress(generations_done, best_J)`` every ``chunk`` steps.
+    - ``progress``: ``progress(generations_done, best_J)`` every ``chunk`` generations
+      and after the last.
     - ``swarms``: independent swarms of ``population`` particles each, run side by
-      side in the same program (restarts: swarm 0 is the one-swarm run with ``key``,
+      side in the same programs (restarts: swarm 0 is the one-swarm run with ``key``,
       swarm ``i`` the one-swarm run with :func:`swarm_keys`'s key ``i``); every generation scores
       all their particles in one call, ``swarms x population x members`` lanes. The
       result is the best swarm's (``swarm_costs``: each one's J). A different PSO
