@@ -88,15 +88,13 @@ def measure(template: str) -> dict:
 
 def _vmap_of_one() -> None:
     """Problem.costs as before: every problem through ``jax.vmap``, a one-member one too."""
+    import jax
+
     from gencontrol_jax.tuning.problem import Problem
 
     def costs(self, controller, record=False):
-        def member(p, s, i):
-            return self._scored(p, controller, s, record, self._member_implementation(i))[:4]
-
+        member = self.member_fn(controller, record)
         return jax.vmap(member)(self.plants, self.scenarios, self._ids())
-
-    import jax
 
     Problem.costs = costs
 
@@ -104,7 +102,6 @@ def _vmap_of_one() -> None:
 def measure_one_member(template: str) -> dict:
     """The first evaluation of the nominal problem with the reference solver and with
     the fixed step: wall time, trace / lowering / backend compile, J (as hex)."""
-    import jax
     from jax import monitoring
 
     from gencontrol_jax.integrators import Diffrax
@@ -130,22 +127,27 @@ def measure_one_member(template: str) -> dict:
         wall = time.perf_counter() - t
         kinds = {k: sum(d for e, d in events if e == k) for k in {e for e, _ in events}}
         out[label] = {"first_s": wall, "J": float(ev.cost).hex(), **kinds}
-    del jax
     return out
+
+
+def _child(template: str, variant: str, flags: list[str]) -> dict:
+    """This script's ``--json`` measurement in a fresh child process (``flags``: its
+    variant's), parsed."""
+    out = subprocess.run(
+        [sys.executable, __file__, "--template", template, "--json", *flags],
+        capture_output=True,
+        text=True,
+    )
+    if out.returncode != 0:
+        raise SystemExit(f"the {variant} child failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def one_member_baseline(template: str, n: int) -> dict:
     rows = {"vmap of one": [], "the member itself": []}
     for _ in range(n):
         for variant, flag in (("vmap of one", ["--vmap-of-one"]), ("the member itself", [])):
-            out = subprocess.run(
-                [sys.executable, __file__, "--template", template, "--json", "--one-member", *flag],
-                capture_output=True,
-                text=True,
-            )
-            if out.returncode != 0:
-                raise SystemExit(f"the {variant} child failed:\n{out.stderr[-3000:]}")
-            r = json.loads(out.stdout.strip().splitlines()[-1])
+            r = _child(template, variant, ["--one-member", *flag])
             rows[variant].append(r)
             for label, x in r.items():
                 print(
@@ -181,14 +183,7 @@ def setup_baseline(template: str, n: int) -> dict:
     rows = {"default level": [], "SETUP_OPTIONS": []}
     for _ in range(n):
         for variant, flag in (("default level", ["--default-setup"]), ("SETUP_OPTIONS", [])):
-            out = subprocess.run(
-                [sys.executable, __file__, "--template", template, "--json", *flag],
-                capture_output=True,
-                text=True,
-            )
-            if out.returncode != 0:
-                raise SystemExit(f"the {variant} child failed:\n{out.stderr[-3000:]}")
-            r = json.loads(out.stdout.strip().splitlines()[-1])
+            r = _child(template, variant, flag)
             rows[variant].append(r)
             print(
                 f"{variant:14s} set-up programs' backend compile {r['setup_backend_s']:.3f} s,"

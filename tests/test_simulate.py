@@ -264,9 +264,7 @@ def test_a_one_member_problem_is_simulated_without_a_vmap_to_the_same_bits(nomin
     ctrl = gc.get_template("adaptive_smc").default(nominal)
 
     def vmap_of_one(problem, record):
-        def member(p, s, i):
-            return problem._scored(p, ctrl, s, record, problem._member_implementation(i))[:4]
-
+        member = problem.member_fn(ctrl, record)
         return jax.vmap(member)(problem.plants, problem.scenarios, problem._ids())
 
     calls = []

@@ -183,9 +183,7 @@ class Problem(eqx.Module):
         """Per-member J (shape ``(batch,)``), metrics, linear figures (or ``None``) and
         the trajectories (``None`` unless ``record``), from one simulation per member."""
 
-        def member(p, s, i):
-            return self._scored(p, controller, s, record, self._member_implementation(i))[:4]
-
+        member = self.member_fn(controller, record)
         if self.batch_size == 1:
             # one member (the nominal case, a reference solve): simulated as it is, the
             # member axis added after. A vmap of one batches every loop of the
@@ -198,6 +196,16 @@ class Problem(eqx.Module):
             out = member(p, s, self._ids()[0])
             return jax.tree.map(lambda a: jnp.expand_dims(a, 0), out)
         return jax.vmap(member)(self.plants, self.scenarios, self._ids())
+
+    def member_fn(self, controller: AbstractController, record: bool = False):
+        """``f(plant, scenario, index) -> (J, metrics, figures, trajectory)``: one
+        member's simulation, from its plant, scenario and member index (its noise key);
+        :meth:`costs` maps it over the batch."""
+
+        def member(p, s, i):
+            return self._scored(p, controller, s, record, self._member_implementation(i))[:4]
+
+        return member
 
     def _ids(self):
         return np.arange(self.batch_size) if self.member_ids is None else self.member_ids
