@@ -20,17 +20,25 @@ LEFT_FOR_REPORT: list = []
 #: whether their clock ran), and that clock
 TEMPLATES_BEGAN: list = []
 CLOCKS: list = []
+#: the design rounds done when the run asked for the report's worker, at each ask
+PRESTARTS: list = []
 
 
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory, paper):
     import threading
 
-    from gencontrol_jax.search import verification
+    from gencontrol_jax.search import loop, verification
 
     plant, scenario, _ = paper
     run_dir = tmp_path_factory.mktemp("report") / "run"
     tune = verification.tune_baselines
+    prestart = loop.prestart
+
+    def asked(*args, **kwargs):
+        log = run_dir / "events.jsonl"  # (none yet: the run's first worker)
+        PRESTARTS.append(log.read_text().count('"type": "round_done"') if log.exists() else None)
+        return prestart(*args, **kwargs)
 
     def templates(*args, **kwargs):
         rounds = (run_dir / "events.jsonl").read_text().count('"type": "round_done"')
@@ -41,6 +49,7 @@ def small_run(tmp_path_factory, paper):
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(verification, "tune_baselines", templates)
+        mp.setattr(loop, "prestart", asked)
         design(
             plant,
             scenario,
@@ -56,13 +65,18 @@ def small_run(tmp_path_factory, paper):
 
 def test_report_is_self_contained(small_run, monkeypatch):
     """The report, from its run folder; its worker is the one the run started as its
-    rounds ended (``report_follows``): no worker starts here. The comparison templates
+    last round began (``report_follows``: it imports JAX beside that round's candidate,
+    not after the run): no worker starts here. The comparison templates
     were tuned beside the rounds, in a thread of their own that began before any round
     ended. The convergence plot is drawn while the worker simulates (after the task
     went out), the waveform figures while it still runs the linear analysis."""
     from gencontrol_jax.report import build
 
     assert TEMPLATES_BEGAN == [("gencontrol-baselines", 0, False)]
+    # (the run's first worker, before its folder exists;) the report's asked for as the
+    # second (last: two attempts) round began, and again after the rounds (that one
+    # running still: kept)
+    assert PRESTARTS == [None, 1, 2]
     assert CLOCKS[0].is_set()  # set as the rounds ended
     (left,) = LEFT_FOR_REPORT
     assert left.proc.poll() is None

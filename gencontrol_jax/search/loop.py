@@ -315,6 +315,17 @@ class _Runner:
                 beside.cancel()
             raise
 
+    def _prestart_report_worker(self) -> None:
+        """The report's worker (a local pool, whatever ran the candidates) imports JAX
+        while the run ends; the report's pool adopts it (:func:`prestart`: a no-op while
+        one is prestarted). Only a head start: a worker that cannot start now fails in
+        the report. A round's candidate that finds no spare worker adopts it instead
+        (the report then starts its own, as without one)."""
+        try:
+            prestart()
+        except Exception:
+            discard_prestarted()
+
     def _baselines_beside(self) -> BaselinesBeside | None:
         """The comparison templates, started now beside the rounds (local workers); on
         Ray they run as a round of tasks after the design (``None``)."""
@@ -358,7 +369,14 @@ class _Runner:
             # the last round of a run with no task after it: no spare worker for its
             # last candidate (it would take a core from that candidate's swarm)
             last = budget.last_round(self.history) and not after
-            self.attempts(cands[: budget.room(self.history)], round_, self.record, last=last)
+            todo = cands[: budget.room(self.history)]
+            if self.report_follows and (
+                last or len(self.history.attempts) + len(todo) >= s.max_attempts
+            ):
+                # the run's last round: the report's worker imports JAX beside it (its
+                # candidate compiles on one core most of a first run), not after it
+                self._prestart_report_worker()
+            self.attempts(todo, round_, self.record, last=last)
             budget.close_round(self.history, round_)
             best = self.history.best
             self.emit(
@@ -377,13 +395,9 @@ class _Runner:
             self.history.attempts[best.id] = best
         verification = verification_of(best)
         if self.report_follows and best is not None:
-            # the report's worker (a local pool, whatever ran the candidates) imports
-            # JAX while the comparison templates finish; the report's pool adopts it.
-            # Only a head start: a worker that cannot start now fails in the report.
-            try:
-                prestart()
-            except Exception:
-                discard_prestarted()
+            # (started in the last round already, unless a task since took it: the
+            # finalist checks of a best design that had not reached them)
+            self._prestart_report_worker()
         if beside is not None:
             beside.join()
         else:
