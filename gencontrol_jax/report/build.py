@@ -20,6 +20,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.ticker import LogFormatter, MaxNLocator
 
 from ..search.history import Attempt, rank
 from ..search.llm import cost_text, usage_of
@@ -37,9 +38,26 @@ def _array(b64: str) -> np.ndarray:
     return np.load(io.BytesIO(base64.b64decode(b64)), allow_pickle=False)
 
 
+def _margins(fig, left=0.85, right=0.2, bottom=0.55, top=0.4, wspace=None, hspace=None):
+    """Fixed margins around the axes, in inches (they hold the tick labels, the axis
+    labels and a title). A layout found from the contents (a tight bounding box, a
+    constrained layout) lays the whole figure out once more before it is drawn: that
+    took as long again as the drawing."""
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(
+        left=left / w,
+        right=1 - right / w,
+        bottom=bottom / h,
+        top=1 - top / h,
+        wspace=wspace,
+        hspace=hspace,
+    )
+
+
 def _png(fig) -> bytes:
+    """The figure as PNG bytes, at its own size (its margins are fixed: :func:`_margins`)."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=110)
     plt.close(fig)
     return buf.getvalue()
 
@@ -52,9 +70,17 @@ def _convergence(attempts: list[Attempt]) -> bytes:
     best = np.minimum.accumulate(costs) if costs else []
     ax.semilogy(ids, costs, "o", color="0.6", label="J of each tuned attempt")
     ax.semilogy(ids, best, "-", color="C0", lw=2, label="best J so far")
+    last = max(ids, default=0)
     for a in ok:
+        # right of its point, but left of the last attempt's (inside the axes)
+        left = a.id == last and len(ids) > 1
         ax.annotate(
-            a.class_name, (a.id, a.cost), textcoords="offset points", xytext=(4, 4), fontsize=7
+            a.class_name,
+            (a.id, a.cost),
+            textcoords="offset points",
+            xytext=(-4, 4) if left else (4, 4),
+            ha="right" if left else "left",
+            fontsize=7,
         )
     for a in attempts:
         if not a.ok:
@@ -63,7 +89,12 @@ def _convergence(attempts: list[Attempt]) -> bytes:
     ax.set_ylabel("J (lower is better)")
     ax.set_title("Convergence of the objective over design iterations")
     ax.grid(True, which="both", alpha=0.3)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # attempts are numbered
+    # J's ticks as plain numbers (2, 5, 10, 20), the decades' and the minor ones alike
+    ax.yaxis.set_major_formatter(LogFormatter())
+    ax.yaxis.set_minor_formatter(LogFormatter(labelOnlyBase=False, minor_thresholds=(2, 0.4)))
     ax.legend(fontsize=8)
+    _margins(fig)
     return _png(fig)
 
 
@@ -113,6 +144,7 @@ def _waveforms(
         fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
         _waveform_column(axes, plant, waveforms)
         axes[0].set_title(title)
+        _margins(fig, hspace=0.12)
         return _png(fig)
     fig, axes = plt.subplots(3, 2, figsize=(14, 7), sharex=True, sharey="row")
     _waveform_column(axes[:, 0], plant, ideal)
@@ -120,6 +152,7 @@ def _waveforms(
     axes[0, 0].set_title("Nominal case, ideal loop")
     axes[0, 1].set_title("Nominal case, as implemented")
     fig.suptitle(f"as implemented: {effects}", fontsize=9)
+    _margins(fig, top=0.6, wspace=0.06, hspace=0.12)
     return _png(fig)
 
 
@@ -163,6 +196,7 @@ def _envelope(plant, env: dict, reference) -> bytes:
     ax.set_title("Final controller over the uncertainty batch")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
+    _margins(fig)
     return _png(fig)
 
 
@@ -224,16 +258,16 @@ def _linear(data: dict | None):
         measurement_names=tuple(data["measurement_names"]),
         set_aside=tuple(data["set_aside"]),
     )
-    fig = plt.figure(figsize=(11, 4.2))
-    ax_mag = fig.add_subplot(2, 2, 1)
-    ax_ph = fig.add_subplot(2, 2, 3, sharex=ax_mag)
-    ax_ny = fig.add_subplot(1, 2, 2)
+    fig = plt.figure(figsize=(10, 4.2))
+    # the Nyquist plot is square (equal axes): its column as wide as the figure is tall
+    grid = fig.add_gridspec(2, 2, width_ratios=(1.75, 1))
+    ax_mag = fig.add_subplot(grid[0, 0])
+    ax_ph = fig.add_subplot(grid[1, 0], sharex=ax_mag)
+    ax_ny = fig.add_subplot(grid[:, 1])
     plot_bode(a, ax=[ax_mag, ax_ph])
     plot_nyquist(a, ax=ax_ny)
-    # fixed spacing (tight_layout would draw the figure twice more to find it); the
-    # saved image is cropped to its contents (bbox_inches="tight")
     ax_mag.tick_params(labelbottom=False)  # the phase plot below shares its frequencies
-    fig.subplots_adjust(left=0.07, right=0.97, bottom=0.12, top=0.9, wspace=0.12, hspace=0.08)
+    _margins(fig, wspace=0.2, hspace=0.08)
     rows = [
         ["phase margin", f"{a.phase_margin:.2f} deg at {a.gain_crossover:.4g} rad/s"],
         ["gain margin", f"{a.gain_margin_db:.2f} dB at {a.phase_crossover:.4g} rad/s"],
