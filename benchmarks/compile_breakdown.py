@@ -15,6 +15,13 @@ one-member problem: simulated through a ``vmap`` of one (as before), then as the
 library simulates it now (the member itself, the axis added after); it prints each
 program's trace, lowering and backend compile, the first call's wall time and J's bits.
 
+With ``--optimiser-beside-baseline N`` it runs the first measurement in 2N fresh child
+processes, alternating, with the program cache on in a fresh folder (as the candidate
+workers run it): the optimiser's programs (``_init``, ``_ask``, ``_tell``) compiled at
+their first calls, after the scoring program (as before), then as the library compiles
+them, in a thread started once the scoring program is lowered, beside its backend
+compile; it prints each child's first tune and J, and the medians' ratio.
+
 With ``--setup-baseline N`` it runs the first measurement in 2N fresh child processes,
 alternating: the run's set-up programs (``pso._placeholder``, the folded key) compiled
 at XLA's default level, then as the library compiles them (``pso.SETUP_OPTIONS``: LLVM's
@@ -22,7 +29,7 @@ optimisations off), and prints each child's backend compile of those programs an
 first tune, with the medians' ratio.
 
     python benchmarks/compile_breakdown.py [--template smc_boundary_layer]
-        [--setup-baseline 3] [--one-member-baseline 3]
+        [--setup-baseline 3] [--one-member-baseline 3] [--optimiser-beside-baseline 3]
 """
 
 import argparse
@@ -179,6 +186,48 @@ def show(template: str, r: dict) -> None:
         print(f"  {d:6.2f} s  {name}")
 
 
+def _optimiser_after_scoring() -> None:
+    """The optimiser's programs compiled as before: each at its first call, after the
+    scoring program's compile (nothing started beside it)."""
+    from gencontrol_jax.tuning import pso
+
+    pso._compile_optimiser_beside = lambda *args: None
+
+
+def _with_program_cache() -> None:
+    """The program cache on, in a fresh folder, as the candidate workers run."""
+    import tempfile
+
+    from gencontrol_jax import _program_cache as program_cache
+
+    program_cache.enable(tempfile.mkdtemp(prefix="gencontrol-programs-"))
+
+
+def optimiser_beside_baseline(template: str, n: int) -> dict:
+    """A fresh process's first tune with the program cache on (as in a worker): the
+    optimiser's programs compiled after the scoring program, then beside its compile."""
+    variants = {
+        "after scoring": ["--program-cache", "--optimiser-after"],
+        "beside": ["--program-cache"],
+    }
+    rows = {v: [] for v in variants}
+    for _ in range(n):
+        for variant, flags in variants.items():
+            r = _child(template, variant, flags)
+            rows[variant].append(r)
+            print(
+                f"{variant:13s} first tune {r['first_s']:.2f} s, second {r['second_s']:.2f} s,"
+                f" J {r['cost']:.6f}",
+                flush=True,
+            )
+    med = {v: statistics.median(r["first_s"] for r in rs) for v, rs in rows.items()}
+    a, b = med["after scoring"], med["beside"]
+    print(f"median first tune {a:.2f} -> {b:.2f} s ({b / a:.2f})")
+    costs = {r["cost"] for rs in rows.values() for r in rs}
+    print(f"J in every child: {sorted(costs)} ({'identical' if len(costs) == 1 else 'DIFFER'})")
+    return {"rows": rows, "medians": med}
+
+
 def setup_baseline(template: str, n: int) -> dict:
     rows = {"default level": [], "SETUP_OPTIONS": []}
     for _ in range(n):
@@ -224,6 +273,16 @@ def main() -> dict:
         help="N alternations of child processes: the nominal problem's first evaluation "
         "(reference solver, fixed step) through a vmap of one, then as the library runs it",
     )
+    ap.add_argument(
+        "--optimiser-beside-baseline",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N alternations of child processes, the program cache on (as in a worker): "
+        "the optimiser's programs compiled after the scoring program, then beside it",
+    )
+    ap.add_argument("--program-cache", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--optimiser-after", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--one-member", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--vmap-of-one", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--default-setup", action="store_true", help=argparse.SUPPRESS)
@@ -239,8 +298,14 @@ def main() -> dict:
         r = measure_one_member(args.template)
         print(json.dumps(r))
         return r
+    if args.optimiser_beside_baseline:
+        return optimiser_beside_baseline(args.template, args.optimiser_beside_baseline)
     if args.default_setup:
         _setup_at_default_level()
+    if args.program_cache:
+        _with_program_cache()
+    if args.optimiser_after:
+        _optimiser_after_scoring()
     r = measure(args.template)
     if args.json:
         print(json.dumps({k: v for k, v in r.items() if k != "events"}))

@@ -541,6 +541,31 @@ def _persistent_cache_off():
                 compilation_cache.reset_cache()
 
 
+_AFTER_LOWERING = threading.local()
+
+
+@contextlib.contextmanager
+def after_lowering(callback: Callable[[], None]):
+    """Within the block, ``callback()`` is called (once, in this thread) when a program
+    this thread compiles has been traced and lowered, before XLA's backend compile,
+    which runs outside the interpreter's lock: work started there (another thread's
+    tracing) overlaps the compile. Not called when no program is compiled (every call
+    loaded or held)."""
+    previous = getattr(_AFTER_LOWERING, "callback", None)
+    _AFTER_LOWERING.callback = callback
+    try:
+        yield
+    finally:
+        _AFTER_LOWERING.callback = previous
+
+
+def _lowered() -> None:
+    callback = getattr(_AFTER_LOWERING, "callback", None)
+    if callback is not None:
+        _AFTER_LOWERING.callback = None  # (once)
+        callback()
+
+
 def forget() -> None:
     """Drop the programs this process holds: the next call of each loads it from the
     folder, as a new process would."""
@@ -559,6 +584,8 @@ class _CachedJit:
         self._jit = eqx.filter_jit(fn, **jit_options)
         self._loaded: dict[str, _Entry] = {}
         self._keys: dict[tuple, str] = {}  # _memo_key -> _key
+        self._locks: dict[str, threading.RLock] = {}  # key -> its build's (_building)
+        self._locks_lock = threading.Lock()
         _INSTANCES.add(self)
 
     def __call__(self, *args, **kwargs):
@@ -578,21 +605,34 @@ class _CachedJit:
             return self._jit(*args)
         entry = self._loaded.get(key)
         if entry is None:
-            entry = self._load(key, leaves)
-            if entry is not None:
-                try:  # a stored program that cannot run is compiled again
-                    out = jax.block_until_ready(entry.call(*leaves))
-                except jax.errors.JaxRuntimeError:
-                    stats["broken"] += 1
-                    (_DIR / f"{key}.program").unlink(missing_ok=True)
-                    entry = None
-                else:
-                    _count("loaded", loaded_log, self._fn.__name__)
-                    self._loaded[key] = entry
-                    return self._unflatten(entry, out)
-            _count("compiled", compiled_log, self._fn.__name__)
-            entry = self._loaded[key] = self._build(key, static, leaves, dyn_tree)
+            with self._building(key):  # (another thread's build of it: waited for)
+                entry = self._loaded.get(key)
+                if entry is None:
+                    entry = self._load(key, leaves)
+                    if entry is not None:
+                        try:  # a stored program that cannot run is compiled again
+                            out = jax.block_until_ready(entry.call(*leaves))
+                        except jax.errors.JaxRuntimeError:
+                            stats["broken"] += 1
+                            (_DIR / f"{key}.program").unlink(missing_ok=True)
+                            entry = None
+                        else:
+                            _count("loaded", loaded_log, self._fn.__name__)
+                            self._loaded[key] = entry
+                            return self._unflatten(entry, out)
+                    _count("compiled", compiled_log, self._fn.__name__)
+                    entry = self._loaded[key] = self._build(key, static, leaves, dyn_tree)
         return self._unflatten(entry, entry.call(*leaves))
+
+    @contextlib.contextmanager
+    def _building(self, key: str):
+        """One thread at a time loads or compiles the program of ``key``: a thread that
+        asks for it meanwhile waits for that one's (two threads that need the same
+        program at once, as :func:`after_lowering`'s work and the calls after it)."""
+        with self._locks_lock:
+            lock = self._locks.setdefault(key, threading.RLock())
+        with lock:
+            yield
 
     def _key(self, static, leaves, dyn_tree) -> str:
         """The call's key, computed once per distinct call in this process (a swarm's
@@ -656,6 +696,7 @@ class _CachedJit:
 
         flat.__name__ = flat.__qualname__ = self._fn.__name__  # the program's name, as before
         lowered = jax.jit(flat, compiler_options=self._options or None).lower(*leaves)
+        _lowered()
         with _persistent_cache_off():
             compiled = lowered.compile()
         out_tree, out_static = box["out"]
@@ -727,6 +768,7 @@ def jit(fn: Callable | None = None, *, compiler_options: dict | None = None) -> 
 
 __all__ = [
     "Unkeyable",
+    "after_lowering",
     "compiled_since",
     "counts_since",
     "enable",

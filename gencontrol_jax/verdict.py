@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._threads import with_this_threads_jax_settings
 from .integrators import RK4, Diffrax
 from .plants import AbstractConverter
 from .tuning.problem import Evaluation, Problem, evaluate
@@ -277,25 +278,6 @@ def to_float64(tree):
     return jax.tree.map(lambda a: a.astype(jnp.float64) if eqx.is_inexact_array(a) else a, tree)
 
 
-def _with_this_threads_jax_settings(fn):
-    """``fn`` run in another thread under the JAX settings of the calling one: JAX's
-    context managers (``jax.enable_x64``, ``jax.default_device``,
-    ``jax.default_matmul_precision``) hold for the thread that entered them only."""
-    x64 = jax.config.jax_enable_x64
-    device = jax.config.jax_default_device
-    precision = jax.config.jax_default_matmul_precision
-
-    def run(*args):
-        with (
-            jax.enable_x64(x64),
-            jax.default_device(device),
-            jax.default_matmul_precision(precision),
-        ):
-            return fn(*args)
-
-    return run
-
-
 def verify(
     nominal_problem: Problem,
     controller,
@@ -328,7 +310,7 @@ def verify(
     # The switched model and the reference solve are independent programs: traced,
     # compiled and run in two threads (on a first run their compile is most of the
     # check; XLA compiles and runs outside the interpreter's lock).
-    in_this_thread = _with_this_threads_jax_settings(evaluate)
+    in_this_thread = with_this_threads_jax_settings(evaluate)
     with concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="verify") as pool:
         switched = None
         if twin is not None:

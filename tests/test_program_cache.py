@@ -524,3 +524,72 @@ def test_threads_that_compile_at_once_share_the_persistent_cache_switch():
         assert jax.config.jax_enable_compilation_cache is True
     finally:
         jax.config.update("jax_enable_compilation_cache", was)
+
+
+def test_two_threads_that_need_one_program_compile_it_once(problem, nominal, cache):
+    """A thread that asks for a program another thread is compiling waits for that one's
+    compile (the per-program lock), and both get the same numbers."""
+    import threading
+
+    ctrl = load_controller_class(SMC).default(nominal)
+    before = dict(pc.stats)
+    seen, listener = _traces("_evaluate")
+    results = [None, None]
+
+    def run(i):
+        results[i] = evaluate(problem, ctrl)
+
+    try:
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+    finally:
+        _unregister(listener)
+    assert len(seen) == 1  # one trace (two without the lock: each thread its own)
+    assert pc.counts_since(before)["compiled"] == 1
+    _same(results[0], results[1])
+
+
+def test_the_optimiser_compiles_beside_the_scoring_program(problem, nominal, cache):
+    """A first tune with the program cache on: the optimiser's programs (init, ask,
+    tell) are traced and compiled once each, in a thread of their own started when the
+    scoring program has been lowered (its backend compile runs outside the interpreter's
+    lock), the scoring program in the caller's thread; and the swarm is the one whose
+    optimiser programs compile at their first calls, to the bit."""
+    import threading
+
+    from gencontrol_jax.tuning import pso
+
+    compiled = []
+
+    def listener(name, duration, **kw):
+        if name.endswith("backend_compile_duration"):
+            compiled.append((str(kw.get("fun_name")), threading.current_thread().name))
+
+    ctrl = gc.get_template("smc_boundary_layer").default(nominal)
+    kw = dict(key=jax.random.key(5), population=8, generations=3)
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        counts = dict(pso.TRACE_COUNTS)
+        beside = tune(problem, ctrl, **kw)
+        traced = {k: pso.TRACE_COUNTS[k] - counts[k] for k in counts}
+    finally:
+        _unregister(listener)
+    assert traced["optimiser"] == 3 and traced["score"] == 1  # (a stand-in keyed anew: 6)
+    where = {name.split("(")[-1].rstrip(")"): thread for name, thread in compiled}
+    for fn in ("_init", "_ask", "_tell"):
+        assert where[fn] == "gencontrol-optimiser-compile", compiled
+    assert where["_score"] == threading.current_thread().name, compiled
+    pc.enable(cache.parent / "programs-after")  # a fresh folder: everything compiled anew
+    pc.forget()
+    original = pso._compile_optimiser_beside
+    pso._compile_optimiser_beside = lambda *args: None  # compiled at their first calls
+    try:
+        after = tune(problem, ctrl, **kw)
+    finally:
+        pso._compile_optimiser_beside = original
+    assert beside.cost == after.cost
+    np.testing.assert_array_equal(beside.unit_point, after.unit_point)
+    np.testing.assert_array_equal(beside.best_history, after.best_history)

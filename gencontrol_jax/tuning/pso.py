@@ -13,6 +13,7 @@ swarm on any device count).
 """
 
 import functools
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -24,6 +25,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .. import _program_cache as program_cache
+from .._threads import with_this_threads_jax_settings
 from ..controllers import AbstractController
 from .problem import Evaluation, Problem, evaluation_from_swarm
 from .space import ParameterSpace
@@ -266,6 +268,30 @@ def _score(pop, fitness_fn, args, swarms: int, replicated):
     return fit, details
 
 
+def _compile_optimiser_beside(k_init, pop0, key, strategy, params, swarms, replicated) -> None:
+    """The optimiser's programs (``_init``, ``_ask``, ``_tell``) compiled in a thread of
+    their own, started as step 0's scoring program has been lowered: they trace while
+    XLA compiles that one outside the interpreter's lock, and compile beside it. The
+    thread runs each once on a stand-in fitness of the scoring program's shape, dtype
+    and sharding (the programs are the same for any values; its results are dropped);
+    a call of one of them meanwhile waits for its compile (the program cache's
+    per-program lock), and any error here is left to the steps' own calls to meet."""
+    shape = pop0.shape[:-1]  # ([swarm,] particle)
+    sharding = replicated if replicated is not None else pop0.sharding
+
+    def body() -> None:
+        try:
+            fit = jax.device_put(np.zeros(shape, jnp.result_type(float)), sharding)
+            state = _init(k_init, pop0, fit, strategy, params, swarms)
+            pop, asked_state, k_tell = _ask(state, key, strategy, params, swarms)
+            _tell(k_tell, pop, fit, asked_state, strategy, params, swarms)
+        except Exception:  # (the steps' calls compile it themselves, and raise)
+            pass
+
+    run = with_this_threads_jax_settings(body)
+    threading.Thread(target=run, name="gencontrol-optimiser-compile", daemon=True).start()
+
+
 def device_mesh(devices=None) -> Mesh:
     devices = jax.local_devices() if devices is None else list(devices)
     return Mesh(np.array(devices), ("swarm",))
@@ -349,12 +375,17 @@ def minimize(
     # them; the host reads their results at the progress reports and at the end.
     fits, bests, picks = [], [], []
     state = None
+    # the optimiser's programs compile beside the scoring program's backend compile
+    optimiser = (k_init, pop0, keys[min(1, n_steps - 1)], strategy, params, swarms, replicated)
+    with program_cache.after_lowering(lambda: _compile_optimiser_beside(*optimiser)):
+        first = _score(pop0, fitness_fn, args, swarms, replicated)
     for step in range(n_steps):
         if step == 0:
             pop = pop0
+            fit, details = first
         else:
             pop, asked_state, k_tell = _ask(state, keys[step], strategy, params, swarms)
-        fit, details = _score(pop, fitness_fn, args, swarms, replicated)
+            fit, details = _score(pop, fitness_fn, args, swarms, replicated)
         if step == 0:
             state = _init(k_init, pop0, fit, strategy, params, swarms)
         else:
