@@ -255,8 +255,12 @@ def test_report_html_shows_the_plots_in_a_headless_browser(small_run, tmp_path):
 def test_the_report_takes_the_final_nominal_run_from_its_batch_run(monkeypatch):
     """The report's worker records the final controller once, on the batch: its nominal
     waveforms are the batch's member 0 (the nominal case, as the design loop scores
-    it), not a second recorded simulation of the nominal problem."""
+    it), not a second recorded simulation of the nominal problem. Each controller's
+    recorded runs and the final one's linear analysis run in threads of their own (on a
+    first run their compiles overlap); the waveforms go out as one event, before the
+    result."""
     import io
+    import threading
 
     import numpy as np
 
@@ -269,11 +273,12 @@ def test_the_report_takes_the_final_nominal_run_from_its_batch_run(monkeypatch):
         *gc.uncertainty_batch(case.plant, case.scenario, {"inductance": 0.3}), case.objective
     )
     assert batch_problem.leads(nominal_problem)
-    calls = []
+    calls, threads = [], []
     real = tuning.evaluate
 
     def counted(problem, controller, **kwargs):
         calls.append((problem.batch_size, kwargs.get("record", False)))
+        threads.append(threading.current_thread().name)
         return real(problem, controller, **kwargs)
 
     monkeypatch.setattr(tuning, "evaluate", counted)
@@ -291,8 +296,8 @@ def test_the_report_takes_the_final_nominal_run_from_its_batch_run(monkeypatch):
     sent = []
     linear = tasks._linear
 
-    def analysed(*args):  # the recorded runs went out before the linear analysis
-        assert [kind for kind, _ in sent] == ["report_started", "report_waveforms"]
+    def analysed(*args):
+        threads.append(threading.current_thread().name)
         return linear(*args)
 
     monkeypatch.setattr(tasks, "_linear", analysed)
@@ -303,7 +308,9 @@ def test_the_report_takes_the_final_nominal_run_from_its_batch_run(monkeypatch):
     assert started == "report_started"
     assert kind == "report_waveforms" and "linear" in rest and "waveforms" not in rest
     recorded = [c for c in calls if c[1]]
-    assert recorded == [(1, True), (batch_problem.batch_size, True)]
+    assert sorted(recorded) == [(1, True), (batch_problem.batch_size, True)]
+    # the two recorded runs and the linear analysis, each in a thread of the task's
+    assert len(threads) == 3 and all(t.startswith("report") for t in threads), threads
 
     def arr(b64):
         return np.load(io.BytesIO(base64.b64decode(b64)), allow_pickle=False)

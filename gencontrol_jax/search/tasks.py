@@ -130,7 +130,15 @@ def task_report(task, setup, emit):
     """Recorded runs and the linear analysis of the report's controllers. The recorded
     runs go out first, as a ``report_waveforms`` event (the report draws them while the
     linear analysis runs here); the result holds the rest. A ``report_started`` event
-    goes out first: the report draws its convergence plot while the runs simulate."""
+    goes out first: the report draws its convergence plot while the runs simulate.
+
+    Each controller's recorded runs, the final one's linear analysis and its loops
+    (with implementation effects) are independent programs: they run in threads of
+    their own (on a first run their compile is most of the task, and XLA compiles
+    outside the interpreter's lock), the waveforms sent once the recorded runs are in."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from .._threads import with_this_threads_jax_settings as in_this_thread
     from ..tuning import evaluate, evaluate_nominal_and_batch
 
     emit("report_started")
@@ -140,30 +148,49 @@ def task_report(task, setup, emit):
     if implemented:  # the ideal loop beside the implemented one
         out["ideal_waveforms"] = {}
     keys = ("time", "output", "current", "input", "reference")
-    final = None
-    controllers = task["controllers"]
-    for i, (label, spec) in enumerate(controllers):
-        ctrl = _controller(spec, nominal)
-        if i < len(controllers) - 1:
-            traj = evaluate(problems["nominal"], ctrl, record=True).trajectory
+    labels = [label for label, _ in task["controllers"]]
+    ctrls = [_controller(spec, nominal) for _, spec in task["controllers"]]
+    final = ctrls[-1] if ctrls else None
+
+    def recorded(ctrl, last: bool) -> dict:
+        """One controller's nominal run (the final one's batch too: the envelope) and,
+        with implementation effects, its ideal loop's."""
+        runs = {"envelope": None, "ideal": None}
+        if not last:
+            runs["nominal"] = evaluate(problems["nominal"], ctrl, record=True).trajectory
         else:  # the final one: its batch run gives the envelope (and its nominal run)
             ev_nom, ev_batch = evaluate_nominal_and_batch(
                 problems["nominal"], problems["batch"], ctrl, record=True
             )
-            traj = ev_nom.trajectory
+            runs["nominal"] = ev_nom.trajectory
             if ev_batch is not None:
                 t_b = ev_batch.trajectory
-                out["envelope"] = {"time": _npy(t_b["time"][0]), "output": _npy(t_b["output"])}
-        out["waveforms"][label] = {k: _npy(traj[k][0]) for k in keys}
+                runs["envelope"] = {"time": _npy(t_b["time"][0]), "output": _npy(t_b["output"])}
         if implemented:
-            traj = evaluate(problems["nominal"].ideal, ctrl, record=True).trajectory
-            out["ideal_waveforms"][label] = {k: _npy(traj[k][0]) for k in keys}
-        final = ctrl
-    emit("report_waveforms", **{k: out.pop(k) for k in WAVEFORM_KEYS if k in out})
-    if implemented and final is not None:
-        out["loops"] = _loops(problems, final)
+            runs["ideal"] = evaluate(problems["nominal"].ideal, ctrl, record=True).trajectory
+        return runs
+
+    with ThreadPoolExecutor(len(ctrls) + 2, thread_name_prefix="report") as pool:
+        runs = [
+            pool.submit(in_this_thread(recorded), c, i == len(ctrls) - 1)
+            for i, c in enumerate(ctrls)
+        ]
+        later = {}
+        if final is not None:
+            later["linear"] = pool.submit(in_this_thread(_linear), problems["nominal"], final)
+            if implemented:
+                later["loops"] = pool.submit(in_this_thread(_loops), problems, final)
+        for label, future in zip(labels, runs):
+            r = future.result()
+            out["waveforms"][label] = {k: _npy(r["nominal"][k][0]) for k in keys}
+            if r["envelope"] is not None:
+                out["envelope"] = r["envelope"]
+            if implemented:
+                out["ideal_waveforms"][label] = {k: _npy(r["ideal"][k][0]) for k in keys}
+        emit("report_waveforms", **{k: out.pop(k) for k in WAVEFORM_KEYS if k in out})
+        for name, future in later.items():
+            out[name] = future.result()
     if final is not None:
-        out["linear"] = _linear(problems["nominal"], final)
         out["transfer_functions"] = _transfer_functions(problems["nominal"], final)
     return out
 
