@@ -552,12 +552,15 @@ def test_two_threads_that_need_one_program_compile_it_once(problem, nominal, cac
     _same(results[0], results[1])
 
 
-def test_the_optimiser_compiles_beside_the_scoring_program(problem, nominal, cache):
+@pytest.mark.parametrize("mesh, swarms", [("all", 1), ("one device", 1), ("all", 2)])
+def test_the_optimiser_compiles_beside_the_scoring_program(problem, nominal, cache, mesh, swarms):
     """A first tune with the program cache on: the optimiser's programs (init, ask,
     tell) are traced and compiled once each, in a thread of their own started when the
     scoring program has been lowered (its backend compile runs outside the interpreter's
     lock), the scoring program in the caller's thread; and the swarm is the one whose
-    optimiser programs compile at their first calls, to the bit."""
+    optimiser programs compile at their first calls, to the bit. On a mesh of every
+    device (the fitness replicated), of one (the fitness where the population is,
+    uncommitted: a committed stand-in was keyed anew) and with two swarms."""
     import threading
 
     from gencontrol_jax.tuning import pso
@@ -569,7 +572,9 @@ def test_the_optimiser_compiles_beside_the_scoring_program(problem, nominal, cac
             compiled.append((str(kw.get("fun_name")), threading.current_thread().name))
 
     ctrl = gc.get_template("smc_boundary_layer").default(nominal)
-    kw = dict(key=jax.random.key(5), population=8, generations=3)
+    kw = dict(key=jax.random.key(5), population=8, generations=3, swarms=swarms)
+    if mesh == "one device":
+        kw["devices"] = jax.devices()[:1]
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:
         counts = dict(pso.TRACE_COUNTS)

@@ -277,11 +277,18 @@ def _compile_optimiser_beside(k_init, pop0, key, strategy, params, swarms, repli
     a call of one of them meanwhile waits for its compile (the program cache's
     per-program lock), and any error here is left to the steps' own calls to meet."""
     shape = pop0.shape[:-1]  # ([swarm,] particle)
-    sharding = replicated if replicated is not None else pop0.sharding
+
+    def stand_in():
+        """Zeros placed as the scoring program's fitness is (part of a program's key:
+        replicated over the mesh, else where the population is, committed or not)."""
+        zeros = np.zeros(shape, jnp.result_type(float))
+        if replicated is not None:
+            return jax.device_put(zeros, replicated)
+        return jax.device_put(zeros, pop0.sharding) if pop0.committed else jax.device_put(zeros)
 
     def body() -> None:
         try:
-            fit = jax.device_put(np.zeros(shape, jnp.result_type(float)), sharding)
+            fit = stand_in()
             state = _init(k_init, pop0, fit, strategy, params, swarms)
             pop, asked_state, k_tell = _ask(state, key, strategy, params, swarms)
             _tell(k_tell, pop, fit, asked_state, strategy, params, swarms)
