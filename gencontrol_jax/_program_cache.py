@@ -563,7 +563,10 @@ def _lowered() -> None:
     callback = getattr(_AFTER_LOWERING, "callback", None)
     if callback is not None:
         _AFTER_LOWERING.callback = None  # (once)
-        callback()
+        try:
+            callback()
+        except Exception:  # (work started beside a compile: never the compile's failure)
+            pass
 
 
 def forget() -> None:

@@ -571,16 +571,26 @@ def test_the_optimiser_compiles_beside_the_scoring_program(problem, nominal, cac
         if name.endswith("backend_compile_duration"):
             compiled.append((str(kw.get("fun_name")), threading.current_thread().name))
 
+    def started(*args):  # the scoring program's compile waits for the thread here, so
+        # that a loaded machine cannot let the steps reach the three first (they would
+        # then compile them, once, in this thread: correct, but not what is tested)
+        thread = original(*args)
+        thread.join(120)
+        return thread
+
+    original = pso._compile_optimiser_beside
     ctrl = gc.get_template("smc_boundary_layer").default(nominal)
     kw = dict(key=jax.random.key(5), population=8, generations=3, swarms=swarms)
     if mesh == "one device":
         kw["devices"] = jax.devices()[:1]
     jax.monitoring.register_event_duration_secs_listener(listener)
+    pso._compile_optimiser_beside = started
     try:
         counts = dict(pso.TRACE_COUNTS)
         beside = tune(problem, ctrl, **kw)
         traced = {k: pso.TRACE_COUNTS[k] - counts[k] for k in counts}
     finally:
+        pso._compile_optimiser_beside = original
         _unregister(listener)
     assert traced["optimiser"] == 3 and traced["score"] == 1  # (a stand-in keyed anew: 6)
     where = {name.split("(")[-1].rstrip(")"): thread for name, thread in compiled}
@@ -589,7 +599,6 @@ def test_the_optimiser_compiles_beside_the_scoring_program(problem, nominal, cac
     assert where["_score"] == threading.current_thread().name, compiled
     pc.enable(cache.parent / "programs-after")  # a fresh folder: everything compiled anew
     pc.forget()
-    original = pso._compile_optimiser_beside
     pso._compile_optimiser_beside = lambda *args: None  # compiled at their first calls
     try:
         after = tune(problem, ctrl, **kw)
@@ -598,3 +607,21 @@ def test_the_optimiser_compiles_beside_the_scoring_program(problem, nominal, cac
     assert beside.cost == after.cost
     np.testing.assert_array_equal(beside.unit_point, after.unit_point)
     np.testing.assert_array_equal(beside.best_history, after.best_history)
+
+
+def test_work_started_after_lowering_never_fails_the_compile(problem, nominal, cache):
+    """``after_lowering``'s callback runs once, in the compiling thread, between the
+    lowering and the backend compile; one that raises leaves the call as it was."""
+    ctrl = load_controller_class(SMC).default(nominal)
+    calls = []
+
+    def failing():
+        calls.append(pc.stats["compiled"])
+        raise RuntimeError("can't start new thread")
+
+    with pc.after_lowering(failing):
+        ev = evaluate(problem, ctrl)
+        evaluate(problem, ctrl)  # (held: nothing compiled, no call)
+    assert len(calls) == 1
+    pc.enable(None)
+    _same(ev, evaluate(problem, ctrl))

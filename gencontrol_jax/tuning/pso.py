@@ -268,7 +268,9 @@ def _score(pop, fitness_fn, args, swarms: int, replicated):
     return fit, details
 
 
-def _compile_optimiser_beside(k_init, pop0, key, strategy, params, swarms, replicated) -> None:
+def _compile_optimiser_beside(
+    k_init, pop0, key, strategy, params, swarms, replicated
+) -> threading.Thread:
     """The optimiser's programs (``_init``, ``_ask``, ``_tell``) compiled in a thread of
     their own, started as step 0's scoring program has been lowered: they trace while
     XLA compiles that one outside the interpreter's lock, and compile beside it. The
@@ -296,7 +298,9 @@ def _compile_optimiser_beside(k_init, pop0, key, strategy, params, swarms, repli
             pass
 
     run = with_this_threads_jax_settings(body)
-    threading.Thread(target=run, name="gencontrol-optimiser-compile", daemon=True).start()
+    thread = threading.Thread(target=run, name="gencontrol-optimiser-compile", daemon=True)
+    thread.start()
+    return thread
 
 
 def device_mesh(devices=None) -> Mesh:
