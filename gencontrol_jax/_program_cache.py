@@ -92,6 +92,13 @@ def _count(kind: str, log: list[str], name: str) -> None:
         log.append(name)
 
 
+def _tally(kind: str) -> None:
+    """One more ``kind`` (``uncached``, ``broken``, ``unstored``) in :data:`stats`, under
+    the counts' lock (threads compile at once)."""
+    with _COUNT_LOCK:
+        stats[kind] += 1
+
+
 def counts_since(before: dict) -> dict:
     """How many programs were loaded, compiled or left uncached since ``before`` (a copy
     of :data:`stats`)."""
@@ -541,6 +548,14 @@ def _persistent_cache_off():
                 compilation_cache.reset_cache()
 
 
+def keyed_alike() -> Callable[[], bool]:
+    """A check, to call in another thread, of whether this cache would key a program
+    there as in the calling thread now (JAX's settings and an ambient mesh are part of a
+    key, and some hold for the thread that set them only)."""
+    here = _environment()
+    return lambda: _environment() == here
+
+
 _AFTER_LOWERING = threading.local()
 
 
@@ -575,6 +590,8 @@ def forget() -> None:
     for f in _INSTANCES:
         f._loaded.clear()
         f._keys.clear()
+        with f._locks_lock:
+            f._locks.clear()
 
 
 class _CachedJit:
@@ -603,7 +620,7 @@ class _CachedJit:
         except Exception as e:  # Unkeyable, or any other failure (RecursionError among them)
             # (any failure to key a call is a reason not to cache it, never a failed call:
             # eqx.filter_jit then runs it, and raises if the arguments are at fault)
-            stats["uncached"] += 1
+            _tally("uncached")
             stats["why"] = f"{self._fn.__name__}: {e if isinstance(e, Unkeyable) else repr(e)}"
             return self._jit(*args)
         entry = self._loaded.get(key)
@@ -616,7 +633,7 @@ class _CachedJit:
                         try:  # a stored program that cannot run is compiled again
                             out = jax.block_until_ready(entry.call(*leaves))
                         except jax.errors.JaxRuntimeError:
-                            stats["broken"] += 1
+                            _tally("broken")
                             (_DIR / f"{key}.program").unlink(missing_ok=True)
                             entry = None
                         else:
@@ -716,7 +733,7 @@ class _CachedJit:
             or unloaded.ordered_effects
             or not _sources_unchanged()
         ):
-            stats["unstored"] += 1
+            _tally("unstored")
             return
         try:
             executable, _, _ = serialize(compiled)
@@ -732,7 +749,7 @@ class _CachedJit:
                 }
             )
         except (NotImplementedError, ValueError, TypeError, AttributeError, pickle.PicklingError):
-            stats["unstored"] += 1
+            _tally("unstored")
             return
         path = _DIR / f"{key}.program"
         # one temporary name per process and thread: threads may store the same program
@@ -741,7 +758,7 @@ class _CachedJit:
             tmp.write_bytes(blob)
             os.replace(tmp, path)
         except OSError:
-            stats["unstored"] += 1
+            _tally("unstored")
             tmp.unlink(missing_ok=True)
 
 
@@ -777,6 +794,7 @@ __all__ = [
     "enable",
     "forget",
     "jit",
+    "keyed_alike",
     "library_fingerprint",
     "loaded_since",
     "register_candidate",

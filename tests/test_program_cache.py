@@ -552,7 +552,9 @@ def test_two_threads_that_need_one_program_compile_it_once(problem, nominal, cac
     _same(results[0], results[1])
 
 
-@pytest.mark.parametrize("mesh, swarms", [("all", 1), ("one device", 1), ("all", 2)])
+@pytest.mark.parametrize(
+    "mesh, swarms", [("all", 1), ("one device", 1), ("all", 2), ("committed", 1), ("warn", 1)]
+)
 def test_the_optimiser_compiles_beside_the_scoring_program(problem, nominal, cache, mesh, swarms):
     """A first tune with the program cache on: the optimiser's programs (init, ask,
     tell) are traced and compiled once each, in a thread of their own started when the
@@ -560,7 +562,12 @@ def test_the_optimiser_compiles_beside_the_scoring_program(problem, nominal, cac
     lock), the scoring program in the caller's thread; and the swarm is the one whose
     optimiser programs compile at their first calls, to the bit. On a mesh of every
     device (the fitness replicated), of one (the fitness where the population is,
-    uncommitted: a committed stand-in was keyed anew) and with two swarms."""
+    uncommitted: a committed stand-in was keyed anew), with two swarms, with the
+    problem committed to the one device of its mesh (the fitness committed there: an
+    uncommitted stand-in was keyed anew); and under a JAX setting of the caller's own
+    that the thread would not have (``numpy_rank_promotion``, part of a key): there the
+    thread compiles nothing and the three compile in the caller's thread, once each."""
+    import contextlib
     import threading
 
     from gencontrol_jax.tuning import pso
@@ -581,27 +588,34 @@ def test_the_optimiser_compiles_beside_the_scoring_program(problem, nominal, cac
     original = pso._compile_optimiser_beside
     ctrl = gc.get_template("smc_boundary_layer").default(nominal)
     kw = dict(key=jax.random.key(5), population=8, generations=3, swarms=swarms)
-    if mesh == "one device":
-        kw["devices"] = jax.devices()[:1]
+    if mesh in ("one device", "committed"):
+        kw["devices"] = jax.devices()[-1:] if mesh == "committed" else jax.devices()[:1]
+    if mesh == "committed":
+        dyn, static = eqx.partition(problem, eqx.is_array)
+        problem = eqx.combine(jax.device_put(dyn, jax.devices()[-1]), static)
+    setting = jax.numpy_rank_promotion("warn") if mesh == "warn" else contextlib.nullcontext()
     jax.monitoring.register_event_duration_secs_listener(listener)
     pso._compile_optimiser_beside = started
     try:
         counts = dict(pso.TRACE_COUNTS)
-        beside = tune(problem, ctrl, **kw)
+        with setting:
+            beside = tune(problem, ctrl, **kw)
         traced = {k: pso.TRACE_COUNTS[k] - counts[k] for k in counts}
     finally:
         pso._compile_optimiser_beside = original
         _unregister(listener)
     assert traced["optimiser"] == 3 and traced["score"] == 1  # (a stand-in keyed anew: 6)
     where = {name.split("(")[-1].rstrip(")"): thread for name, thread in compiled}
+    here = threading.current_thread().name
     for fn in ("_init", "_ask", "_tell"):
-        assert where[fn] == "gencontrol-optimiser-compile", compiled
-    assert where["_score"] == threading.current_thread().name, compiled
+        assert where[fn] == (here if mesh == "warn" else "gencontrol-optimiser-compile"), compiled
+    assert where["_score"] == here, compiled
     pc.enable(cache.parent / "programs-after")  # a fresh folder: everything compiled anew
     pc.forget()
     pso._compile_optimiser_beside = lambda *args: None  # compiled at their first calls
     try:
-        after = tune(problem, ctrl, **kw)
+        with setting:
+            after = tune(problem, ctrl, **kw)
     finally:
         pso._compile_optimiser_beside = original
     assert beside.cost == after.cost

@@ -38,11 +38,31 @@ def _array(b64: str) -> np.ndarray:
     return np.load(io.BytesIO(base64.b64decode(b64)), allow_pickle=False)
 
 
+class _PlainLog(LogFormatter):
+    """A log axis's tick labels as plain numbers (0.3, 2, 10, 0.0012: no mathtext), on
+    the ticks matplotlib's own log formatter labels."""
+
+    def __call__(self, x, pos=None):
+        return f"{x:g}" if super().__call__(x, pos) else ""
+
+
+def _left_margin(axes) -> float:
+    """A left margin (inches) that holds the widest y tick label of ``axes`` and the
+    axis label beside it, estimated from the labels' text (no layout pass): ~0.075 in
+    per character of a 10-pt label."""
+    widest = 0
+    for ax in np.atleast_1d(axes).ravel():
+        axis = ax.yaxis
+        labels = axis.get_major_formatter().format_ticks(axis.get_majorticklocs())
+        widest = max([widest, *(len(t) for t in labels)])
+    return max(0.85, 0.45 + 0.075 * widest)
+
+
 def _margins(fig, left=0.85, right=0.2, bottom=0.55, top=0.4, wspace=None, hspace=None):
     """Fixed margins around the axes, in inches (they hold the tick labels, the axis
-    labels and a title). A layout found from the contents (a tight bounding box, a
-    constrained layout) lays the whole figure out once more before it is drawn: that
-    took as long again as the drawing."""
+    labels and a title; :func:`_left_margin` for tick labels of any width). A layout
+    found from the contents (a tight bounding box, a constrained layout) lays the whole
+    figure out once more before it is drawn: that took as long again as the drawing."""
     w, h = fig.get_size_inches()
     fig.subplots_adjust(
         left=left / w,
@@ -70,10 +90,10 @@ def _convergence(attempts: list[Attempt]) -> bytes:
     best = np.minimum.accumulate(costs) if costs else []
     ax.semilogy(ids, costs, "o", color="0.6", label="J of each tuned attempt")
     ax.semilogy(ids, best, "-", color="C0", lw=2, label="best J so far")
-    last = max(ids, default=0)
+    first, last = min(ids, default=0), max(ids, default=0)
     for a in ok:
-        # right of its point, but left of the last attempt's (inside the axes)
-        left = a.id == last and len(ids) > 1
+        # right of its point, but left of those near the right edge (inside the axes)
+        left = len(ids) > 1 and a.id >= last - 0.15 * (last - first)
         ax.annotate(
             a.class_name,
             (a.id, a.cost),
@@ -90,11 +110,11 @@ def _convergence(attempts: list[Attempt]) -> bytes:
     ax.set_title("Convergence of the objective over design iterations")
     ax.grid(True, which="both", alpha=0.3)
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # attempts are numbered
-    # J's ticks as plain numbers (2, 5, 10, 20), the decades' and the minor ones alike
-    ax.yaxis.set_major_formatter(LogFormatter())
-    ax.yaxis.set_minor_formatter(LogFormatter(labelOnlyBase=False, minor_thresholds=(2, 0.4)))
+    # J's ticks as plain numbers (0.5, 2, 10), the decades' and the minor ones alike
+    ax.yaxis.set_major_formatter(_PlainLog())
+    ax.yaxis.set_minor_formatter(_PlainLog(labelOnlyBase=False, minor_thresholds=(2, 0.4)))
     ax.legend(fontsize=8)
-    _margins(fig)
+    _margins(fig, left=_left_margin(ax))
     return _png(fig)
 
 
@@ -144,7 +164,7 @@ def _waveforms(
         fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
         _waveform_column(axes, plant, waveforms)
         axes[0].set_title(title)
-        _margins(fig, hspace=0.12)
+        _margins(fig, left=_left_margin(axes), hspace=0.12)
         return _png(fig)
     fig, axes = plt.subplots(3, 2, figsize=(14, 7), sharex=True, sharey="row")
     _waveform_column(axes[:, 0], plant, ideal)
@@ -152,7 +172,7 @@ def _waveforms(
     axes[0, 0].set_title("Nominal case, ideal loop")
     axes[0, 1].set_title("Nominal case, as implemented")
     fig.suptitle(f"as implemented: {effects}", fontsize=9)
-    _margins(fig, top=0.6, wspace=0.06, hspace=0.12)
+    _margins(fig, left=_left_margin(axes[:, 0]), top=0.6, wspace=0.06, hspace=0.12)
     return _png(fig)
 
 
@@ -196,7 +216,7 @@ def _envelope(plant, env: dict, reference) -> bytes:
     ax.set_title("Final controller over the uncertainty batch")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
-    _margins(fig)
+    _margins(fig, left=_left_margin(ax))
     return _png(fig)
 
 

@@ -319,8 +319,9 @@ class _Runner:
         """The report's worker (a local pool, whatever ran the candidates) imports JAX
         while the run ends; the report's pool adopts it (:func:`prestart`: a no-op while
         one is prestarted). Only a head start: a worker that cannot start now fails in
-        the report. A round's candidate that finds no spare worker adopts it instead
-        (the report then starts its own, as without one)."""
+        the report. A task that finds no spare worker adopts it instead (the finalist
+        checks of a best design that had not reached them); the call after the rounds
+        then starts another."""
         try:
             prestart()
         except Exception:
@@ -454,8 +455,8 @@ def design(
       verdict says so (``None``: the ideal loop).
     - ``report_follows``: the caller builds the run's report next
       (:func:`gencontrol_jax.report.build_report`, from this thread): its worker is
-      started as the rounds end (while the comparison templates, tuned beside the
-      rounds, finish), and the report adopts it (closed at exit if nothing does).
+      started as the run's last round begins (as the rounds end where no round was
+      known to be the last), and the report adopts it (closed at exit if nothing does).
 
     Example::
 

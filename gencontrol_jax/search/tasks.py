@@ -133,9 +133,10 @@ def task_report(task, setup, emit):
     goes out first: the report draws its convergence plot while the runs simulate.
 
     Each controller's recorded runs, the final one's linear analysis and its loops
-    (with implementation effects) are independent programs: they run in threads of
-    their own (on a first run their compile is most of the task, and XLA compiles
-    outside the interpreter's lock), the waveforms sent once the recorded runs are in."""
+    (with implementation effects) are independent programs: they run two at a time in
+    threads of their own (on a first run their compile is most of the task, and XLA
+    compiles outside the interpreter's lock), the waveforms sent once the recorded runs
+    are in; the first failure ends the task (what has not started is not run)."""
     from concurrent.futures import ThreadPoolExecutor
 
     from .._threads import with_this_threads_jax_settings as in_this_thread
@@ -170,7 +171,10 @@ def task_report(task, setup, emit):
             runs["ideal"] = evaluate(problems["nominal"].ideal, ctrl, record=True).trajectory
         return runs
 
-    with ThreadPoolExecutor(len(ctrls) + 2, thread_name_prefix="report") as pool:
+    # two at a time (the worker's memory limit holds for all of them together), in the
+    # order they are needed: the recorded runs, then the linear analysis and the loops
+    pool = ThreadPoolExecutor(2, thread_name_prefix="report")
+    try:
         runs = [
             pool.submit(in_this_thread(recorded), c, i == len(ctrls) - 1)
             for i, c in enumerate(ctrls)
@@ -190,6 +194,10 @@ def task_report(task, setup, emit):
         emit("report_waveforms", **{k: out.pop(k) for k in WAVEFORM_KEYS if k in out})
         for name, future in later.items():
             out[name] = future.result()
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)  # (the failure: nothing more starts)
+        raise
+    pool.shutdown(wait=True)
     if final is not None:
         out["transfer_functions"] = _transfer_functions(problems["nominal"], final)
     return out

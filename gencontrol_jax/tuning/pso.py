@@ -275,20 +275,27 @@ def _compile_optimiser_beside(
     their own, started as step 0's scoring program has been lowered: they trace while
     XLA compiles that one outside the interpreter's lock, and compile beside it. The
     thread runs each once on a stand-in fitness of the scoring program's shape, dtype
-    and sharding (the programs are the same for any values; its results are dropped);
+    and placement (the programs are the same for any values; its results are dropped);
     a call of one of them meanwhile waits for its compile (the program cache's
-    per-program lock), and any error here is left to the steps' own calls to meet."""
+    per-program lock), and any error here is left to the steps' own calls to meet.
+    Where this thread would key programs
+    unlike the calling one (JAX settings of the caller's own, beyond those it hands
+    on), it compiles nothing: the steps compile them, as without it."""
     shape = pop0.shape[:-1]  # ([swarm,] particle)
+    alike = program_cache.keyed_alike()
 
     def stand_in():
-        """Zeros placed as the scoring program's fitness is (part of a program's key:
-        replicated over the mesh, else where the population is, committed or not)."""
+        """Zeros placed as the scoring program's fitness is (part of a program's key):
+        replicated over the mesh; else where the population is, committed or not (the
+        swarm's arrays are where a committed problem is: see :func:`minimize`)."""
         zeros = np.zeros(shape, jnp.result_type(float))
         if replicated is not None:
             return jax.device_put(zeros, replicated)
         return jax.device_put(zeros, pop0.sharding) if pop0.committed else jax.device_put(zeros)
 
     def body() -> None:
+        if not alike():
+            return
         try:
             fit = stand_in()
             state = _init(k_init, pop0, fit, strategy, params, swarms)
@@ -379,6 +386,15 @@ def minimize(
         # arrays they were copied to every device at every call)
         dyn, static = eqx.partition((args, params), eqx.is_array)
         args, params = eqx.combine(jax.device_put(dyn, replicated), static)
+    else:
+        placed = next(
+            (a for a in jax.tree.leaves(args) if isinstance(a, jax.Array) and a.committed), None
+        )
+        if placed is not None:
+            # a problem committed to a device: the swarm's arrays there too, so that step
+            # 0 and the generations (whose arrays the optimiser's programs commit there)
+            # run one scoring program, not two
+            pop0, k_init, keys = jax.device_put((pop0, k_init, keys), placed.sharding)
     # Step 0 scores the initial population and initialises the optimiser with it; every
     # later step is a generation (ask, clip, score, tell). Only the scoring program
     # depends on the structure: the optimiser's are the same for every structure of
@@ -388,7 +404,8 @@ def minimize(
     state = None
     # the optimiser's programs compile beside the scoring program's backend compile
     optimiser = (k_init, pop0, keys[min(1, n_steps - 1)], strategy, params, swarms, replicated)
-    with program_cache.after_lowering(lambda: _compile_optimiser_beside(*optimiser)):
+    beside: list[threading.Thread] = []
+    with program_cache.after_lowering(lambda: beside.append(_compile_optimiser_beside(*optimiser))):
         first = _score(pop0, fitness_fn, args, swarms, replicated)
     for step in range(n_steps):
         if step == 0:
@@ -407,6 +424,9 @@ def minimize(
         if progress is not None and ((step > 0 and step % every == 0) or step == n_steps - 1):
             progress(step, float(np.min(np.asarray(state.best_fitness))))
     fits, bests, picks = jax.device_get((fits, bests, picks))  # (all copies at once)
+    for thread in beside:  # (done long since: the steps called its programs)
+        if thread is not None:
+            thread.join()
     fits = np.stack(fits)  # (step, [swarm,] particle)
     gen_all = np.min(np.where(np.isnan(fits), np.inf, fits), axis=-1)  # (step 0 included)
     best_hist = np.stack(bests)[1:]
