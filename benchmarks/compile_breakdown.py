@@ -150,20 +150,40 @@ def _child(template: str, variant: str, flags: list[str]) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def one_member_baseline(template: str, n: int) -> dict:
-    rows = {"vmap of one": [], "the member itself": []}
+def _alternate(template: str, n: int, variants: dict, line) -> dict:
+    """``n`` alternations of fresh child processes, one per variant (name -> its flags)
+    in turn, so that a shared machine's drift falls on all of them; each child's
+    measurement printed as it comes (``line(variant, r)``: the text); the rows by
+    variant."""
+    rows = {v: [] for v in variants}
     for _ in range(n):
-        for variant, flag in (("vmap of one", ["--vmap-of-one"]), ("the member itself", [])):
-            r = _child(template, variant, ["--one-member", *flag])
+        for variant, flags in variants.items():
+            r = _child(template, variant, flags)
             rows[variant].append(r)
-            for label, x in r.items():
-                print(
-                    f"{variant:17s} {label:16s} first call {x['first_s']:5.2f} s: trace "
-                    f"{x.get('jaxpr_trace_duration', 0):.2f}, lower "
-                    f"{x.get('jaxpr_to_mlir_module_duration', 0):.2f}, backend "
-                    f"{x.get('backend_compile_duration', 0):.2f} s; J {x['J']}",
-                    flush=True,
-                )
+            print(line(variant, r), flush=True)
+    return rows
+
+
+def _same_j(rows: dict) -> None:
+    costs = {r["cost"] for rs in rows.values() for r in rs}
+    print(f"J in every child: {sorted(costs)} ({'identical' if len(costs) == 1 else 'DIFFER'})")
+
+
+def one_member_baseline(template: str, n: int) -> dict:
+    def line(variant, r):
+        return "\n".join(
+            f"{variant:17s} {label:16s} first call {x['first_s']:5.2f} s: trace "
+            f"{x.get('jaxpr_trace_duration', 0):.2f}, lower "
+            f"{x.get('jaxpr_to_mlir_module_duration', 0):.2f}, backend "
+            f"{x.get('backend_compile_duration', 0):.2f} s; J {x['J']}"
+            for label, x in r.items()
+        )
+
+    variants = {
+        "vmap of one": ["--one-member", "--vmap-of-one"],
+        "the member itself": ["--one-member"],
+    }
+    rows = _alternate(template, n, variants, line)
     for label in rows["vmap of one"][0]:
         a = statistics.median(r[label]["first_s"] for r in rows["vmap of one"])
         b = statistics.median(r[label]["first_s"] for r in rows["the member itself"])
@@ -210,35 +230,32 @@ def optimiser_beside_baseline(template: str, n: int) -> dict:
         "after scoring": ["--program-cache", "--optimiser-after"],
         "beside": ["--program-cache"],
     }
-    rows = {v: [] for v in variants}
-    for _ in range(n):
-        for variant, flags in variants.items():
-            r = _child(template, variant, flags)
-            rows[variant].append(r)
-            print(
-                f"{variant:13s} first tune {r['first_s']:.2f} s, second {r['second_s']:.2f} s,"
-                f" J {r['cost']:.6f}",
-                flush=True,
-            )
+    rows = _alternate(
+        template,
+        n,
+        variants,
+        lambda variant, r: (
+            f"{variant:13s} first tune {r['first_s']:.2f} s, second "
+            f"{r['second_s']:.2f} s, J {r['cost']:.6f}"
+        ),
+    )
     med = {v: statistics.median(r["first_s"] for r in rs) for v, rs in rows.items()}
     a, b = med["after scoring"], med["beside"]
     print(f"median first tune {a:.2f} -> {b:.2f} s ({b / a:.2f})")
-    costs = {r["cost"] for rs in rows.values() for r in rs}
-    print(f"J in every child: {sorted(costs)} ({'identical' if len(costs) == 1 else 'DIFFER'})")
+    _same_j(rows)
     return {"rows": rows, "medians": med}
 
 
 def setup_baseline(template: str, n: int) -> dict:
-    rows = {"default level": [], "SETUP_OPTIONS": []}
-    for _ in range(n):
-        for variant, flag in (("default level", ["--default-setup"]), ("SETUP_OPTIONS", [])):
-            r = _child(template, variant, flag)
-            rows[variant].append(r)
-            print(
-                f"{variant:14s} set-up programs' backend compile {r['setup_backend_s']:.3f} s,"
-                f" first tune {r['first_s']:.2f} s, J {r['cost']:.6f}",
-                flush=True,
-            )
+    rows = _alternate(
+        template,
+        n,
+        {"default level": ["--default-setup"], "SETUP_OPTIONS": []},
+        lambda variant, r: (
+            f"{variant:14s} set-up programs' backend compile "
+            f"{r['setup_backend_s']:.3f} s, first tune {r['first_s']:.2f} s, J {r['cost']:.6f}"
+        ),
+    )
     med = {
         v: {k: statistics.median(r[k] for r in rs) for k in ("setup_backend_s", "first_s")}
         for v, rs in rows.items()
@@ -249,8 +266,7 @@ def setup_baseline(template: str, n: int) -> dict:
         f" ({b['setup_backend_s'] / a['setup_backend_s']:.2f}), first tune "
         f"{a['first_s']:.2f} -> {b['first_s']:.2f} s ({b['first_s'] / a['first_s']:.2f})"
     )
-    costs = {r["cost"] for rs in rows.values() for r in rs}
-    print(f"J in every child: {sorted(costs)} ({'identical' if len(costs) == 1 else 'DIFFER'})")
+    _same_j(rows)
     return {"rows": rows, "medians": med}
 
 
