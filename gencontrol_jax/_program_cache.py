@@ -84,19 +84,14 @@ loaded_log: list[str] = []
 _COUNT_LOCK = threading.Lock()
 
 
-def _count(kind: str, log: list[str], name: str) -> None:
-    """One more program of ``kind``, with its name in ``log`` (together: threads compile
-    at once, and :func:`compiled_since` slices the log by the count)."""
+def _count(kind: str, log: list[str] | None = None, name: str = "") -> None:
+    """One more of ``kind`` in :data:`stats`, and a program's name in ``log`` where it
+    has one (together, under one lock: threads compile at once, and
+    :func:`compiled_since` slices the log by the count)."""
     with _COUNT_LOCK:
         stats[kind] += 1
-        log.append(name)
-
-
-def _tally(kind: str) -> None:
-    """One more ``kind`` (``uncached``, ``broken``, ``unstored``) in :data:`stats`, under
-    the counts' lock (threads compile at once)."""
-    with _COUNT_LOCK:
-        stats[kind] += 1
+        if log is not None:
+            log.append(name)
 
 
 def counts_since(before: dict) -> dict:
@@ -620,7 +615,7 @@ class _CachedJit:
         except Exception as e:  # Unkeyable, or any other failure (RecursionError among them)
             # (any failure to key a call is a reason not to cache it, never a failed call:
             # eqx.filter_jit then runs it, and raises if the arguments are at fault)
-            _tally("uncached")
+            _count("uncached")
             stats["why"] = f"{self._fn.__name__}: {e if isinstance(e, Unkeyable) else repr(e)}"
             return self._jit(*args)
         entry = self._loaded.get(key)
@@ -633,7 +628,7 @@ class _CachedJit:
                         try:  # a stored program that cannot run is compiled again
                             out = jax.block_until_ready(entry.call(*leaves))
                         except jax.errors.JaxRuntimeError:
-                            _tally("broken")
+                            _count("broken")
                             (_DIR / f"{key}.program").unlink(missing_ok=True)
                             entry = None
                         else:
@@ -733,7 +728,7 @@ class _CachedJit:
             or unloaded.ordered_effects
             or not _sources_unchanged()
         ):
-            _tally("unstored")
+            _count("unstored")
             return
         try:
             executable, _, _ = serialize(compiled)
@@ -749,7 +744,7 @@ class _CachedJit:
                 }
             )
         except (NotImplementedError, ValueError, TypeError, AttributeError, pickle.PicklingError):
-            _tally("unstored")
+            _count("unstored")
             return
         path = _DIR / f"{key}.program"
         # one temporary name per process and thread: threads may store the same program
@@ -758,7 +753,7 @@ class _CachedJit:
             tmp.write_bytes(blob)
             os.replace(tmp, path)
         except OSError:
-            _tally("unstored")
+            _count("unstored")
             tmp.unlink(missing_ok=True)
 
 

@@ -323,3 +323,59 @@ def test_the_report_takes_the_final_nominal_run_from_its_batch_run(monkeypatch):
         record=True,
     )
     np.testing.assert_allclose(final, np.asarray(alone.trajectory["output"][0]), rtol=1e-5)
+
+
+def test_report_figures_hold_their_labels_at_fixed_margins(monkeypatch):
+    """The figures are saved at fixed margins (no layout pass from their contents): the
+    left margin is sized from the widest y tick label, so a small output (-0.00125, as
+    a transfer-function plant's) or a large one keeps its tick and axis labels inside
+    the image; the convergence plot's J ticks are plain numbers below 1 too."""
+    import io
+
+    import numpy as np
+
+    from gencontrol_jax.report import build
+
+    drawn, ticks = [], []
+    png = build._png
+
+    def measured(fig):
+        box = fig.get_tightbbox(fig.canvas.get_renderer())  # inches, figure origin
+        w, h = fig.get_size_inches()
+        drawn.append((box.x0, box.y0, box.x1 - w, box.y1 - h))
+        ax = fig.axes[0]
+        ticks.append([t.get_text() for m in (False, True) for t in ax.get_yticklabels(minor=m)])
+        return png(fig)
+
+    monkeypatch.setattr(build, "_png", measured)
+
+    def enc(a):
+        buf = io.BytesIO()
+        np.save(buf, np.asarray(a))
+        return base64.b64encode(buf.getvalue()).decode()
+
+    t = np.linspace(0.0, 0.75, 2000)
+    small = -0.00125 + 0.0005 * np.exp(-20 * t)
+    run = {
+        "time": enc(t),
+        "output": enc(small),
+        "current": enc(4 + np.sin(300 * t)),
+        "input": enc(12345.6 + 1000 * np.sin(50 * t)),
+        "reference": enc(np.full_like(t, -0.00125)),
+    }
+    plant = gc.paper_case().plant
+    build._waveforms(plant, {"initial: A": run, "final: B": run})
+    build._waveforms(plant, {"initial: A": run, "final: B": run}, {"initial: A": run}, "ADC")
+    build._envelope(plant, {"time": enc(t), "output": enc(np.stack([small] * 3))}, small)
+
+    class Tried:
+        def __init__(self, i, cost, name):
+            self.id, self.cost, self.class_name, self.ok = i, cost, name, True
+
+    names = ["PIController", "LeadLag", "PIDFiltered", "PIDWithFeedforwardAndAntiWindup"]
+    costs = [0.36, 0.33, 0.315, 0.31]
+    build._convergence([Tried(i, c, n) for i, (c, n) in enumerate(zip(costs, names))])
+    for x0, y0, over_w, over_h in drawn:
+        assert x0 >= 0 and y0 >= 0 and over_w <= 0 and over_h <= 0, drawn
+    j_ticks = [t for t in ticks[-1] if t]
+    assert "0.3" in j_ticks and not any("e" in t or "$" in t for t in j_ticks), j_ticks

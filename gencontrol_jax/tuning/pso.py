@@ -278,9 +278,9 @@ def _compile_optimiser_beside(
     and placement (the programs are the same for any values; its results are dropped);
     a call of one of them meanwhile waits for its compile (the program cache's
     per-program lock), and any error here is left to the steps' own calls to meet.
-    Where this thread would key programs
-    unlike the calling one (JAX settings of the caller's own, beyond those it hands
-    on), it compiles nothing: the steps compile them, as without it."""
+    Where this thread would key programs unlike the calling one (JAX settings of the
+    caller's own, beyond those it hands on), it compiles nothing: the steps compile
+    them, as without it."""
     shape = pop0.shape[:-1]  # ([swarm,] particle)
     alike = program_cache.keyed_alike()
 
@@ -401,22 +401,17 @@ def minimize(
     # this population and dimension. The steps are dispatched without waiting for
     # them; the host reads their results at the progress reports and at the end.
     fits, bests, picks = [], [], []
-    state = None
-    # the optimiser's programs compile beside the scoring program's backend compile
+    # (the optimiser's programs compile beside step 0's scoring program's backend compile)
     optimiser = (k_init, pop0, keys[min(1, n_steps - 1)], strategy, params, swarms, replicated)
     beside: list[threading.Thread] = []
     with program_cache.after_lowering(lambda: beside.append(_compile_optimiser_beside(*optimiser))):
-        first = _score(pop0, fitness_fn, args, swarms, replicated)
+        fit, details = _score(pop0, fitness_fn, args, swarms, replicated)
+    state = _init(k_init, pop0, fit, strategy, params, swarms)
+    pop = pop0
     for step in range(n_steps):
-        if step == 0:
-            pop = pop0
-            fit, details = first
-        else:
+        if step > 0:
             pop, asked_state, k_tell = _ask(state, keys[step], strategy, params, swarms)
             fit, details = _score(pop, fitness_fn, args, swarms, replicated)
-        if step == 0:
-            state = _init(k_init, pop0, fit, strategy, params, swarms)
-        else:
             state = _tell(k_tell, pop, fit, asked_state, strategy, params, swarms)
         fits.append(fit)
         bests.append(state.best_fitness)
