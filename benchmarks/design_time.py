@@ -29,7 +29,11 @@ With ``--against REV`` (and ``--cold-and-warm``) it first runs the same measurem
 from git revision ``REV`` (a temporary worktree, in a child process started from the
 environment this script was launched with),
 then from this tree, and prints each phase of both with the ratio: a speed change
-measured beside its baseline in one invocation, with both lineages compared.
+measured beside its baseline in one invocation, with both lineages compared. With
+``--rounds N`` (N >= 2) both trees run in child processes, alternating (REV, this, REV,
+this, ...) N times, each a cold and a warm design on a fresh cache; it prints every
+round's design phase and the median of the rounds' ratios (this / REV, each round's pair
+run back to back), so that drift of a shared machine falls on both trees.
 
 With ``--command`` it times the README's main command itself, ``gencontrol design --out
 DIR`` (``--no-report`` with ``--command-args``), as a user waits for it: a child process
@@ -44,7 +48,7 @@ shared machine falls on both. Writes ``benchmarks/results/design_time_command.js
 Otherwise it writes ``benchmarks/results/design_time.json``.
 
     python benchmarks/design_time.py [--report] [--cold-and-warm | --xla-defaults-baseline]
-        [--cold-and-warm --against REV] [--out runs/design_time]
+        [--cold-and-warm --against REV [--rounds N]] [--out runs/design_time]
     python benchmarks/design_time.py --command [--against REV] [--repeat 2]
         [--command-args="--no-report"]
 """
@@ -54,6 +58,7 @@ import contextlib
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -260,6 +265,12 @@ def main() -> None:
         action="store_true",
         help="time the README's main command (gencontrol design) in child processes",
     )
+    ap.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="alternations of REV and this tree, each in a child process (--against)",
+    )
     ap.add_argument("--repeat", type=int, default=2, help="warm runs per tree (--command)")
     ap.add_argument("--command-args", default="", help="extra arguments (--command)")
     ap.add_argument("--out", default="runs/design_time")
@@ -277,6 +288,13 @@ def main() -> None:
         if not args.cold_and_warm or args.xla_defaults_baseline:
             # (plain runs would share the machine's cache: the second warmed by the first)
             ap.error("--against takes a --cold-and-warm measurement (fresh caches each)")
+        if args.rounds < 1:
+            ap.error("--rounds takes a whole number >= 1 (the alternations of the two trees)")
+        if args.rounds > 1:
+            result = alternate(args.against, out.resolve(), args)
+            RESULTS.mkdir(exist_ok=True)
+            (RESULTS / "design_time.json").write_text(json.dumps(result, indent=2))
+            return
         base = measure_revision(args.against, (out / "against").resolve(), args)
     if args.xla_defaults_baseline:
         flags = os.environ.get("XLA_FLAGS", "")
@@ -320,12 +338,63 @@ def measure_revision(rev: str, out: Path, args) -> dict:
     """This script's measurement run from a worktree of ``rev`` (its own code, this
     environment); returns the JSON it wrote."""
     with revision.checkout(rev) as tree:
-        cmd = [sys.executable, str(tree / "benchmarks" / "design_time.py"), "--out", str(out)]
-        cmd += ["--cold-and-warm"]
-        cmd += ["--report"] if args.report else []
-        print(f"measuring {rev} ({' '.join(cmd[1:])})", flush=True)
-        subprocess.run(cmd, check=True, env=revision.env(tree), cwd=str(tree))
-        return json.loads((tree / "benchmarks" / "results" / "design_time.json").read_text())
+        return measure_tree(tree, rev, out, args)
+
+
+def measure_tree(tree: Path, label: str, out: Path, args, quiet: bool = False) -> dict:
+    """``tree``'s own ``--cold-and-warm`` measurement in a child process (its code, the
+    environment this script was launched with); the JSON it wrote."""
+    cmd = [sys.executable, str(tree / "benchmarks" / "design_time.py"), "--out", str(out)]
+    cmd += ["--cold-and-warm"]
+    cmd += ["--report"] if args.report else []
+    print(f"measuring {label} ({' '.join(cmd[1:])})", flush=True)
+    output = subprocess.DEVNULL if quiet else None
+    subprocess.run(cmd, check=True, env=revision.env(tree), cwd=str(tree), stdout=output)
+    return json.loads((tree / "benchmarks" / "results" / "design_time.json").read_text())
+
+
+def alternate(rev: str, out: Path, args) -> dict:
+    """``--against REV --rounds N``: ``REV`` and this tree, each measured by its own
+    script in a child process, alternating ``N`` times; every round's cold and warm
+    design phase, each tree's median, and the median of the rounds' ratios."""
+    root = Path(__file__).resolve().parents[1]
+    runs: dict[str, list[dict]] = {rev: [], "this": []}
+    # (this tree's child writes its results file, which this process rewrites at the end)
+    with revision.checkout(rev) as tree:
+        for i in range(args.rounds):
+            for label, t in ((rev, tree), ("this", root)):
+                tag = "against" if label == rev else "this"
+                runs[label].append(measure_tree(t, label, out / f"{tag}-{i}", args, quiet=True))
+                row = runs[label][-1]
+                print(
+                    f"round {i + 1} {label}: design cold {row['cold']['design']:.1f} s, "
+                    f"warm {row['warm']['design']:.1f} s",
+                    flush=True,
+                )
+    result: dict = {"revision": rev, "rounds": args.rounds, "runs": runs}
+    print(f"\n{'design phase, s':18s} {rev:>12s} {'this':>12s} {'ratio':>7s}")
+    for key in ("cold", "warm"):
+        base = [r[key]["design"] for r in runs[rev]]
+        mine = [r[key]["design"] for r in runs["this"]]
+        ratios = [m / b for m, b in zip(mine, base)]
+        each = ", ".join(f"{x:.2f}" for x in ratios)
+        mid = statistics.median
+        print(
+            f"{key + ', median':18s} {mid(base):12.1f} {mid(mine):12.1f} "
+            f"{mid(ratios):7.2f}  (rounds' ratios: {each})"
+        )
+        result[f"{key}_design_s"] = {rev: base, "this": mine}
+        result[f"median_ratio_{key}"] = statistics.median(ratios)
+    lineages = [
+        [list(x) for x in r[key]["lineage"]]
+        for label in runs
+        for r in runs[label]
+        for key in ("cold", "warm")
+    ]
+    same = all(x == lineages[0] for x in lineages)
+    print(f"lineage {lineages[0]}: {'identical in every run' if same else 'DIFFERS between runs'}")
+    result["identical_lineage"] = same
+    return result
 
 
 if __name__ == "__main__":

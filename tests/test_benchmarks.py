@@ -140,6 +140,46 @@ def test_design_time_counts_both_swarms_of_a_retuned_attempt():
     assert design_time.breakdown(events)["tune"] == 10.0
 
 
+def test_design_time_rounds_alternate_the_trees(tmp_path, monkeypatch, capsys):
+    """``--against REV --rounds N``: REV and this tree alternate, each round's pair gives
+    a ratio, the medians are of the rounds, and a lineage that differs in any run says so."""
+    import argparse
+    import contextlib
+
+    import design_time
+
+    order, times = [], iter([20.0, 22.0, 30.0, 27.0, 25.0, 20.0])  # REV, this, REV, this, ...
+    lineage = [["SMC", 1.0]]
+
+    def fake(tree, label, out, args, quiet=False):
+        order.append(label)
+        t = next(times)
+        run = {"design": t, "lineage": lineage}
+        return {"cold": run, "warm": {**run, "design": t / 2}}
+
+    monkeypatch.setattr(design_time, "measure_tree", fake)
+    monkeypatch.setattr(design_time.revision, "checkout", lambda rev: contextlib.nullcontext("t"))
+    args = argparse.Namespace(rounds=3, report=False)
+    result = design_time.alternate("abc123", tmp_path, args)
+    assert order == ["abc123", "this"] * 3
+    assert result["cold_design_s"] == {"abc123": [20.0, 30.0, 25.0], "this": [22.0, 27.0, 20.0]}
+    assert result["median_ratio_cold"] == pytest.approx(0.9)  # of 1.1, 0.9, 0.8
+    assert result["median_ratio_warm"] == pytest.approx(0.9)
+    assert result["identical_lineage"]
+    assert "identical in every run" in capsys.readouterr().out
+    times = iter([20.0, 22.0])
+    lineages = iter([[["SMC", 1.0]], [["SMC", 1.1]]])
+
+    def differs(tree, label, out, args, quiet=False):
+        run = {"design": next(times), "lineage": next(lineages)}
+        return {"cold": run, "warm": run}
+
+    monkeypatch.setattr(design_time, "measure_tree", differs)
+    args.rounds = 1
+    assert not design_time.alternate("abc123", tmp_path, args)["identical_lineage"]
+    assert "DIFFERS" in capsys.readouterr().out
+
+
 def test_restarts_script(tmp_path, capsys):
     """Three schemes per template, J per seed, the restarts never worse than their
     swarm 0 (the one-swarm run), timings beside the one-swarm baseline."""
