@@ -317,6 +317,23 @@ class SegmentTable(eqx.Module):
         return np.array([k.reference_change for k in self.kinds])
 
 
+def held(value, tau):
+    """``value``, bit for bit, written as ``value * (1 + 0 * tau)``: ``tau`` is the
+    period's time in its segment from the scanned table (finite and >= 0, so the factor
+    is exactly 1: ``-0.0``, infinities and NaN come through as they are, a subnormal
+    as a zero of its sign, as from any other operation of XLA:CPU's, which flushes
+    them; the factor is cast to ``value``'s type, which stays as it is).
+
+    For a loop carry that its update keeps where a condition holds (``where(c, new,
+    old)``, a NaN-propagating running maximum): with the carry itself as the kept
+    operand, XLA:CPU's code keeps it by a masked store into the carry's buffer
+    (``vmaskmovps``; on AMD's Zen cores a slow instruction: the paper's swarm program
+    had 83 in its loop, none with this); as this product, which neither XLA nor LLVM
+    folds, the update is a blend and a plain store (``benchmarks/throughput.py
+    --against``: the README's figures; the same bits, ``tests/test_metrics.py``)."""
+    return value * jnp.asarray(1.0 + 0.0 * tau, jnp.result_type(value))
+
+
 class SegmentState(eqx.Module):
     """Online metrics of the segment in progress (scalars)."""
 
@@ -363,21 +380,23 @@ class SegmentState(eqx.Module):
         abserr = absrel * jnp.abs(r)
         progress = (y - self.y_start) / jnp.where(self.travel == 0, 1.0, self.travel)
         lo, hi = config.rise_limits
+        t_low, t_high = held(self.t_low, tau), held(self.t_high, tau)
         return SegmentState(
             direction=self.direction,
             y_start=self.y_start,
             travel=self.travel,
             crossed=crossed,
-            overshoot=jnp.maximum(self.overshoot, signed),
-            undershoot=jnp.maximum(self.undershoot, dip),
-            peak_deviation=jnp.maximum(self.peak_deviation, absrel),
+            # (each kept value through `held`: a blend, not a masked store)
+            overshoot=jnp.maximum(held(self.overshoot, tau), signed),
+            undershoot=jnp.maximum(held(self.undershoot, tau), dip),
+            peak_deviation=jnp.maximum(held(self.peak_deviation, tau), absrel),
             last_out=tuple(
-                jnp.where(band.outside(absrel, abserr), tau + dt, last)
+                jnp.where(band.outside(absrel, abserr), tau + dt, held(last, tau))
                 for band, last in zip(config.settling_bands, self.last_out)
             ),
             window_sum=self.window_sum + jnp.where(in_window, rel, 0.0),
-            t_low=jnp.where(jnp.isinf(self.t_low) & (progress >= lo), tau, self.t_low),
-            t_high=jnp.where(jnp.isinf(self.t_high) & (progress >= hi), tau, self.t_high),
+            t_low=jnp.where(jnp.isinf(t_low) & (progress >= lo), tau, t_low),
+            t_high=jnp.where(jnp.isinf(t_high) & (progress >= hi), tau, t_high),
         )
 
 
@@ -412,6 +431,9 @@ class RunAccumulator(eqx.Module):
             itae=self.itae + tau * absrel * dt,
             duty_variation=self.duty_variation + jnp.where(k > 0, jnp.abs(u - self.u_prev), 0.0),
             saturated=self.saturated + ((u_cmd < lo) | (u_cmd > hi)).astype(jnp.int32),
+            # (not through `held`: no masked store here, and the product changed how
+            # XLA fused the state's computation into this update for some lane counts:
+            # the swarm on 8 devices then moved by 9e-6 from its value on one)
             peak_current=jnp.maximum(self.peak_current, jnp.abs(current)),
             diverged=self.diverged | ~finite | (absrel > config.divergence),
             solver_failures=self.solver_failures,

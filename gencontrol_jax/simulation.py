@@ -24,7 +24,7 @@ import numpy as np
 from .controllers import AbstractController
 from .implementation import Implementation
 from .integrators import RK4, AbstractIntegrator
-from .metrics import Metrics, MetricsConfig, MetricState, SegmentTable, relative_error
+from .metrics import Metrics, MetricsConfig, MetricState, SegmentTable, held, relative_error
 from .plants import AbstractPlant
 from .scenario import InitialCondition, Scenario
 
@@ -125,7 +125,7 @@ def rollout(
         x_good, raw, u_step, cstate, past, acc, sstate = carry
         k, tau = step[0], step[2]
         # the last period's step, finished and checked now (period 0 has none behind it)
-        x_parts, stepped_finite, acc = _settle(plant, x_good, raw, u_step, acc, k == 0)
+        x_parts, stepped_finite, acc = _settle(plant, x_good, raw, u_step, acc, k == 0, tau)
         x = jnp.stack(x_parts)
         r, w = scenario.signals(k)
         meas = plant.measure(x, w)
@@ -203,7 +203,7 @@ def rollout(
     )
     carry, traj = jax.lax.scan(body, carry, xs)
     x_good, raw, u_step, cstate, past, acc, _ = carry
-    x_end, stepped_finite, acc = _settle(plant, x_good, raw, u_step, acc, False)
+    x_end, stepped_finite, acc = _settle(plant, x_good, raw, u_step, acc, False, 0.0)
     x_end = jnp.stack(x_end)
     metrics = acc.finalize(table, config, dt)
     if record:
@@ -244,18 +244,20 @@ def _unpack(packed) -> list:
     return parts
 
 
-def _settle(plant, x_good, raw, u_step, acc: MetricState, start):
+def _settle(plant, x_good, raw, u_step, acc: MetricState, start, tau):
     """A period's step as the next period sees it: ``raw`` (packed, see :func:`_pack`)
     projected and latched with the input ``u_step`` it was held at; a non-finite result,
-    or a run that has diverged, keeps ``x_good``, the state the step started from.
-    ``start`` (period 0: no step behind it) keeps ``x_good`` unchecked. Returns the
-    state's components, whether the step's result was finite, and the accumulators with
-    that folded in."""
+    or a run that has diverged, keeps ``x_good``, the state the step started from
+    (through :func:`~gencontrol_jax.metrics.held` with the period's time ``tau``: a
+    blend, not a masked store into the carry). ``start`` (period 0: no step behind it)
+    keeps ``x_good`` unchecked. Returns the state's components, whether the step's
+    result was finite, and the accumulators with that folded in."""
     stepped = _finish_period(plant, jnp.stack(_unpack(raw)), u_step)
     stepped = [jnp.where(start, a, stepped[i]) for i, a in enumerate(x_good)]
     finite = functools.reduce(jnp.logical_and, [jnp.isfinite(c) for c in stepped]) | start
     acc = eqx.tree_at(lambda a: a.run, acc, acc.run.after_step(finite, True))
-    return [jnp.where(acc.run.diverged, a, b) for a, b in zip(x_good, stepped)], finite, acc
+    kept = [held(a, tau) for a in x_good]
+    return [jnp.where(acc.run.diverged, a, b) for a, b in zip(kept, stepped)], finite, acc
 
 
 def batched_like(carry, inputs):

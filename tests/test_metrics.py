@@ -1,5 +1,6 @@
 """Metric definitions: hand-computed figures, analytic responses, online == trajectory-based."""
 
+import jax
 import numpy as np
 import pytest
 from _toy_plants import ConstantInput, ScriptedPlant, SecondOrder
@@ -287,3 +288,106 @@ def test_spec_check_and_objective_terms(paper, nominal):
     assert float(terms["peak_deviation"]) == pytest.approx(
         float(np.max(res.metrics.peak_deviation[1:])) / 0.05, rel=1e-6
     )
+
+
+def test_held_is_the_value_bit_for_bit():
+    """``held`` (the kept operand of a carry's update, as a product XLA:CPU keeps with a
+    blend, not a masked store) is the value itself in every bit: signed zeros, the
+    smallest and largest normal floats, infinities, NaN, at every time of the table. A
+    subnormal comes out as a zero of its sign, as from every operation of XLA:CPU's
+    (flush-to-zero): a value the loop computed never is one."""
+    import jax.numpy as jnp
+
+    from gencontrol_jax.metrics import SegmentTable, held
+
+    f32 = np.float32
+    info = np.finfo(f32)
+    values = np.array(
+        [0.0, -0.0, info.tiny, -info.tiny, 1.0, -3.5, info.max, -info.max, np.inf, -np.inf],
+        dtype=f32,
+    )
+    values = np.concatenate([values, np.random.default_rng(0).standard_normal(64).astype(f32)])
+    sc = gc.Scenario.build(
+        t_end=0.03, control_period=1e-3, reference=1.0, exogenous={"load": [[0, 1], [0.01, 2]]}
+    )
+    taus = SegmentTable.from_scenario(sc, MetricsConfig()).tau.astype(f32)
+    assert taus.min() == 0.0 and taus.max() > 0.0
+    keep = jax.jit(held)
+    for tau in taus:
+        out = np.asarray(keep(jnp.asarray(values), jnp.asarray(tau)))
+        assert np.array_equal(out.view(np.uint32), values.view(np.uint32)), tau
+    assert np.isnan(np.asarray(keep(jnp.float32(np.nan), jnp.float32(0.5))))
+    sub = np.array([info.smallest_subnormal, -info.smallest_subnormal], f32)
+    flushed = np.asarray(keep(jnp.asarray(sub), jnp.float32(0.0)))
+    assert np.array_equal(flushed.view(np.uint32), np.array([0.0, -0.0], f32).view(np.uint32))
+    doubled = np.asarray(jax.jit(lambda a: a * 2.0)(sub))  # (any operation: flushed)
+    assert np.array_equal(doubled.view(np.uint32), flushed.view(np.uint32))
+
+
+def _without_held(monkeypatch):
+    from gencontrol_jax import metrics as metrics_module
+    from gencontrol_jax import simulation
+
+    for module in (metrics_module, simulation):
+        monkeypatch.setattr(module, "held", lambda value, tau: value)
+
+
+def _same_bits(a, b) -> None:
+    leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(leaves_a) == len(leaves_b) > 10
+    for x, y in zip(leaves_a, leaves_b):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.dtype == y.dtype and np.array_equal(x, y, equal_nan=True)
+
+
+def test_held_changes_no_bit_of_a_swarms_evaluation(monkeypatch, paper, nominal):
+    """The swarm program with every kept carry through ``held`` and with the carries
+    kept as they are (``held`` the identity): the same J, metrics and terms of every
+    particle on every member of the paper batch, bit for bit."""
+    import equinox as eqx
+
+    from gencontrol_jax.tuning import ParameterSpace, Problem, swarm_cost
+
+    problem = Problem.build(
+        *gc.uncertainty_batch(paper.plant, paper.scenario, {"capacitance": 0.3})
+    )
+    for name in ("smc", "adaptive_smc"):
+        template = gc.get_template(name).default(nominal)
+        space = ParameterSpace.of(template)
+        z = jax.random.uniform(jax.random.key(1), (12, space.dim))
+        z = z.at[0].set(1.0).at[1].set(0.0)  # the cube's corners: the extreme gains
+        out = {}
+        for variant in ("held", "as they are"):
+            if variant == "as they are":
+                _without_held(monkeypatch)
+            # (a fresh function: traced anew, with this variant's held)
+            f = eqx.filter_jit(lambda z, sp, c, pr: swarm_cost(z, sp, c, pr, None, details=True))
+            out[variant] = f(z, space, template, problem)
+            monkeypatch.undo()
+        _same_bits(out["held"], out["as they are"])
+
+
+def test_held_changes_no_bit_of_a_frozen_diverged_run(monkeypatch):
+    """A state that turns NaN: the run freezes its last finite state (the kept carry of
+    the simulator's step) and its metrics, the same bits with ``held`` and without."""
+    from gencontrol_jax.simulation import rollout
+
+    t, y = scripted_waveform()
+    plant = ScriptedPlant(times=t, values=y, nan_after=0.05)
+    sc = gc.Scenario.build(
+        t_end=0.3,
+        control_period=DT,
+        reference=100.0,
+        exogenous={"load": 0.0},
+        initial_state=[0.0, 0.0],
+    )
+    ctrl = ConstantInput(u=gain(0.0))
+    out = {}
+    for variant in ("held", "as they are"):
+        if variant == "as they are":
+            _without_held(monkeypatch)
+        out[variant] = jax.jit(lambda p, c, s: rollout(p, c, s, record=True))(plant, ctrl, sc)
+        monkeypatch.undo()
+    assert bool(out["held"].metrics.diverged)
+    assert np.all(np.isfinite(np.asarray(out["held"].final_state)))
+    _same_bits(out["held"], out["as they are"])
