@@ -11,7 +11,10 @@ wall time of each phase, measured from the events the run logs as it goes:
 - verification: the finalist checks (switched model, reference solver, agreement);
 - evaluation: the rest of the attempt (scoring the tuned controller, diagnosis);
 - baselines and report (with ``--report``): ``baselines`` is the wait for the comparison
-  templates after the last round (tuned beside the rounds, 0 when they finished first).
+  templates after the last round (tuned beside the rounds, 0 when they finished first);
+- ``core_s`` and ``cpu busy``: the machine's CPU time during the design, every process's
+  (``/proc/stat``; the candidate workers' imports, compiles and simulations), in
+  core-seconds and as a share of all cores.
 
 With ``--cold-and-warm`` it runs the design twice in one invocation with a fresh
 persistent compilation cache: first cold (every structure compiled), then warm (the
@@ -119,10 +122,22 @@ def programs(events: list[dict]) -> dict:
     return out
 
 
+def cpu_jiffies() -> tuple[int, int] | None:
+    """``(busy, total)`` jiffies of the machine's CPUs so far (``/proc/stat``; ``None``
+    where there is none): every process's work, the candidate workers' too."""
+    try:
+        fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+    return sum(fields) - idle, sum(fields)
+
+
 def run_once(cfg, out: Path, report: bool) -> dict:
     if out.exists():
         shutil.rmtree(out)
     settings = DesignSettings(**{**cfg.design, **({} if report else {"baselines": ()})})
+    cpu0 = cpu_jiffies()
     t0 = time.perf_counter()
     res = design(
         cfg.plant,
@@ -135,6 +150,7 @@ def run_once(cfg, out: Path, report: bool) -> dict:
         implementation=cfg.implementation,
     )
     t_design = time.perf_counter() - t0
+    cpu1 = cpu_jiffies()
     t_report = 0.0
     if report:
         from gencontrol_jax.report import build_report
@@ -145,6 +161,12 @@ def run_once(cfg, out: Path, report: bool) -> dict:
     events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
     row = breakdown(events)
     row.update(wall_design=t_design, report=t_report, wall=t_design + t_report)
+    if cpu0 and cpu1 and cpu1[1] > cpu0[1]:
+        # the machine's cores busy during the design (all processes), and that work in
+        # core-seconds: a run that keeps every core busy gains only from less work
+        busy = (cpu1[0] - cpu0[0]) / (cpu1[1] - cpu0[1])
+        row["cpu_busy"] = f"{100 * busy:.0f} % of {os.cpu_count()} cores"
+        row["core_s"] = busy * (os.cpu_count() or 1) * t_design
     row["programs"] = programs(events)
     row["lineage"] = [(a.class_name, round(a.cost, 6)) for a in res.lineage]
     row["verdict"] = res.best.diagnosis.verdict.text() if res.best else None
@@ -228,6 +250,8 @@ def compare(a: dict, b: dict, labels: tuple[str, str]) -> dict:
         if isinstance(v, float):
             ratio = b[k] / v if v > 0 else float("nan")
             print(f"{k:14s} {v:10.1f} {b[k]:10.1f} {ratio:7.2f}")
+    if "cpu_busy" in a and "cpu_busy" in b:
+        print(f"{'cpu busy':14s} {a['cpu_busy']}  {labels[1]}: {b['cpu_busy']}")
     if "programs" in a and "programs" in b:
         print(f"{'programs':14s} {a['programs']}  {labels[1]}: {b['programs']}")
     same = [list(x) for x in a["lineage"]] == [list(x) for x in b["lineage"]]  # JSON or tuples
