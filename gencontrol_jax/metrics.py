@@ -319,10 +319,12 @@ class SegmentTable(eqx.Module):
 
 def held(value, tau):
     """``value``, bit for bit, written as ``value * (1 + 0 * tau)``: ``tau`` is the
-    period's time in its segment from the scanned table (finite and >= 0, so the factor
-    is exactly 1: ``-0.0``, infinities and NaN come through as they are, a subnormal
-    as a zero of its sign, as from any other operation of XLA:CPU's, which flushes
-    them; the factor is cast to ``value``'s type, which stays as it is).
+    period's time in its segment from the scanned table (finite, so the factor is
+    exactly 1: ``-0.0``, infinities and quiet NaN come through as they are, a signalling
+    NaN quieted, a subnormal as a zero of its sign, as from any other operation of
+    XLA:CPU's, which flushes them: only a host-given subnormal initial state, frozen by
+    a run that diverges at once, comes out as 0; the factor is cast to ``value``'s
+    type, which stays as it is). Its derivative in ``value`` is exactly 1.
 
     For a loop carry that its update keeps where a condition holds (``where(c, new,
     old)``, a NaN-propagating running maximum): with the carry itself as the kept
@@ -330,7 +332,10 @@ def held(value, tau):
     (``vmaskmovps``; on AMD's Zen cores a slow instruction: the paper's swarm program
     had 83 in its loop, none with this); as this product, which neither XLA nor LLVM
     folds, the update is a blend and a plain store (``benchmarks/throughput.py
-    --against``: the README's figures; the same bits, ``tests/test_metrics.py``)."""
+    --against``: the README's figures). The product can still change how XLA fuses
+    the computations around it, and with them a rounding, so each use is tested by
+    its programs' bits: ``tests/test_metrics.py`` (a swarm, a frozen run) and
+    ``tests/test_tuning.py`` (the swarm on 1, 2 and 8 devices)."""
     return value * jnp.asarray(1.0 + 0.0 * tau, jnp.result_type(value))
 
 

@@ -248,10 +248,11 @@ def _settle(plant, x_good, raw, u_step, acc: MetricState, start, tau):
     """A period's step as the next period sees it: ``raw`` (packed, see :func:`_pack`)
     projected and latched with the input ``u_step`` it was held at; a non-finite result,
     or a run that has diverged, keeps ``x_good``, the state the step started from
-    (through :func:`~gencontrol_jax.metrics.held` with the period's time ``tau``: a
-    blend, not a masked store into the carry). ``start`` (period 0: no step behind it)
-    keeps ``x_good`` unchecked. Returns the state's components, whether the step's
-    result was finite, and the accumulators with that folded in."""
+    (through :func:`~gencontrol_jax.metrics.held` with the period's time in its
+    segment ``tau``, 0.0 after the scan: a blend, not a masked store into the carry).
+    ``start`` (period 0: no step behind it) keeps ``x_good`` unchecked. Returns the
+    state's components, whether the step's result was finite, and the accumulators
+    with that folded in."""
     stepped = _finish_period(plant, jnp.stack(_unpack(raw)), u_step)
     stepped = [jnp.where(start, a, stepped[i]) for i, a in enumerate(x_good)]
     finite = functools.reduce(jnp.logical_and, [jnp.isfinite(c) for c in stepped]) | start

@@ -294,8 +294,8 @@ def test_held_is_the_value_bit_for_bit():
     """``held`` (the kept operand of a carry's update, as a product XLA:CPU keeps with a
     blend, not a masked store) is the value itself in every bit: signed zeros, the
     smallest and largest normal floats, infinities, NaN, at every time of the table. A
-    subnormal comes out as a zero of its sign, as from every operation of XLA:CPU's
-    (flush-to-zero): a value the loop computed never is one."""
+    subnormal comes out as a zero of its sign on a CPU, as from every operation of
+    XLA:CPU's (flush-to-zero): a value the loop computed never is one."""
     import jax.numpy as jnp
 
     from gencontrol_jax.metrics import SegmentTable, held
@@ -317,6 +317,8 @@ def test_held_is_the_value_bit_for_bit():
         out = np.asarray(keep(jnp.asarray(values), jnp.asarray(tau)))
         assert np.array_equal(out.view(np.uint32), values.view(np.uint32)), tau
     assert np.isnan(np.asarray(keep(jnp.float32(np.nan), jnp.float32(0.5))))
+    if jax.default_backend() != "cpu":
+        return  # (the flush of subnormals below is XLA:CPU's)
     sub = np.array([info.smallest_subnormal, -info.smallest_subnormal], f32)
     flushed = np.asarray(keep(jnp.asarray(sub), jnp.float32(0.0)))
     assert np.array_equal(flushed.view(np.uint32), np.array([0.0, -0.0], f32).view(np.uint32))
@@ -341,9 +343,10 @@ def _same_bits(a, b) -> None:
 
 
 def test_held_changes_no_bit_of_a_swarms_evaluation(monkeypatch, paper, nominal):
-    """The swarm program with every kept carry through ``held`` and with the carries
-    kept as they are (``held`` the identity): the same J, metrics and terms of every
-    particle on every member of the paper batch, bit for bit."""
+    """The swarm program with the kept metric carries through ``held`` and with the
+    carries kept as they are (``held`` the identity): the same J, metrics and terms of
+    every particle on every member of the paper batch, bit for bit (no particle
+    diverges here: the frozen state is the next test's)."""
     import equinox as eqx
 
     from gencontrol_jax.tuning import ParameterSpace, Problem, swarm_cost
