@@ -329,9 +329,9 @@ def held(value, tau):
     For a loop carry that its update keeps where a condition holds (``where(c, new,
     old)``, a NaN-propagating running maximum): with the carry itself as the kept
     operand, XLA:CPU's code keeps it by a masked store into the carry's buffer
-    (``vmaskmovps``; on AMD's Zen cores a slow instruction: the paper's swarm program
-    had 83 in its loop, none with this); as this product, which neither XLA nor LLVM
-    folds, the update is a blend and a plain store (``benchmarks/throughput.py
+    (``vmaskmovps``; on AMD's Zen cores a slow instruction; seen in the disassembly of
+    the swarm program's loop); as this product, which neither XLA nor LLVM folds, the
+    update is a blend and a plain store (``benchmarks/throughput.py
     --against``: the README's figures). The product can still change how XLA fuses
     the computations around it, and with them a rounding, so each use is tested by
     its programs' bits: ``tests/test_metrics.py`` (a swarm, a frozen run) and

@@ -164,8 +164,9 @@ def test_spec_rejects_bad_limits():
         gc.Objective(aggregate="median")
 
 
-def test_non_finite_state_is_divergence():
-    """A state that turns NaN while the measured output stays finite is diverged."""
+def diverging_loop():
+    """A scripted plant whose state turns NaN at 0.05 s while its output stays finite,
+    its scenario and a constant-input controller."""
     t, y = scripted_waveform()
     plant = ScriptedPlant(times=t, values=y, nan_after=0.05)
     sc = gc.Scenario.build(
@@ -175,7 +176,13 @@ def test_non_finite_state_is_divergence():
         exogenous={"load": 0.0},
         initial_state=[0.0, 0.0],
     )
-    res = gc.simulate(plant, ConstantInput(u=gain(0.0)), sc, record=True)
+    return plant, sc, ConstantInput(u=gain(0.0))
+
+
+def test_non_finite_state_is_divergence():
+    """A state that turns NaN while the measured output stays finite is diverged."""
+    plant, sc, ctrl = diverging_loop()
+    res = gc.simulate(plant, ctrl, sc, record=True)
     assert bool(res.metrics.diverged)
     assert metrics_from_trajectory(res.trajectory, sc).diverged
     assert not gc.Spec().passed(res.metrics)
@@ -375,16 +382,7 @@ def test_held_changes_no_bit_of_a_frozen_diverged_run(monkeypatch):
     the simulator's step) and its metrics, the same bits with ``held`` and without."""
     from gencontrol_jax.simulation import rollout
 
-    t, y = scripted_waveform()
-    plant = ScriptedPlant(times=t, values=y, nan_after=0.05)
-    sc = gc.Scenario.build(
-        t_end=0.3,
-        control_period=DT,
-        reference=100.0,
-        exogenous={"load": 0.0},
-        initial_state=[0.0, 0.0],
-    )
-    ctrl = ConstantInput(u=gain(0.0))
+    plant, sc, ctrl = diverging_loop()
     out = {}
     for variant in ("held", "as they are"):
         if variant == "as they are":
