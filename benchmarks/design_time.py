@@ -10,6 +10,10 @@ wall time of each phase, measured from the events the run logs as it goes:
   measured them; ``second swarms``: the part of it that near misses' second swarms took;
 - verification: the finalist checks (switched model, reference solver, agreement);
 - evaluation: the rest of the attempt (scoring the tuned controller, diagnosis);
+- ``(trace)``, ``(compile)``, ``(load)``: the part of the four above that
+  the workers spent getting their programs (tracing and lowering; XLA's compile; a
+  stored program's load), from the ``tuned`` events (threads' seconds: a compile in one
+  thread may overlap tracing in another);
 - baselines and report (with ``--report``): ``baselines`` is the wait for the comparison
   templates after the last round (tuned beside the rounds, 0 when they finished first);
 - ``core_s`` and ``cpu busy``: the machine's CPU time during the design, every process's
@@ -101,6 +105,14 @@ def breakdown(events: list[dict]) -> dict:
             out["second swarms"] += retune.get("tune_s", 0.0)  # (a part of tune)
             out["verification"] += verify
             out["evaluation"] += a["tuned"]["time"] - a["check"]["time"] - tune - verify
+    # the part of check, tune, verification and evaluation that the attempts' workers
+    # spent getting programs (older logs lack these: 0); threads' seconds, may overlap
+    for k in ("trace", "compile", "load"):
+        out[f"({k})"] = sum(
+            a["tuned"].get("programs", {}).get("seconds", {}).get(k, 0.0)
+            for a in by_id.values()
+            if "tuned" in a
+        )
     rounds = [e for e in events if e["type"] == "round_done"]
     base = [e for e in events if e["type"] == "baseline"]
     out["design"] = (rounds[-1]["time"] if rounds else events[-1]["time"]) - t0

@@ -39,6 +39,7 @@ import platform
 import struct
 import sys
 import threading
+import time
 import types
 import weakref
 from collections.abc import Callable
@@ -72,13 +73,26 @@ _CANDIDATES: dict[int, tuple[dict, str]] = {}
 #: compiled and stored), "uncached" (an argument without a fingerprint: eqx.filter_jit),
 #: "unstored" (compiled, but not storable), "broken" (a stored program that failed to
 #: run, compiled again); "why" is the last uncached call's reason
-stats: dict = {"loaded": 0, "compiled": 0, "uncached": 0, "unstored": 0, "broken": 0, "why": ""}
+stats: dict = {
+    "loaded": 0,
+    "compiled": 0,
+    "uncached": 0,
+    "unstored": 0,
+    "broken": 0,
+    "timed": 0,
+    "why": "",
+}
 
 
 #: the functions whose programs this process compiled (traced), in order (as many as
 #: ``stats["compiled"]``), and those whose stored programs it loaded (``stats["loaded"]``)
 compiled_log: list[str] = []
 loaded_log: list[str] = []
+#: how long each program this process got took, in order (``stats["timed"]`` of them):
+#: ``{"function", "trace_s", "compile_s"}`` for a compiled one (tracing and lowering,
+#: then XLA's compile), ``{"function", "load_s"}`` for a loaded one (reading and loading
+#: the stored executable, and its first run, which checks it runs)
+build_log: list[dict] = []
 
 
 _COUNT_LOCK = threading.Lock()
@@ -108,6 +122,30 @@ def compiled_since(before: dict) -> list[str]:
 def loaded_since(before: dict) -> list[str]:
     """The functions whose stored programs were loaded since ``before``."""
     return loaded_log[before.get("loaded", 0) :]
+
+
+def _timed(**entry) -> None:
+    with _COUNT_LOCK:
+        stats["timed"] += 1
+        build_log.append(entry)
+
+
+def timed_since(before: dict) -> list[dict]:
+    """The :data:`build_log` entries since ``before`` (a copy of :data:`stats`)."""
+    return build_log[before.get("timed", 0) :]
+
+
+def times_since(before: dict) -> dict:
+    """Seconds this process spent getting its programs since ``before`` (a copy of
+    :data:`stats`), summed over them: ``trace`` (tracing and lowering), ``compile``
+    (XLA's backend compile) and
+    ``load`` (stored programs read, loaded and run once). Programs built in threads at
+    once overlap: these are the threads' seconds, not wall time."""
+    out = {"trace": 0.0, "compile": 0.0, "load": 0.0}
+    for e in timed_since(before):
+        for k in out:
+            out[k] += e.get(f"{k}_s", 0.0)
+    return out
 
 
 class Unkeyable(Exception):
@@ -623,6 +661,7 @@ class _CachedJit:
             with self._building(key):  # (another thread's build of it: waited for)
                 entry = self._loaded.get(key)
                 if entry is None:
+                    t0 = time.perf_counter()
                     entry = self._load(key, leaves)
                     if entry is not None:
                         try:  # a stored program that cannot run is compiled again
@@ -633,6 +672,7 @@ class _CachedJit:
                             entry = None
                         else:
                             _count("loaded", loaded_log, self._fn.__name__)
+                            _timed(function=self._fn.__name__, load_s=time.perf_counter() - t0)
                             self._loaded[key] = entry
                             return self._unflatten(entry, out)
                     _count("compiled", compiled_log, self._fn.__name__)
@@ -710,10 +750,14 @@ class _CachedJit:
             return out_leaves
 
         flat.__name__ = flat.__qualname__ = self._fn.__name__  # the program's name, as before
+        t0 = time.perf_counter()
         lowered = jax.jit(flat, compiler_options=self._options or None).lower(*leaves)
+        t1 = time.perf_counter()
         _lowered()
+        t2 = time.perf_counter()  # (the callback starts work beside the compile: not timed)
         with _persistent_cache_off():
             compiled = lowered.compile()
+        _timed(function=self._fn.__name__, trace_s=t1 - t0, compile_s=time.perf_counter() - t2)
         out_tree, out_static = box["out"]
         self._store(key, compiled, out_tree, out_static)
         return _Entry(compiled, out_tree, out_static)

@@ -138,6 +138,36 @@ def test_design_time_counts_both_swarms_of_a_retuned_attempt():
     # a log from before first_tune_s: the kept swarm counted twice, as then
     del events[3]["first_tune_s"]
     assert design_time.breakdown(events)["tune"] == 10.0
+    # (and from before the programs' seconds: none)
+    assert out["(trace)"] == out["(compile)"] == out["(load)"] == 0.0
+
+
+def test_design_time_sums_the_attempts_program_seconds():
+    """The trace, compile and load rows are the attempts' own figures, summed."""
+    import design_time
+
+    def attempt(i, t, seconds):
+        return [
+            {"time": t, "type": "proposal", "id": i},
+            {"time": t + 1.0, "type": "check", "id": i},
+            {
+                "time": t + 4.0,
+                "type": "tuned",
+                "id": i,
+                "tune_s": 2.0,
+                "programs": {"compiled": 2, "seconds": seconds},
+            },
+        ]
+
+    events = [
+        {"time": 0.0, "type": "run_started"},
+        *attempt(0, 0.0, {"trace": 0.5, "compile": 1.25, "load": 0.0}),
+        *attempt(1, 4.0, {"trace": 0.0, "compile": 0.0, "load": 0.25}),
+        {"time": 8.0, "type": "round_done"},
+    ]
+    out = design_time.breakdown(events)
+    assert (out["(trace)"], out["(compile)"], out["(load)"]) == (0.5, 1.25, 0.25)
+    assert out["tune"] == 4.0 and out["check"] == 2.0 and out["design"] == 8.0
 
 
 def test_design_time_rounds_alternate_the_trees(tmp_path, monkeypatch, capsys):

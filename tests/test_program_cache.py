@@ -2,6 +2,7 @@
 trace gives, is found without tracing, and only by what determines it."""
 
 import dataclasses
+import time
 
 import equinox as eqx
 import jax
@@ -639,3 +640,36 @@ def test_work_started_after_lowering_never_fails_the_compile(problem, nominal, c
     assert len(calls) == 1
     pc.enable(None)
     _same(ev, evaluate(problem, ctrl))
+
+
+def test_the_seconds_of_a_trace_a_compile_and_a_load_are_logged(cache, monkeypatch):
+    """Each compiled program logs its trace and its compile apart, each loaded one its
+    load; times_since sums them since a point (the attempt's tuned event reports it)."""
+    # (this module's functions keyed like the library's: a test's own is not cached)
+    monkeypatch.setattr(pc, "_PACKAGES", (*pc._PACKAGES, __name__.split(".")[0]))
+
+    @pc.jit
+    def slow_to_trace(x):
+        time.sleep(0.3)  # (Python in the body runs at trace time only)
+        return x * 2.0
+
+    before = dict(pc.stats)
+    np.testing.assert_array_equal(slow_to_trace(np.ones(3, np.float32)), 2.0)
+    (built,) = pc.build_log[before["timed"] :]
+    assert built["function"] == "slow_to_trace"
+    assert built["trace_s"] >= 0.3 and 0.0 < built["compile_s"] < built["trace_s"]
+    slow_to_trace(np.ones(3, np.float32))  # held: nothing new
+    assert pc.stats["timed"] == before["timed"] + 1
+    pc.forget()
+    t0 = time.perf_counter()
+    slow_to_trace(np.ones(3, np.float32))  # loaded, not traced: no sleep
+    assert time.perf_counter() - t0 < 0.3
+    (loaded,) = pc.build_log[before["timed"] + 1 :]
+    assert loaded["function"] == "slow_to_trace" and "trace_s" not in loaded
+    assert loaded["load_s"] > 0.0
+    total = pc.times_since(before)
+    assert total == {
+        "trace": built["trace_s"],
+        "compile": built["compile_s"],
+        "load": loaded["load_s"],
+    }

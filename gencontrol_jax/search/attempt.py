@@ -340,6 +340,13 @@ def run_attempt(job: AttemptJob, problems: dict, nominal: dict, emit) -> dict:
             **program_cache.counts_since(programs_before),
             "compiled_functions": program_cache.compiled_since(programs_before),
             "loaded_functions": program_cache.loaded_since(programs_before),
+            # seconds tracing, compiling and loading them (the check's, the swarms',
+            # the evaluations', the finalist checks': threads' seconds, may overlap)
+            "seconds": program_cache.times_since(programs_before),
+            "timed": [
+                {k: round(v, 4) if isinstance(v, float) else v for k, v in e.items()}
+                for e in program_cache.timed_since(programs_before)
+            ],
         },
     )
     return {
