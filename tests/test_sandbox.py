@@ -782,11 +782,71 @@ def test_a_shared_worker_that_fails_is_replaced_and_its_task_retried_once(monkey
     assert next(handed, None) is None
 
 
+_SWARM = """
+import jax.numpy as jnp, numpy as np
+from gencontrol_jax.tuning.pso import minimize
+
+def fitness(pop, args):
+    return jnp.sum((pop - args) ** 2, axis=-1)
+
+def swarm():
+    import jax
+    r = minimize(fitness, jnp.asarray([0.3, 0.7, 0.1]), np.full(3, 0.5),
+                 key=jax.random.PRNGKey(5), population=8, generations=4)
+    return [float(x) for x in r.best] + [r.cost]
+"""
+
+
+@pytest.mark.parametrize("layout", ["evosax", "unknown"])
+def test_a_worker_imports_evosaxs_pso_alone_and_swarms_as_before(layout):
+    """A worker imports evosax's PSO without the other algorithms that the
+    ``evosax.algorithms`` package imports (none of which the library runs): PSO is
+    evosax's class, under its own names, and a swarm gives the numbers it gives with
+    the whole package imported (this process). Where the packages cannot be entered
+    unexecuted (``unknown``: find_spec finds no package), the whole package is
+    imported, as without it."""
+    code = (
+        "import sys, importlib.util\n"
+        + (
+            "real = importlib.util.find_spec\n"
+            "importlib.util.find_spec = lambda n, *a: None if n == 'evosax.algorithms'"
+            " else real(n, *a)\n"
+            if layout == "unknown"
+            else ""
+        )
+        + "from gencontrol_jax.search._worker import import_pso\n"
+        "import_pso()\n"
+        "from evosax.algorithms import PSO\n"
+        "from evosax.algorithms.population_based import pso\n"
+        "assert PSO is pso.PSO and sys.modules['evosax.algorithms'].PSO is PSO\n"
+        "print(sorted(k for k in sys.modules if k.startswith('evosax.algorithms.')))\n"
+        + _SWARM
+        + "print(repr(swarm()))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    modules, numbers = out.stdout.strip().splitlines()
+    if layout == "evosax":
+        assert eval(modules) == [
+            "evosax.algorithms.base",
+            "evosax.algorithms.population_based",
+            "evosax.algorithms.population_based.base",
+            "evosax.algorithms.population_based.pso",
+        ]
+    else:  # the whole package, every algorithm
+        assert "evosax.algorithms.distribution_based.cma_es" in eval(modules)
+    import evosax.algorithms  # noqa: F401  (here: the whole package, as a user has it)
+
+    here: dict = {}
+    exec(_SWARM, here)
+    assert eval(numbers) == here["swarm"]()
+
+
 def test_a_worker_imports_what_its_task_needs():
     """What the worker imports before its first task (its start is the run's first wait):
     not the reference solver's diffrax, scipy or optax, which most attempts never use (a
-    spare, waiting for its task, imports diffrax and evosax then), nor matplotlib (the
-    report's worker only simulates and linearises)."""
+    spare, waiting for its task, imports diffrax then), nor matplotlib (the report's
+    worker only simulates and linearises)."""
     code = (
         "import sys, gencontrol_jax.search._worker, gencontrol_jax.search.tasks\n"
         "import gencontrol_jax.analysis  # the report task's linear analysis\n"

@@ -139,6 +139,54 @@ def npy_b64(array) -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
+#: the evosax packages whose ``__init__`` a worker skips (each imports all of its
+#: algorithms), and the module of the one algorithm the library runs
+_EVOSAX_PACKAGES = ("evosax.algorithms", "evosax.algorithms.population_based")
+_EVOSAX_PSO = "evosax.algorithms.population_based.pso"
+
+
+def import_pso() -> None:
+    """Import evosax's PSO, the only algorithm the library runs
+    (:func:`gencontrol_jax.tuning.pso._strategy`), without the rest of
+    ``evosax.algorithms``, whose package imports every algorithm evosax has (learned
+    strategies and their models among them: most of the package's import time, paid
+    by every worker).
+
+    The two packages above PSO's module are entered in ``sys.modules`` unexecuted (their
+    files' folders, no ``__init__`` run), PSO's module is imported as usual (its own
+    imports, relative ones included), and ``PSO`` is set on both packages, so that
+    ``from evosax.algorithms import PSO`` gives evosax's class; no other name of them
+    is there. Only for a worker: it runs the library's code and a candidate's, which
+    imports nothing. Where any step fails (another evosax layout), the packages are
+    imported as usual."""
+    import importlib
+    import importlib.util
+
+    if _EVOSAX_PACKAGES[0] in sys.modules:
+        return
+    entered = []
+    try:
+        for name in _EVOSAX_PACKAGES:
+            spec = importlib.util.find_spec(name)
+            if spec is None or spec.submodule_search_locations is None:
+                raise ImportError(f"{name} is not a package")
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[name] = module
+            entered.append(name)
+            parent, _, child = name.rpartition(".")
+            setattr(sys.modules[parent], child, module)
+        pso = importlib.import_module(_EVOSAX_PSO).PSO
+        for name in _EVOSAX_PACKAGES:
+            sys.modules[name].PSO = pso
+    except Exception:
+        for name in [_EVOSAX_PSO, *reversed(entered)]:
+            sys.modules.pop(name, None)
+            parent, _, child = name.rpartition(".")
+            if parent in sys.modules and hasattr(sys.modules[parent], child):
+                delattr(sys.modules[parent], child)
+        import evosax.algorithms  # noqa: F401
+
+
 def main() -> None:
     parent = int(sys.argv[1]) if len(sys.argv) > 1 else os.getppid()
     _die_with_parent(parent)
@@ -164,16 +212,16 @@ def main() -> None:
         _program_cache.enable(os.path.join(cache, "programs"))
     from . import tasks  # before the setup: a worker started early imports while it waits
 
+    import_pso()  # (before anything imports evosax.algorithms: the swarms' tuning does)
     setup = _read(stdin)
     if setup is None:
         return
     if not first and not _waiting(stdin):
         # a spare, waiting for its candidate: what attempts import later is imported now
-        # (evosax builds its algorithms when imported, ~0.7 s; diffrax, ~0.8 s, for the
-        # finalist checks' reference solves), not in its first swarm. A worker whose task
-        # is already there (the run's first) imports each when it needs it, if it does.
+        # (diffrax, for the finalist checks' reference solves), not
+        # in its candidate's check. A worker whose task is already there (the run's
+        # first) imports it when it needs it, if it does.
         import diffrax  # noqa: F401
-        import evosax.algorithms  # noqa: F401
 
     while True:
         task = _read(stdin)
