@@ -11,8 +11,9 @@ wall time of each phase, measured from the events the run logs as it goes:
 - verification: the finalist checks (switched model, reference solver, agreement);
 - evaluation: the rest of the attempt (scoring the tuned controller, diagnosis);
 - ``(trace)``, ``(compile)``, ``(load)``: the part of the four above that
-  the workers spent getting their programs (tracing and lowering; XLA's compile; a
-  stored program's load), from the ``tuned`` events (threads' seconds: a compile in one
+  the tuned attempts' workers spent getting their programs (tracing and lowering; XLA's
+  compile; reading and loading a stored one), from the ``tuned`` events (an attempt
+  that failed its check or its tuning reports none; threads' seconds: a compile in one
   thread may overlap tracing in another);
 - baselines and report (with ``--report``): ``baselines`` is the wait for the comparison
   templates after the last round (tuned beside the rounds, 0 when they finished first);

@@ -90,8 +90,10 @@ compiled_log: list[str] = []
 loaded_log: list[str] = []
 #: how long each program this process got took, in order (``stats["timed"]`` of them):
 #: ``{"function", "trace_s", "compile_s"}`` for a compiled one (tracing and lowering,
-#: then XLA's compile), ``{"function", "load_s"}`` for a loaded one (reading and loading
-#: the stored executable, and its first run, which checks it runs)
+#: then XLA's compile), ``{"function", "load_s"}`` for a loaded one (reading the stored
+#: executable and loading it; not its first run, which is the call's own work). A
+#: program built while another is traced (a cached function called with arrays inside
+#: another's trace: no path of the library does) counts in the outer one's trace too.
 build_log: list[dict] = []
 
 
@@ -139,8 +141,8 @@ def times_since(before: dict) -> dict:
     """Seconds this process spent getting its programs since ``before`` (a copy of
     :data:`stats`), summed over them: ``trace`` (tracing and lowering), ``compile``
     (XLA's backend compile) and
-    ``load`` (stored programs read, loaded and run once). Programs built in threads at
-    once overlap: these are the threads' seconds, not wall time."""
+    ``load`` (stored programs read and loaded). Programs built in threads at once
+    overlap: these are the threads' seconds, not wall time."""
     out = {"trace": 0.0, "compile": 0.0, "load": 0.0}
     for e in timed_since(before):
         for k in out:
@@ -663,6 +665,7 @@ class _CachedJit:
                 if entry is None:
                     t0 = time.perf_counter()
                     entry = self._load(key, leaves)
+                    load_s = time.perf_counter() - t0
                     if entry is not None:
                         try:  # a stored program that cannot run is compiled again
                             out = jax.block_until_ready(entry.call(*leaves))
@@ -672,7 +675,7 @@ class _CachedJit:
                             entry = None
                         else:
                             _count("loaded", loaded_log, self._fn.__name__)
-                            _timed(function=self._fn.__name__, load_s=time.perf_counter() - t0)
+                            _timed(function=self._fn.__name__, load_s=load_s)
                             self._loaded[key] = entry
                             return self._unflatten(entry, out)
                     _count("compiled", compiled_log, self._fn.__name__)

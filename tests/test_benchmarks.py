@@ -162,11 +162,11 @@ def test_design_time_sums_the_attempts_program_seconds():
     events = [
         {"time": 0.0, "type": "run_started"},
         *attempt(0, 0.0, {"trace": 0.5, "compile": 1.25, "load": 0.0}),
-        *attempt(1, 4.0, {"trace": 0.0, "compile": 0.0, "load": 0.25}),
+        *attempt(1, 4.0, {"trace": 0.25, "compile": 0.5, "load": 0.25}),
         {"time": 8.0, "type": "round_done"},
     ]
     out = design_time.breakdown(events)
-    assert (out["(trace)"], out["(compile)"], out["(load)"]) == (0.5, 1.25, 0.25)
+    assert (out["(trace)"], out["(compile)"], out["(load)"]) == (0.75, 1.75, 0.25)
     assert out["tune"] == 4.0 and out["check"] == 2.0 and out["design"] == 8.0
 
 

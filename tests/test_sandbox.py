@@ -797,35 +797,53 @@ def swarm():
 """
 
 
-@pytest.mark.parametrize("layout", ["evosax", "unknown"])
+_FAULTS = {
+    "evosax": "",
+    # find_spec finds no package: nothing entered
+    "unknown": (
+        "real = importlib.util.find_spec\n"
+        "importlib.util.find_spec = lambda n, *a: None if n == 'evosax.algorithms'"
+        " else real(n, *a)\n"
+    ),
+    # PSO's module fails after a submodule of the packages was imported
+    "late": (
+        "real = importlib.import_module\n"
+        "def failing(name, *a):\n"
+        "    if name == 'evosax.algorithms.population_based.pso':\n"
+        "        real('evosax.algorithms.population_based.base')\n"
+        "        raise ImportError('a layout of another version')\n"
+        "    return real(name, *a)\n"
+        "importlib.import_module = failing\n"
+    ),
+}
+
+
+@pytest.mark.parametrize("layout", list(_FAULTS))
 def test_a_worker_imports_evosaxs_pso_alone_and_swarms_as_before(layout):
     """A worker imports evosax's PSO without the other algorithms that the
     ``evosax.algorithms`` package imports (none of which the library runs): PSO is
     evosax's class, under its own names, and a swarm gives the numbers it gives with
     the whole package imported (this process). Where the packages cannot be entered
-    unexecuted (``unknown``: find_spec finds no package), the whole package is
-    imported, as without it."""
+    unexecuted (``unknown``) or PSO's module fails to import after part of them was
+    (``late``), the whole package is imported, as without it, every name of it there."""
     code = (
-        "import sys, importlib.util\n"
-        + (
-            "real = importlib.util.find_spec\n"
-            "importlib.util.find_spec = lambda n, *a: None if n == 'evosax.algorithms'"
-            " else real(n, *a)\n"
-            if layout == "unknown"
-            else ""
-        )
+        "import sys, importlib, importlib.util\n"
+        "import jax  # (as in a worker: JAX first)\n"
+        + _FAULTS[layout]
         + "from gencontrol_jax.search._worker import import_pso\n"
         "import_pso()\n"
         "from evosax.algorithms import PSO\n"
         "from evosax.algorithms.population_based import pso\n"
+        "import evosax.algorithms.population_based as pb\n"
         "assert PSO is pso.PSO and sys.modules['evosax.algorithms'].PSO is PSO\n"
         "print(sorted(k for k in sys.modules if k.startswith('evosax.algorithms.')))\n"
+        "print(hasattr(pb, 'base') and hasattr(pb, 'SimpleGA'))\n"
         + _SWARM
         + "print(repr(swarm()))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    modules, numbers = out.stdout.strip().splitlines()
+    modules, whole, numbers = out.stdout.strip().splitlines()
     if layout == "evosax":
         assert eval(modules) == [
             "evosax.algorithms.base",
@@ -833,13 +851,37 @@ def test_a_worker_imports_evosaxs_pso_alone_and_swarms_as_before(layout):
             "evosax.algorithms.population_based.base",
             "evosax.algorithms.population_based.pso",
         ]
-    else:  # the whole package, every algorithm
+        assert whole == "False"
+    else:  # the whole package, every algorithm, every submodule its package's name
         assert "evosax.algorithms.distribution_based.cma_es" in eval(modules)
+        assert whole == "True"
     import evosax.algorithms  # noqa: F401  (here: the whole package, as a user has it)
 
     here: dict = {}
     exec(_SWARM, here)
     assert eval(numbers) == here["swarm"]()
+
+
+def test_a_running_worker_has_evosaxs_pso_alone(tmp_path):
+    """The worker's own start (its ``main``, as the pool runs it) imports PSO alone."""
+    report = tmp_path / "modules.txt"
+    code = (
+        "import atexit, runpy, sys\n"
+        f"path = {str(report)!r}\n"
+        "def dump():\n"
+        "    with open(path, 'w') as f:\n"
+        "        f.write(repr(sorted(k for k in sys.modules if k.startswith('evosax'))))\n"
+        "atexit.register(dump)\n"
+        f"sys.argv = ['_worker', '{os.getpid()}', 'first']\n"
+        "runpy.run_module('gencontrol_jax.search._worker', run_name='__main__')\n"
+    )
+    frames = b"".join(
+        struct.pack("<Q", len(m)) + m for m in (pickle.dumps({}), pickle.dumps({"task": "exit"}))
+    )
+    subprocess.run([sys.executable, "-c", code], input=frames, check=True, timeout=120)
+    modules = eval(report.read_text())
+    assert "evosax.algorithms.population_based.pso" in modules
+    assert not any(m.startswith("evosax.algorithms.distribution_based") for m in modules)
 
 
 def test_a_worker_imports_what_its_task_needs():

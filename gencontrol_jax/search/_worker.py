@@ -157,14 +157,15 @@ def import_pso() -> None:
     imports, relative ones included), and ``PSO`` is set on both packages, so that
     ``from evosax.algorithms import PSO`` gives evosax's class; no other name of them
     is there. Only for a worker: it runs the library's code and a candidate's, which
-    imports nothing. Where any step fails (another evosax layout), the packages are
-    imported as usual."""
+    cannot import evosax (its namespace has only the allowed names). Where any step
+    fails (another evosax layout), every module under the packages that it entered or
+    imported is dropped and the packages are imported as usual."""
     import importlib
     import importlib.util
 
     if _EVOSAX_PACKAGES[0] in sys.modules:
         return
-    entered = []
+    before = set(sys.modules)
     try:
         for name in _EVOSAX_PACKAGES:
             spec = importlib.util.find_spec(name)
@@ -172,18 +173,20 @@ def import_pso() -> None:
                 raise ImportError(f"{name} is not a package")
             module = importlib.util.module_from_spec(spec)
             sys.modules[name] = module
-            entered.append(name)
             parent, _, child = name.rpartition(".")
             setattr(sys.modules[parent], child, module)
         pso = importlib.import_module(_EVOSAX_PSO).PSO
         for name in _EVOSAX_PACKAGES:
             sys.modules[name].PSO = pso
     except Exception:
-        for name in [_EVOSAX_PSO, *reversed(entered)]:
-            sys.modules.pop(name, None)
-            parent, _, child = name.rpartition(".")
-            if parent in sys.modules and hasattr(sys.modules[parent], child):
-                delattr(sys.modules[parent], child)
+        # every module entered or imported under the packages goes (a submodule left
+        # behind would be missing from its package's names when the package runs)
+        for name in sorted(set(sys.modules) - before, reverse=True):
+            if name == _EVOSAX_PACKAGES[0] or name.startswith(_EVOSAX_PACKAGES[0] + "."):
+                del sys.modules[name]
+        root = sys.modules.get("evosax")
+        if root is not None and "algorithms" in vars(root):
+            delattr(root, "algorithms")
         import evosax.algorithms  # noqa: F401
 
 
