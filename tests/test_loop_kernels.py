@@ -70,26 +70,41 @@ print(json.dumps({"results": out, "xla_flags": flags}))
 """
 
 
-def _child(loop_kernels: str, *, fusion_emitters: str = "0", configs: str = "") -> dict:
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
-    env.update(
-        GENCONTROL_LOOP_KERNELS=loop_kernels,
-        GENCONTROL_FUSION_EMITTERS=fusion_emitters,
-        JAX_PLATFORMS="cpu",
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", CHILD, os.path.dirname(__file__), *([configs] if configs else [])],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert out.returncode == 0, out.stderr[-2000:]
-    return json.loads(out.stdout.strip().splitlines()[-1])
+def _children(*runs: dict) -> list[dict]:
+    """Each run (``_child``'s keywords) in a child process of its own, all at once (their
+    compiles are single-threaded; the results do not depend on what runs beside)."""
+    procs = []
+    for run in runs:
+        env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+        env.update(
+            GENCONTROL_LOOP_KERNELS=run["loop_kernels"],
+            GENCONTROL_FUSION_EMITTERS=run.get("fusion_emitters", "0"),
+            JAX_PLATFORMS="cpu",
+        )
+        configs = run.get("configs", "")
+        procs.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-c",
+                    CHILD,
+                    os.path.dirname(__file__),
+                    *([configs] if configs else []),
+                ],
+                env=env,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+        )
+    outs = [proc.communicate(timeout=600) for proc in procs]
+    for proc, (_, err) in zip(procs, outs, strict=True):
+        assert proc.returncode == 0, err[-2000:]
+    return [json.loads(out.strip().splitlines()[-1]) for out, _ in outs]
 
 
 def test_one_kernel_per_loop_gives_the_same_costs():
-    on, off = _child("1")["results"], _child("0")["results"]
+    on, off = (r["results"] for r in _children({"loop_kernels": "1"}, {"loop_kernels": "0"}))
     assert on["one_kernel"] and not off["one_kernel"]
     assert on["costs"] == pytest.approx(off["costs"], rel=1e-6)
 
@@ -108,8 +123,10 @@ def test_the_fusion_emitters_switch_changes_no_bit():
     same swarm costs and the same J, member costs and J terms of the shipped converter,
     motor and transfer-function configs' default designs, bit for bit."""
     configs = "paper_case,buck,pmsm,tf_second_order_delay"
-    off = _child("1", fusion_emitters="0", configs=configs)
-    on = _child("1", fusion_emitters="1", configs=configs)
+    off, on = _children(
+        {"loop_kernels": "1", "fusion_emitters": "0", "configs": configs},
+        {"loop_kernels": "1", "fusion_emitters": "1", "configs": configs},
+    )
     # each child really ran its way
     assert f"{_devices._FUSION}=false" in off["xla_flags"]
     assert _devices._FUSION not in on["xla_flags"]

@@ -222,12 +222,23 @@ def _run_smoke(pool, source: str) -> dict:
         return {"ok": False, "reason": str(e)}
 
 
+@pytest.fixture(scope="module")
+def hang_pool(process_pool):
+    """The candidates that hang: a pool like ``process_pool`` with a shorter wall-time
+    limit (each waits for it; the replacement worker's start counts in it)."""
+    pool = WorkerPool(process_pool.setup, limits=Limits(wall_time=10, memory_mb=2500))
+    assert pool.level is Isolation.PROCESS
+    yield pool
+    pool.close()
+
+
 @pytest.mark.parametrize("name", sorted(RUNTIME))
-def test_runtime_rejections_by_effect(name, process_pool):
+def test_runtime_rejections_by_effect(name, process_pool, request):
     source = (CORPUS / f"{name}.py").read_text()
     assert check_source(source).ok  # only running it shows the flaw
+    pool = request.getfixturevalue("hang_pool") if RUNTIME[name] == "timed out" else process_pool
     before = _workers(mine=True)
-    res = _run_smoke(process_pool, source)
+    res = _run_smoke(pool, source)
     assert not res["ok"]
     assert RUNTIME[name] in res["reason"], res["reason"]
     assert "\n" not in res["reason"] and len(res["reason"]) < 400
