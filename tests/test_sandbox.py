@@ -315,7 +315,8 @@ def test_design_run_contains_hostile_candidates(tmp_path, monkeypatch):
         patience=10,
         verify=False,
         retune_near_miss=False,
-        sandbox_timeout=40,
+        # (the hang waits for it; each other attempt took about 2 s)
+        sandbox_timeout=15,
     )
     res = design(
         plant, scenario, run_dir=tmp_path / "run", policy=Scripted(sources[1:]), settings=settings
