@@ -71,8 +71,10 @@ print(json.dumps({"results": out, "xla_flags": flags}))
 
 
 def _children(*runs: dict) -> list[dict]:
-    """Each run (``_child``'s keywords) in a child process of its own, all at once (their
-    compiles are single-threaded; the results do not depend on what runs beside)."""
+    """Each run (``loop_kernels``, and optionally ``fusion_emitters`` and ``configs``:
+    the switches and the configs ``CHILD`` takes) in a child process of its own, all at
+    once (their compiles are single-threaded; the results do not depend on what runs
+    beside)."""
     procs = []
     for run in runs:
         env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}

@@ -221,9 +221,9 @@ def main() -> None:
         return
     if not first and not _waiting(stdin):
         # a spare, waiting for its candidate: what attempts import later is imported now
-        # (diffrax, for the finalist checks' reference solves), not
-        # in its candidate's check. A worker whose task is already there (the run's
-        # first) imports it when it needs it, if it does.
+        # (diffrax, for the finalist checks' reference solves), not in its candidate's
+        # check. A worker whose task is already there (the run's first) imports it when
+        # it needs it, if it does.
         import diffrax  # noqa: F401
 
     while True:
